@@ -13,14 +13,21 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run a route suite in one process with expert drivers and score every vehicle.
+    Sim(cmd::sim::SimArgs),
     /// Score episode summaries with the paper's protocol (or a CARLA preset).
     Score(cmd::score::ScoreArgs),
+    /// Benchmarks.
+    #[command(subcommand)]
+    Bench(cmd::bench::BenchCommand),
 }
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Sim(args) => cmd::sim::run(args),
         Command::Score(args) => cmd::score::run(args),
+        Command::Bench(cmd) => cmd::bench::run(cmd),
     };
     match result {
         Ok(code) => code,

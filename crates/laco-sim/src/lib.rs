@@ -6,9 +6,20 @@
 //! an episode summary, which [`scoring`] turns into RC / IS / DS.
 
 pub mod actors;
+pub mod bench;
 pub mod config;
+pub mod criteria;
+pub mod episode;
+pub mod expert;
 pub mod geom;
 pub mod map;
+pub mod observation;
 pub mod physics;
+pub mod render;
 pub mod route;
+pub mod rules;
+pub mod scenario;
 pub mod scoring;
+pub mod sensors;
+pub mod suite;
+pub mod world;

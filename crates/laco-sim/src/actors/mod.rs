@@ -1,7 +1,9 @@
 //! Everything that moves: connected vehicles, background traffic, pedestrians
 //! and cyclists; plus the per-tick [`ObjectState`] snapshot drivers perceive.
 
+pub mod traffic;
 pub mod vehicle;
+pub mod walker;
 
 pub use vehicle::{Control, VehicleParams, VehicleState};
 

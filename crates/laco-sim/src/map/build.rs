@@ -41,7 +41,7 @@ pub fn build_map(cfg: &MapConfig, doc: &ConfigDoc) -> Result<Map, ConfigError> {
                 center: c,
                 area: Rect::new(c.x - hx, c.y - hy, c.x + hx, c.y + hy),
                 arms: [None; 4],
-                control: Control::None,
+                kind: JunctionKind::Bend,
                 signal_offset_s: ((i + j) as f64 * cfg.signals.offset_step_s).rem_euclid(signals.cycle_s()),
             });
         }
@@ -114,22 +114,25 @@ pub fn build_map(cfg: &MapConfig, doc: &ConfigDoc) -> Result<Map, ConfigError> {
 
     // Junction control.
     for jn in &mut junctions {
-        jn.control = if jn.arm_count() <= 2 {
-            Control::None
+        let priority = cfg.junctions.priority.iter().find(|p| p.at == jn.grid);
+        jn.kind = if jn.arm_count() <= 2 {
+            JunctionKind::Bend
+        } else if let Some(p) = priority {
+            JunctionKind::Priority { major_vertical: p.major == super::config::Axis::Vertical }
         } else if cfg.junctions.stop.contains(&jn.grid) {
-            Control::Stop
+            JunctionKind::AllWayStop
         } else if cfg.junctions.signal.contains(&jn.grid) {
-            Control::Signal
+            JunctionKind::Signal
         } else {
             match cfg.junctions.default {
-                ControlKind::Signal => Control::Signal,
-                ControlKind::Stop => Control::Stop,
+                ControlKind::Signal => JunctionKind::Signal,
+                ControlKind::Stop => JunctionKind::AllWayStop,
             }
         };
     }
     for lane in &mut lanes {
         if let Some(a) = &mut lane.approach {
-            a.control = junctions[a.node].control;
+            a.control = junctions[a.node].control_for(a.arm);
         }
     }
 
@@ -331,10 +334,16 @@ fn validate(cfg: &MapConfig, doc: &ConfigDoc) -> Result<(), ConfigError> {
             }
         }
     }
-    for (field, list) in [("junctions.stop", &cfg.junctions.stop), ("junctions.signal", &cfg.junctions.signal)] {
+    let priority: Vec<[usize; 2]> = cfg.junctions.priority.iter().map(|p| p.at).collect();
+    for (field, list) in [
+        ("junctions.stop", &cfg.junctions.stop),
+        ("junctions.signal", &cfg.junctions.signal),
+        ("junctions.priority", &priority),
+    ] {
         for (k, g) in list.iter().enumerate() {
+            let at = if field == "junctions.priority" { format!("{field}[{k}].at") } else { format!("{field}[{k}]") };
             if g[0] >= cfg.grid.xs.len() || g[1] >= cfg.grid.ys.len() {
-                return Err(doc.error(format!("{field}[{k}]"), format!("junction [{}, {}] is not on the grid", g[0], g[1])));
+                return Err(doc.error(at, format!("junction [{}, {}] is not on the grid", g[0], g[1])));
             }
         }
     }

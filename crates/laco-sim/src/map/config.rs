@@ -67,12 +67,30 @@ pub struct JunctionConfig {
     /// Grid indices of signalised junctions (overrides `default`).
     #[serde(default)]
     pub signal: Vec<[usize; 2]>,
+    /// Two-way stops: the major road has right of way, the minor arms stop and yield.
+    #[serde(default)]
+    pub priority: Vec<PriorityConfig>,
 }
 
 impl Default for JunctionConfig {
     fn default() -> Self {
-        Self { default: default_control(), stop: Vec::new(), signal: Vec::new() }
+        Self { default: default_control(), stop: Vec::new(), signal: Vec::new(), priority: Vec::new() }
     }
+}
+
+/// A two-way-stop junction.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PriorityConfig {
+    pub at: [usize; 2],
+    pub major: Axis,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Axis {
+    Vertical,
+    Horizontal,
 }
 
 fn default_control() -> ControlKind {

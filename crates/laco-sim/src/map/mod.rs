@@ -11,7 +11,7 @@ mod signals;
 mod walk;
 
 pub use build::build_map;
-pub use config::{ControlKind, MapConfig, PropKind};
+pub use config::{Axis, ControlKind, MapConfig, PropKind};
 pub use signals::{LightState, SignalPlan};
 pub use walk::{WalkEdge, WalkEdgeKind, WalkGraph};
 
@@ -89,16 +89,28 @@ impl Turn {
     }
 }
 
-/// How a junction is controlled.
+/// How an approach (or a junction) is controlled.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Control {
-    /// Two arms only: a bend, nothing to obey.
+    /// Nothing to obey: a bend, or the major road of a two-way stop.
     None,
     /// Traffic lights, two phases (north–south, east–west).
     Signal,
-    /// All-way stop signs.
+    /// Stop sign. At an all-way stop, first come first served; on the minor road
+    /// of a two-way stop, yield to the major road too.
     Stop,
+}
+
+/// How a junction as a whole is controlled.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum JunctionKind {
+    Bend,
+    Signal,
+    AllWayStop,
+    /// Two-way stop; the major road runs north–south (`vertical`) or east–west.
+    Priority { major_vertical: bool },
 }
 
 /// A grid node: where roads meet.
@@ -111,7 +123,7 @@ pub struct Junction {
     pub area: Rect,
     /// Road leaving the junction in each direction (indexed by [`Dir::index`]).
     pub arms: [Option<RoadId>; 4],
-    pub control: Control,
+    pub kind: JunctionKind,
     /// Signal offset in seconds into the cycle.
     pub signal_offset_s: f64,
 }
@@ -119,6 +131,18 @@ pub struct Junction {
 impl Junction {
     pub fn arm_count(&self) -> usize {
         self.arms.iter().filter(|a| a.is_some()).count()
+    }
+
+    /// The control an approach coming in on `arm` obeys.
+    pub fn control_for(&self, arm: Dir) -> Control {
+        match self.kind {
+            JunctionKind::Bend => Control::None,
+            JunctionKind::Signal => Control::Signal,
+            JunctionKind::AllWayStop => Control::Stop,
+            JunctionKind::Priority { major_vertical } => {
+                if arm.is_vertical() == major_vertical { Control::None } else { Control::Stop }
+            }
+        }
     }
 }
 
@@ -320,20 +344,28 @@ impl Map {
 
     /// Traffic light state for a road lane's approach at time `t`.
     pub fn light_for(&self, lane: LaneId, t: f64) -> Option<LightState> {
+        // Only signalised approaches have lights.
         let a = self.lanes[lane].approach?;
         (a.control == Control::Signal)
             .then(|| self.signals.state(a.arm.is_vertical(), self.junctions[a.node].signal_offset_s, t))
     }
 
-    /// Where the light of an approach stands: at the kerb on the right, just before the stop line.
+    /// Where the light of an approach stands: across the junction, at the far right corner,
+    /// so it can be seen from the stop line.
     pub fn light_position(&self, lane: LaneId) -> Option<Vec2> {
         let l = &self.lanes[lane];
         let a = l.approach?;
         let LaneKind::Road { road, heading, index } = l.kind else { return None };
+        if a.control != Control::Signal {
+            return None;
+        }
         let n = self.roads[road].lanes_per_dir as f64;
         let right = heading.right().unit();
+        let fwd = heading.unit();
+        let area = self.junctions[a.node].area;
+        let across = if heading.is_vertical() { area.height() } else { area.width() };
         let offset = (n - index as f64 - 0.5) * self.lane_width + 1.0;
-        (a.control == Control::Signal).then(|| l.path.end() + right * offset)
+        Some(l.path.end() + fwd * (across + 1.0) + right * offset)
     }
 }
 

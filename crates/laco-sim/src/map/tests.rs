@@ -14,9 +14,16 @@ fn default_map_has_the_grid_structure() {
     assert_eq!(arms.iter().filter(|&&a| a == 4).count(), 4);
     assert_eq!(arms.iter().filter(|&&a| a == 3).count(), 8);
     assert_eq!(arms.iter().filter(|&&a| a == 2).count(), 4);
-    assert!(m.junctions.iter().filter(|j| j.arm_count() == 2).all(|j| j.control == Control::None));
-    assert_eq!(m.junction_at([2, 1]).map(|j| j.control), Some(Control::Stop));
-    assert_eq!(m.junction_at([1, 1]).map(|j| j.control), Some(Control::Signal));
+    assert!(m.junctions.iter().filter(|j| j.arm_count() == 2).all(|j| j.kind == JunctionKind::Bend));
+    assert_eq!(m.junction_at([0, 1]).map(|j| j.kind), Some(JunctionKind::AllWayStop));
+    assert_eq!(m.junction_at([1, 1]).map(|j| j.kind), Some(JunctionKind::Signal));
+    // A two-way stop: the major road has no control, the minor road stops.
+    let p = m.junction_at([2, 1]).unwrap();
+    assert_eq!(p.kind, JunctionKind::Priority { major_vertical: false });
+    assert_eq!(p.control_for(Dir::East), Control::None);
+    assert_eq!(p.control_for(Dir::North), Control::Stop);
+    let minor = m.approach_lane(p.id, Dir::North, 0).unwrap();
+    assert_eq!(m.lanes[minor].approach.map(|a| a.control), Some(Control::Stop));
     assert_eq!(m.crosswalks.len(), 4 * 4 + 8);
     assert_eq!(m.blocks.len(), 9);
     assert!(m.buildings.len() >= 9 * 4, "blocks are split into lots");
@@ -80,9 +87,10 @@ fn signals_follow_the_plan() {
         let b = m.light_for(ew, t).unwrap();
         assert!(a == LightState::Red || b == LightState::Red);
     }
-    let stop = m.junction_at([2, 1]).unwrap();
+    let stop = m.junction_at([0, 1]).unwrap();
     let l = m.approach_lane(stop.id, Dir::South, 0).unwrap();
     assert_eq!(m.light_for(l, 0.0), None);
+    assert_eq!(m.lanes[l].approach.map(|a| a.control), Some(Control::Stop));
     assert!(m.light_position(ns).is_some());
 }
 

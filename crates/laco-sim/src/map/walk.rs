@@ -16,6 +16,8 @@ pub struct WalkEdge {
     pub b: usize,
     pub kind: WalkEdgeKind,
     pub len: f64,
+    /// For sidewalk edges: unit normal pointing from the block towards the road.
+    pub outward: Vec2,
 }
 
 /// Nodes are sidewalk-ring corners; edges are ring sides and crosswalks.
@@ -35,8 +37,14 @@ impl WalkGraph {
     }
 
     pub fn add_edge(&mut self, a: usize, b: usize, kind: WalkEdgeKind) -> usize {
-        let len = (self.nodes[a] - self.nodes[b]).norm();
-        self.edges.push(WalkEdge { a, b, kind, len });
+        let d = self.nodes[b] - self.nodes[a];
+        let len = d.norm();
+        // Ring sides are added counter-clockwise, so the road lies to their right.
+        let outward = match kind {
+            WalkEdgeKind::Sidewalk => Vec2::new(d.y, -d.x) / len,
+            WalkEdgeKind::Crosswalk(_) => Vec2::zeros(),
+        };
+        self.edges.push(WalkEdge { a, b, kind, len, outward });
         let id = self.edges.len() - 1;
         self.adjacent[a].push(id);
         self.adjacent[b].push(id);

@@ -1,0 +1,205 @@
+//! `laco sim`: run a route suite in one process with expert drivers and score it.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+
+use anyhow::{Context, Result, bail};
+use laco_sim::episode::{EpisodeConfig, RouteResult, SuiteResult, TickObserver, run_route, run_suite};
+use laco_sim::expert::{DriverKind, Expert};
+use laco_sim::map::Map;
+use laco_sim::render::{self, View};
+use laco_sim::scoring::{ScoringPreset, ScoringProtocol};
+use laco_sim::sensors::RigSpec;
+use laco_sim::suite::Suite;
+use laco_sim::world::World;
+
+/// Arguments of `laco sim`.
+#[derive(clap::Args, Debug)]
+pub struct SimArgs {
+    /// Route suite: full, quick, smoke, or a suite .toml file.
+    #[arg(long, default_value = "quick", conflicts_with = "scenario")]
+    pub suite: String,
+    /// A scenario file (a suite file, usually with one route).
+    #[arg(long, value_name = "FILE")]
+    pub scenario: Option<PathBuf>,
+    /// Expert driver: privileged (ground truth) or sensor (its own sensor rig only).
+    #[arg(long, default_value = "privileged")]
+    pub driver: DriverKind,
+    /// Connected vehicles per route.
+    #[arg(long, default_value_t = 2)]
+    pub vehicles: usize,
+    /// Seed of traffic, walkers and scenarios.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Sensor rig of the sensor driver: front, surround6, lidar360.
+    #[arg(long, default_value = "front")]
+    pub rig: String,
+    /// Map file (default: the built-in town, config/maps/town05.toml).
+    #[arg(long, value_name = "FILE")]
+    pub map: Option<PathBuf>,
+    /// Scoring protocol: paper, leaderboard-1.0, leaderboard-2.0.
+    #[arg(long, default_value = "paper")]
+    pub preset: ScoringPreset,
+    /// Print the results as one JSON document.
+    #[arg(long)]
+    pub json: bool,
+    /// Write top-down PNG frames into DIR (routes then run one after another).
+    #[arg(long, value_name = "DIR")]
+    pub render: Option<PathBuf>,
+    /// With --render: a frame every N ticks (and at every infraction and at the end).
+    #[arg(long, default_value_t = 50, value_name = "N")]
+    pub render_every: u64,
+    /// Routes run in parallel (default: the number of cores).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+}
+
+pub fn load_map(path: Option<&PathBuf>) -> Result<Arc<Map>> {
+    let map = match path {
+        Some(p) => Map::load(&laco_sim::config::ConfigDoc::read(p)?)?,
+        None => Map::default_map()?,
+    };
+    Ok(Arc::new(map))
+}
+
+pub fn run(args: SimArgs) -> Result<ExitCode> {
+    if args.vehicles == 0 || args.vehicles > 32 {
+        bail!("--vehicles must be 1 to 32, got {}", args.vehicles);
+    }
+    let rig = RigSpec::named(&args.rig)
+        .with_context(|| format!("--rig: unknown rig `{}` (expected one of {})", args.rig, RigSpec::NAMES.join(", ")))?;
+    let map = load_map(args.map.as_ref())?;
+    let source = match &args.scenario {
+        Some(p) => p.display().to_string(),
+        None => args.suite.clone(),
+    };
+    let suite = Suite::load(&source, &map)?;
+    let cfg = EpisodeConfig {
+        driver: args.driver,
+        rig,
+        vehicles: args.vehicles,
+        seed: args.seed,
+        protocol: ScoringProtocol::preset(args.preset),
+        ..EpisodeConfig::default()
+    };
+    let result = match &args.render {
+        Some(dir) => {
+            std::fs::create_dir_all(dir).with_context(|| format!("--render: cannot create {}", dir.display()))?;
+            let mut routes = Vec::new();
+            for (i, r) in suite.routes.iter().enumerate() {
+                let mut obs = Renderer { dir: dir.clone(), route: r.name.clone(), every: args.render_every.max(1), rig: cfg.rig.clone(), events: 0, error: None };
+                routes.push(run_route(map.clone(), r, i, &cfg, &mut obs)?);
+                if let Some(e) = obs.error {
+                    bail!("--render: {e}");
+                }
+            }
+            SuiteResult::new(&suite.name, &cfg, routes)
+        }
+        None => {
+            let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            let quiet = args.json;
+            run_suite(map.clone(), &suite, &cfg, jobs, &|done, total| {
+                if !quiet {
+                    eprint!("\r  {done}/{total} routes");
+                    if done == total {
+                        eprintln!();
+                    }
+                }
+            })?
+        }
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&result)?);
+    } else {
+        print_table(&result);
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn infractions_text(v: &laco_sim::episode::VehicleResult) -> String {
+    let parts: Vec<String> = v.infractions.iter().filter(|(_, n)| *n > 0).map(|(k, n)| format!("{}={n}", k.key())).collect();
+    if parts.is_empty() { "-".into() } else { parts.join(",") }
+}
+
+pub fn print_table(r: &SuiteResult) {
+    println!("suite {}  driver {:?}  seed {}  vehicles {}", r.suite, r.driver, r.seed, r.vehicles);
+    println!("{:<8} {:<6} {:>3} {:>7} {:>7} {:>6}  {:<16} infractions", "route", "hidden", "V", "DS", "RC", "IS", "termination");
+    for route in &r.routes {
+        print_route(route);
+    }
+    println!(
+        "mean (all vehicles, all routes): DS {:.2}  RC {:.2}  IS {:.3}",
+        r.mean.ds, r.mean.rc, r.mean.is
+    );
+    for v in &r.per_vehicle {
+        println!("  V{}: DS {:.2}  RC {:.2}  IS {:.3}", v.id, v.ds, v.rc, v.is);
+    }
+    if r.routes.iter().any(|x| x.hidden_hazard) {
+        let h = r.mean_where(true);
+        println!("  routes with hidden hazards: DS {:.2}  RC {:.2}  IS {:.3}", h.ds, h.rc, h.is);
+    }
+    if r.routes.iter().any(|x| !x.hidden_hazard) {
+        let h = r.mean_where(false);
+        println!("  other routes:               DS {:.2}  RC {:.2}  IS {:.3}", h.ds, h.rc, h.is);
+    }
+}
+
+fn print_route(route: &RouteResult) {
+    for v in &route.vehicles {
+        println!(
+            "{:<8} {:<6} {:>3} {:>7.2} {:>7.2} {:>6.3}  {:<16} {}",
+            route.route,
+            if route.hidden_hazard { "yes" } else { "no" },
+            format!("V{}", v.id),
+            v.ds,
+            v.rc,
+            v.is,
+            v.termination.key(),
+            infractions_text(v)
+        );
+        for e in &v.events {
+            println!(
+                "{:>18} t={:>6.1}s {} at ({:.1}, {:.1}){}",
+                "",
+                e.time_s,
+                e.kind.key(),
+                e.position[0],
+                e.position[1],
+                e.other.map(|o| format!(" with {o:?}")).unwrap_or_default()
+            );
+        }
+    }
+}
+
+/// Writes frames while a route runs.
+struct Renderer {
+    dir: PathBuf,
+    route: String,
+    every: u64,
+    rig: RigSpec,
+    events: usize,
+    error: Option<String>,
+}
+
+impl TickObserver for Renderer {
+    fn on_tick(&mut self, world: &World, _experts: &[Expert]) {
+        if self.error.is_some() {
+            return;
+        }
+        let events: usize = world.cavs.iter().map(|c| c.criteria.events.len()).sum();
+        let new_event = events > self.events;
+        self.events = events;
+        if !(world.tick % self.every == 0 || new_event || world.done()) {
+            return;
+        }
+        let frames: Vec<_> = (0..world.cavs.len())
+            .map(|i| world.cavs[i].active().then(|| world.observe(i, &self.rig).sensor))
+            .collect();
+        let Some(pix) = render::frame(world, &frames, View::around_cavs(world, 120.0, 6.0)) else { return };
+        let path = self.dir.join(format!("{}_t{:05}.png", self.route, world.tick));
+        if let Err(e) = render::save(&pix, &path) {
+            self.error = Some(e);
+        }
+    }
+}

@@ -1,0 +1,534 @@
+//! Expert drivers: rule-based route followers that drive through the same
+//! control interface as the agents.
+//!
+//! - [`DriverKind::Privileged`] sees the ground truth: every actor, every
+//!   light, and the scripted intent of scenario hazards. It is the teacher and
+//!   the upper bound.
+//! - [`DriverKind::Sensor`] runs the same logic on what its own rig detects
+//!   (kept for a short while after it was last seen), and on the lights it can
+//!   see. It is the non-collaborative reference. Objects delivered by other
+//!   vehicles (perception sharing) can be added to what it knows.
+//!
+//! The logic: pure pursuit on the route; a target speed limited by curvature;
+//! IDM behind the nearest object in the path corridor; stop for objects
+//! predicted to enter the corridor when the ego gets there; obey lights and
+//! stop signs with junction priority; slow past pedestrians standing at the
+//! kerb; change lanes around broken-down vehicles.
+
+use serde::{Deserialize, Serialize};
+
+use crate::actors::vehicle::{lookahead, pedals_for, pure_pursuit};
+use crate::actors::{ActorClass, ActorRef, Control, ObjectState, VehicleParams, VehicleState};
+use crate::geom::{Vec2, dir};
+use crate::map::{Control as JunctionControl, LaneKind, LightState, Map, Turn};
+use crate::observation::Observation;
+use crate::route::Route;
+use crate::rules::{self, Idm, LaneIndex};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DriverKind {
+    Privileged,
+    Sensor,
+}
+
+impl std::str::FromStr for DriverKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "privileged" => Ok(DriverKind::Privileged),
+            "sensor" => Ok(DriverKind::Sensor),
+            other => Err(format!("unknown driver `{other}` (expected privileged or sensor)")),
+        }
+    }
+}
+
+/// Tunable constants of the expert.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ExpertParams {
+    pub cruise_mps: f64,
+    pub lat_accel: f64,
+    /// Deceleration used to plan speed caps, m/s².
+    pub plan_decel: f64,
+    /// Extra half-width of the path corridor, m.
+    pub corridor_margin: f64,
+    /// How long the sensor driver remembers an object it no longer sees, s.
+    pub memory_s: f64,
+    /// Prediction horizon for objects entering the corridor, s.
+    pub horizon_s: f64,
+    /// Speed when passing a pedestrian standing at the kerb.
+    pub kerb_pass_mps: f64,
+}
+
+impl Default for ExpertParams {
+    fn default() -> Self {
+        Self {
+            cruise_mps: 8.0,
+            lat_accel: 2.5,
+            plan_decel: 3.0,
+            corridor_margin: 0.35,
+            memory_s: 2.0,
+            horizon_s: 4.0,
+            kerb_pass_mps: 2.5,
+        }
+    }
+}
+
+/// A remembered object and when it was last seen.
+#[derive(Clone, Copy, Debug)]
+struct Track {
+    state: ObjectState,
+    seen_at: f64,
+    accel: f64,
+}
+
+/// Lateral shift around a blocked lane: ramps to `offset` between `s0` and `s1`,
+/// holds until `s2`, ramps back by `s3`.
+#[derive(Clone, Copy, Debug)]
+struct Overtake {
+    offset: f64,
+    s: [f64; 4],
+}
+
+impl Overtake {
+    fn at(&self, s: f64) -> f64 {
+        let smooth = |u: f64| {
+            let u = u.clamp(0.0, 1.0);
+            u * u * (3.0 - 2.0 * u)
+        };
+        if s < self.s[0] || s > self.s[3] {
+            0.0
+        } else if s < self.s[1] {
+            self.offset * smooth((s - self.s[0]) / (self.s[1] - self.s[0]))
+        } else if s <= self.s[2] {
+            self.offset
+        } else {
+            self.offset * (1.0 - smooth((s - self.s[2]) / (self.s[3] - self.s[2])))
+        }
+    }
+}
+
+/// The expert's state across ticks.
+#[derive(Clone, Debug)]
+pub struct Expert {
+    pub kind: DriverKind,
+    pub params: ExpertParams,
+    vehicle: VehicleParams,
+    tracks: Vec<Track>,
+    /// Stop-sign lines already served (route arc lengths).
+    stops_served: Vec<f64>,
+    stopped_since: Option<f64>,
+    light_memory: Option<(LightState, f64, f64)>,
+    overtake: Option<Overtake>,
+    s: f64,
+    /// Last reason the expert limited its speed (for debugging and rendering).
+    pub reason: &'static str,
+}
+
+/// What the driver is given each tick besides its observation.
+pub struct DriverInput<'a> {
+    pub obs: &'a Observation,
+    pub map: &'a Map,
+    pub route: &'a Route,
+    /// Ground truth (privileged driver only).
+    pub truth: Option<&'a [ObjectState]>,
+    /// Objects delivered by other vehicles (perception sharing), in addition to its own detections.
+    pub shared: &'a [ObjectState],
+}
+
+impl Expert {
+    pub fn new(kind: DriverKind) -> Self {
+        Self {
+            kind,
+            params: ExpertParams::default(),
+            vehicle: VehicleParams::CAR,
+            tracks: Vec::new(),
+            stops_served: Vec::new(),
+            stopped_since: None,
+            light_memory: None,
+            overtake: None,
+            s: 0.0,
+            reason: "start",
+        }
+    }
+
+    /// Updates the object memory from this tick's knowledge.
+    fn perceive(&mut self, input: &DriverInput, me: ActorRef) -> Vec<ObjectState> {
+        let t = input.obs.time_s;
+        let dt = 0.1;
+        let fresh: Vec<ObjectState> = match (self.kind, input.truth) {
+            (DriverKind::Privileged, Some(truth)) => truth.to_vec(),
+            _ => input.obs.sensor.detections.iter().chain(input.shared).copied().collect(),
+        };
+        let ego = input.obs.pose.pos();
+        for o in fresh {
+            if o.id == me || (o.pos() - ego).norm() > 80.0 {
+                continue;
+            }
+            match self.tracks.iter_mut().find(|tr| tr.state.id == o.id) {
+                Some(tr) => {
+                    let heading = dir(o.pose.yaw);
+                    let a = ((o.vel() - tr.state.vel()).dot(&heading) / (t - tr.seen_at).max(dt)).clamp(-8.0, 4.0);
+                    tr.accel = 0.5 * tr.accel + 0.5 * a;
+                    tr.state = o;
+                    tr.seen_at = t;
+                }
+                None => self.tracks.push(Track { state: o, seen_at: t, accel: 0.0 }),
+            }
+        }
+        let memory = if self.kind == DriverKind::Privileged { 0.0 } else { self.params.memory_s };
+        self.tracks.retain(|tr| t - tr.seen_at <= memory + 1e-9);
+        self.tracks.sort_by_key(|tr| tr.state.id);
+        // Extrapolate what is remembered but not seen now.
+        self.tracks
+            .iter()
+            .map(|tr| {
+                let mut o = tr.state;
+                let age = t - tr.seen_at;
+                if age > 0.0 {
+                    let p = o.pos() + o.vel() * age;
+                    o.pose.x = p.x;
+                    o.pose.y = p.y;
+                }
+                o
+            })
+            .collect()
+    }
+
+    fn light_state(&mut self, input: &DriverInput, stop_lane: usize) -> Option<LightState> {
+        let t = input.obs.time_s;
+        match self.kind {
+            DriverKind::Privileged => input.map.light_for(stop_lane, t),
+            DriverKind::Sensor => {
+                if let Some(l) = input.obs.sensor.light {
+                    self.light_memory = Some((l.state, t, l.distance_m));
+                    return Some(l.state);
+                }
+                // A light seen a moment ago is assumed unchanged.
+                match self.light_memory {
+                    Some((state, at, _)) if t - at < 1.5 => Some(state),
+                    _ => None,
+                }
+            }
+        }
+    }
+
+    /// One control decision.
+    pub fn drive(&mut self, input: &DriverInput) -> Control {
+        let obs = input.obs;
+        let map = input.map;
+        let route = input.route;
+        let me = ActorRef::Cav(obs.vehicle);
+        let p = self.params;
+        let idm = Idm::DEFAULT;
+        let half_len = 0.5 * self.vehicle.length;
+        let half_w = 0.5 * self.vehicle.width;
+        let state = VehicleState { pose: obs.pose, speed: obs.speed, steer: obs.steer };
+        let v = obs.speed;
+        let t = obs.time_s;
+
+        // Where we are on the route (tracked, so loops in the route cannot confuse it).
+        let pr = route.path.project_window(obs.pose.pos(), self.s.max(obs.route_s) - 5.0, self.s.max(obs.route_s) + 10.0);
+        self.s = pr.s.max(0.0);
+        let s = self.s;
+        let objects = self.perceive(input, me);
+        let overtake = self.overtake;
+        let offset = move |x: f64| overtake.map_or(0.0, |o| o.at(x));
+
+        // Target speed: cruise, slowed for curvature ahead.
+        let mut v_cap = p.cruise_mps.min(map.speed_limit);
+        let mut x = 0.0;
+        while x < 40.0 {
+            let k = route.path.curvature_at(s + x, 2.0).abs();
+            if k > 1e-3 {
+                let vk = (p.lat_accel / k).sqrt();
+                v_cap = v_cap.min((vk * vk + 2.0 * p.plan_decel * (x - half_len).max(0.0)).sqrt());
+            }
+            x += 2.0;
+        }
+        let mut plan = Plan { acc: idm.free(v, v_cap), reason: "cruise" };
+
+        // Objects in the corridor, or predicted to be in it when we get there.
+        let corridor = |o: &ObjectState| half_w + 0.5 * o.size[1].min(o.size[0]) + p.corridor_margin;
+        let mut blocker: Option<(f64, ObjectState)> = None;
+        for o in &objects {
+            let rel = o.pos() - obs.pose.pos();
+            if rel.norm() > 60.0 {
+                continue;
+            }
+            let on = route.path.project_window(o.pos(), s - 3.0, s + 50.0);
+            let lat = on.lateral - offset(on.s);
+            let reach = 0.5 * o.size[0].max(o.size[1]);
+            if lat.abs() < corridor(o) && on.s > s - half_len && on.s < s + 50.0 {
+                let gap = on.s - s - half_len - reach;
+                if on.s - s < -0.5 && gap < -half_len {
+                    continue;
+                }
+                let heading = route.path.heading_at(on.s);
+                let v_along = o.vel().dot(&dir(heading)).max(0.0);
+                let s0 = if o.class == ActorClass::Vehicle && !o.hazard_lights { 4.0 } else { 2.0 };
+                plan.limit(idm.follow(v, v_cap, gap, v_along, s0), "leader");
+                let stands = o.speed() < 0.3 && (o.hazard_lights || o.class == ActorClass::Static);
+                if stands && blocker.is_none_or(|(g, _)| gap < g) {
+                    blocker = Some((gap, *o));
+                }
+                continue;
+            }
+            if o.speed() < 0.3 {
+                continue;
+            }
+            if let Some((s_c, t_in, t_out)) = self.predict_entry(route, s, o, &offset, corridor(o), map) {
+                let d_front = s_c - s - half_len - reach;
+                let t_front = arrival_time(d_front, v);
+                let t_rear = arrival_time(d_front + 2.0 * half_len + 2.0 * reach, v);
+                if t_front < t_out + 0.8 && t_rear > t_in - 0.8 && d_front > -half_len {
+                    plan.limit(idm.follow(v, v_cap, (d_front - 1.5).max(0.05), 0.0, 1.0), "crossing");
+                }
+            }
+        }
+
+        // Pedestrians and cyclists standing at the kerb ahead may step out: pass them slowly.
+        for o in objects.iter().filter(|o| matches!(o.class, ActorClass::Pedestrian | ActorClass::Cyclist)) {
+            if o.speed() > 0.6 || map.road_lane_at(o.pos()).is_some() {
+                continue;
+            }
+            let on = route.path.project_window(o.pos(), s, s + 30.0);
+            if on.s <= s || on.s >= s + 30.0 || on.lateral.abs() > 12.0 {
+                continue;
+            }
+            let lane = route.lane_at(on.s);
+            let Some(road) = map.lanes[lane].road() else { continue };
+            if map.roads[road].area.distance(o.pos()) < 1.2 {
+                let d = (on.s - s - half_len - 1.0).max(0.0);
+                let cap = (p.kerb_pass_mps.powi(2) + 2.0 * p.plan_decel * d).sqrt();
+                plan.limit(idm.free(v, cap.min(v_cap)), "kerb");
+            }
+        }
+
+        // Privileged anticipation of scripted hazards that have not moved yet.
+        if self.kind == DriverKind::Privileged {
+            for o in &objects {
+                let Some(tp) = o.threat else { continue };
+                let on = route.path.project_window(Vec2::new(tp[0], tp[1]), s, s + 40.0);
+                if on.distance > 6.0 || on.s <= s - half_len || on.s > s + 40.0 || o.speed() > 0.3 {
+                    continue;
+                }
+                let d = (on.s - s - half_len - 3.0).max(0.0);
+                let cap = (9.0 + 2.0 * p.plan_decel * d).sqrt();
+                plan.limit(idm.free(v, cap.min(v_cap)), "threat");
+            }
+        }
+
+        // Junction control at the next stop line.
+        let index = LaneIndex::build(map, &objects, |_| None);
+        if let Some(stop) = route.next_stop(s + half_len - 0.5).copied() {
+            let d = stop.s - s - half_len;
+            let connector = route.next_junction(stop.s).map(|j| j.connector);
+            if d < 50.0 {
+                let stop_at_line = idm.follow(v, v_cap, (d - 0.6).max(0.02), 0.0, 0.2);
+                match stop.control {
+                    JunctionControl::Signal => {
+                        let go = match self.light_state(input, stop.lane) {
+                            Some(LightState::Green) => true,
+                            Some(LightState::Yellow) => v * v / (2.0 * 4.0) > d - 0.5,
+                            Some(LightState::Red) => false,
+                            // Not seen yet: approach ready to stop.
+                            None => false,
+                        };
+                        if !go {
+                            plan.limit(stop_at_line, "light");
+                        } else if let Some(c) = connector {
+                            if map.lanes[c].turn() == Some(Turn::Left)
+                                && d > -0.5
+                                && (rules::oncoming_conflict(map, &index, &objects, c, me, t)
+                                    || rules::conflict_busy(map, &index, &objects, c, me))
+                            {
+                                plan.limit(stop_at_line, "yield");
+                            }
+                        }
+                    }
+                    JunctionControl::Stop => {
+                        let served = self.stops_served.iter().any(|&x| (x - stop.s).abs() < 0.5);
+                        if !served {
+                            if d < 1.5 && v < 0.05 {
+                                self.stopped_since.get_or_insert(t);
+                            }
+                            let ready = self.stopped_since.is_some_and(|t0| t - t0 >= 1.0);
+                            let turn_ok = connector.is_none_or(|c| {
+                                let since = self.stopped_since.unwrap_or(t);
+                                rules::stop_turn(map, &index, &objects, stop.node, c, since, me)
+                                    && !rules::conflict_busy(map, &index, &objects, c, me)
+                                    && rules::exit_clear(map, &index, c, me, self.vehicle.length)
+                            });
+                            if ready && turn_ok {
+                                self.stops_served.push(stop.s);
+                                self.stopped_since = None;
+                            } else {
+                                plan.limit(stop_at_line, "stop_sign");
+                            }
+                        }
+                    }
+                    JunctionControl::None => {}
+                }
+            }
+        }
+
+        // Around a broken-down vehicle or obstacle in the lane: shift into the neighbouring lane.
+        if let Some((gap, o)) = blocker {
+            if self.overtake.is_none() && gap < 30.0 {
+                if let Some(plan) = self.plan_overtake(map, route, s, &o, &objects) {
+                    self.overtake = Some(plan);
+                }
+            }
+        }
+        if self.overtake.is_some_and(|o| s > o.s[3]) {
+            self.overtake = None;
+        }
+
+        let ld = lookahead(v);
+        let x = s + ld;
+        let h = route.path.heading_at(x);
+        let shift = self.overtake.map_or(0.0, |o| o.at(x));
+        let target = route.path.point_at(x) + Vec2::new(-h.sin(), h.cos()) * shift;
+        let steer = pure_pursuit(&state, &self.vehicle, target);
+        let (throttle, brake) = pedals_for(&state, &self.vehicle, plan.acc);
+        self.reason = plan.reason;
+        let brake = if v < 0.05 && plan.acc < 0.0 { 1.0 } else { brake };
+        Control { steer, throttle, brake }
+    }
+
+    /// When (and where along the route) a moving object enters the corridor within the horizon.
+    /// Returns (route arc length, time in, time out).
+    fn predict_entry(
+        &self,
+        route: &Route,
+        s: f64,
+        o: &ObjectState,
+        offset: &dyn Fn(f64) -> f64,
+        half_width: f64,
+        map: &Map,
+    ) -> Option<(f64, f64, f64)> {
+        let accel = self.tracks.iter().find(|tr| tr.state.id == o.id).map_or(0.0, |tr| tr.accel);
+        let path = predicted_path(o, map, self.kind == DriverKind::Privileged);
+        let mut entry: Option<(f64, f64)> = None;
+        let step = 0.2;
+        let mut tt = step;
+        let mut dist = 0.0;
+        let mut speed = o.speed();
+        while tt <= self.params.horizon_s + 1e-9 {
+            speed = (speed + accel * step).clamp(0.0, 15.0);
+            dist += speed * step;
+            let q = path(dist);
+            let on = route.path.project_window(q, s, s + 45.0);
+            let inside = (on.lateral - offset(on.s)).abs() < half_width && on.s > s && on.s < s + 45.0;
+            match (inside, entry) {
+                (true, None) => entry = Some((on.s, tt)),
+                (false, Some((sc, tin))) => return Some((sc, tin, tt)),
+                _ => {}
+            }
+            tt += step;
+        }
+        entry.map(|(sc, tin)| (sc, tin, tt + 1.0))
+    }
+
+    fn plan_overtake(&self, map: &Map, route: &Route, s: f64, o: &ObjectState, objects: &[ObjectState]) -> Option<Overtake> {
+        let on = route.path.project(o.pos());
+        let lane = route.lane_at(on.s);
+        let l = &map.lanes[lane];
+        let LaneKind::Road { .. } = l.kind else { return None };
+        // Prefer the lane towards the centre line, as when overtaking.
+        let (side, sign) = match (l.left, l.right) {
+            (Some(x), _) => (x, 1.0),
+            (None, Some(x)) => (x, -1.0),
+            _ => return None,
+        };
+        let reach = 0.5 * o.size[0];
+        let s0 = (on.s - reach - 22.0).max(s + 2.0);
+        let s1 = s0 + 14.0;
+        let s2 = on.s + reach + 6.0;
+        let s3 = s2 + 14.0;
+        // Must be back in lane before the next junction.
+        if route.next_junction(s).is_some_and(|j| j.s_in < s3 + 3.0) {
+            return None;
+        }
+        // The neighbouring lane must be free around us.
+        let free = objects.iter().all(|x| {
+            if x.id == o.id || x.class != ActorClass::Vehicle {
+                return true;
+            }
+            match x.lane {
+                Some((xl, xs)) if xl == side => {
+                    let my = map.lanes[side].path.project(route.path.point_at(s)).s;
+                    let ahead = xs - my;
+                    !(-25.0..=35.0).contains(&ahead) || (ahead > 0.0 && x.speed() > 6.0)
+                }
+                _ => true,
+            }
+        });
+        free.then_some(Overtake { offset: sign * map.lane_width, s: [s0, s1, s2, s3] })
+    }
+}
+
+/// The most restrictive acceleration so far and why.
+struct Plan {
+    acc: f64,
+    reason: &'static str,
+}
+
+impl Plan {
+    fn limit(&mut self, a: f64, why: &'static str) {
+        if a < self.acc {
+            self.acc = a;
+            self.reason = why;
+        }
+    }
+}
+
+/// Time to cover `d` metres from speed `v` (accelerating at 2 m/s² up to 8 m/s when slow).
+fn arrival_time(d: f64, v: f64) -> f64 {
+    if d <= 0.0 {
+        return 0.0;
+    }
+    let a = 2.0;
+    let vmax = v.max(8.0);
+    let t_acc = (vmax - v) / a;
+    let d_acc = v * t_acc + 0.5 * a * t_acc * t_acc;
+    if d <= d_acc { (-v + (v * v + 2.0 * a * d).sqrt()) / a } else { t_acc + (d - d_acc) / vmax }
+}
+
+/// Where an object will be after travelling `dist` metres: along its lanes when it
+/// follows lanes (and its intent is known, or it goes straight), straight ahead otherwise.
+fn predicted_path<'a>(o: &ObjectState, map: &'a Map, know_intent: bool) -> Box<dyn Fn(f64) -> Vec2 + 'a> {
+    let start = o.pos();
+    let heading = if o.speed() > 0.1 { o.vel().normalize() } else { dir(o.pose.yaw) };
+    let straight = move |d: f64| start + heading * d;
+    let Some((lane, s)) = o.lane else { return Box::new(straight) };
+    let l = &map.lanes[lane];
+    if (l.path.project(start).distance) > 1.5 {
+        return Box::new(straight);
+    }
+    let mut chain: Vec<usize> = vec![lane];
+    let next = if l.is_junction() {
+        l.next.first().copied()
+    } else {
+        let intent = if know_intent { o.intent } else { None };
+        intent.or_else(|| l.next.iter().copied().find(|&c| map.lanes[c].turn() == Some(Turn::Straight)))
+    };
+    if let Some(n) = next {
+        chain.push(n);
+        if let Some(&m) = map.lanes[n].next.first() {
+            chain.push(m);
+        }
+    }
+    Box::new(move |d: f64| {
+        let mut rest = s + d;
+        for (k, &ln) in chain.iter().enumerate() {
+            let len = map.lanes[ln].path.len();
+            if rest <= len || k + 1 == chain.len() {
+                return map.lanes[ln].path.point_at(rest);
+            }
+            rest -= len;
+        }
+        straight(d)
+    })
+}

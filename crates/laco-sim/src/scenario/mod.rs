@@ -1,0 +1,255 @@
+//! Trigger-based scenarios: hazards placed relative to a connected vehicle's
+//! route that start when that vehicle comes within a configurable distance.
+//!
+//! Each kind is one module plus its entry in [`ScenarioSpec`]:
+//! - [`emerge`]: a pedestrian or cyclist stepping out from behind an occluder;
+//! - [`junction`]: cross traffic hidden by buildings running the light or the stop
+//!   sign, and an oncoming vehicle turning across the route;
+//! - [`lead`]: a vehicle ahead braking hard;
+//! - [`obstacle`]: a broken-down vehicle blocking the lane.
+
+pub mod emerge;
+pub mod junction;
+pub mod lead;
+pub mod obstacle;
+
+use serde::{Deserialize, Serialize};
+
+use crate::actors::ActorRef;
+use crate::geom::Vec2;
+use crate::map::{LaneId, LaneKind};
+use crate::scoring::InfractionKind;
+use crate::world::World;
+
+/// One scenario as written in a route suite.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum ScenarioSpec {
+    PedestrianEmerge(emerge::EmergeSpec),
+    CyclistEmerge(emerge::EmergeSpec),
+    OccludedJunction(junction::CrossSpec),
+    TurningVehicle(junction::TurnSpec),
+    LeadBrake(lead::LeadBrakeSpec),
+    ObstacleInLane(obstacle::ObstacleSpec),
+}
+
+impl ScenarioSpec {
+    pub fn kind_name(&self) -> &'static str {
+        match self {
+            ScenarioSpec::PedestrianEmerge(_) => "pedestrian_emerge",
+            ScenarioSpec::CyclistEmerge(_) => "cyclist_emerge",
+            ScenarioSpec::OccludedJunction(_) => "occluded_junction",
+            ScenarioSpec::TurningVehicle(_) => "turning_vehicle",
+            ScenarioSpec::LeadBrake(_) => "lead_brake",
+            ScenarioSpec::ObstacleInLane(_) => "obstacle_in_lane",
+        }
+    }
+
+    /// Whether this kind hides its hazard from the vehicle it threatens by default.
+    pub fn hides_hazard(&self) -> bool {
+        matches!(
+            self,
+            ScenarioSpec::PedestrianEmerge(_)
+                | ScenarioSpec::CyclistEmerge(_)
+                | ScenarioSpec::OccludedJunction(_)
+                | ScenarioSpec::LeadBrake(_)
+        )
+    }
+
+    /// The connected vehicle whose route places and triggers the scenario.
+    pub fn vehicle(&self) -> usize {
+        match self {
+            ScenarioSpec::PedestrianEmerge(s) | ScenarioSpec::CyclistEmerge(s) => s.vehicle,
+            ScenarioSpec::OccludedJunction(s) => s.vehicle,
+            ScenarioSpec::TurningVehicle(s) => s.vehicle,
+            ScenarioSpec::LeadBrake(s) => s.vehicle,
+            ScenarioSpec::ObstacleInLane(s) => s.vehicle,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Side {
+    Left,
+    #[default]
+    Right,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Phase {
+    Armed,
+    Triggered { at: f64 },
+    Done,
+}
+
+/// When a scenario fires.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Trigger {
+    /// The vehicle's route progress reaches this arc length.
+    Progress(f64),
+    /// The vehicle, moving faster than `min_speed`, would reach route arc length `s` within `within_s` seconds
+    /// (or is closer than `distance`, if given).
+    Arrival { s: f64, within_s: f64, min_speed: f64, distance: Option<f64> },
+}
+
+/// A scenario placed in a world.
+#[derive(Clone, Debug)]
+pub struct ScenarioInstance {
+    pub spec: ScenarioSpec,
+    pub phase: Phase,
+    pub vehicle: usize,
+    pub trigger: Trigger,
+    /// Route arc length of the hazard: passing it ends the scenario.
+    pub hazard_s: f64,
+    pub timeout_s: f64,
+    pub actors: Vec<ActorRef>,
+    /// Kind-specific timing (e.g. when a braking vehicle releases).
+    pub release_at: Option<f64>,
+    /// Kind-specific destination (e.g. where a crossing walker heads).
+    pub target: Option<Vec2>,
+}
+
+/// Default time allowed to get past a triggered hazard before a scenario timeout.
+pub const DEFAULT_TIMEOUT_S: f64 = 60.0;
+
+/// Places a scenario's actors in the world.
+pub fn spawn(world: &mut World, spec: &ScenarioSpec) -> Result<ScenarioInstance, String> {
+    let v = spec.vehicle();
+    if v >= world.cavs.len() {
+        return Err(format!("refers to vehicle {v}, but the episode has {} connected vehicles", world.cavs.len()));
+    }
+    match spec {
+        ScenarioSpec::PedestrianEmerge(s) => emerge::spawn(world, spec, s, crate::actors::ActorClass::Pedestrian),
+        ScenarioSpec::CyclistEmerge(s) => emerge::spawn(world, spec, s, crate::actors::ActorClass::Cyclist),
+        ScenarioSpec::OccludedJunction(s) => junction::spawn_cross(world, spec, s),
+        ScenarioSpec::TurningVehicle(s) => junction::spawn_turn(world, spec, s),
+        ScenarioSpec::LeadBrake(s) => lead::spawn(world, spec, s),
+        ScenarioSpec::ObstacleInLane(s) => obstacle::spawn(world, spec, s),
+    }
+}
+
+/// Checks the trigger, fires, and judges the scenario timeout.
+pub fn update(inst: &mut ScenarioInstance, world: &mut World) {
+    let Some(cav) = world.cavs.get(inst.vehicle) else { return };
+    let progress = cav.progress();
+    let active = cav.active();
+    let speed = cav.state.speed;
+    match inst.phase {
+        Phase::Armed => {
+            if !active {
+                return;
+            }
+            let fire = match inst.trigger {
+                Trigger::Progress(s) => progress >= s,
+                Trigger::Arrival { s, within_s, min_speed, distance } => {
+                    let d = s - progress;
+                    match distance {
+                        Some(limit) => d <= limit,
+                        None => d > 0.0 && speed > min_speed && d / speed.max(0.1) <= within_s,
+                    }
+                }
+            };
+            if fire {
+                inst.phase = Phase::Triggered { at: world.time };
+                fire_kind(inst, world);
+            }
+        }
+        Phase::Triggered { at } => {
+            tick_kind(inst, world);
+            if progress > inst.hazard_s + 5.0 || !active {
+                inst.phase = Phase::Done;
+                finish_kind(inst, world);
+            } else if world.time - at > inst.timeout_s {
+                let pos = world.cavs[inst.vehicle].state.pose.pos();
+                let t = world.time;
+                world.cavs[inst.vehicle].criteria.add(InfractionKind::ScenarioTimeout, t, pos, None);
+                inst.phase = Phase::Done;
+                finish_kind(inst, world);
+            }
+        }
+        Phase::Done => tick_kind(inst, world),
+    }
+}
+
+fn fire_kind(inst: &mut ScenarioInstance, world: &mut World) {
+    match inst.spec {
+        ScenarioSpec::PedestrianEmerge(_) | ScenarioSpec::CyclistEmerge(_) => emerge::fire(inst, world),
+        ScenarioSpec::OccludedJunction(_) | ScenarioSpec::TurningVehicle(_) => junction::fire(inst, world),
+        ScenarioSpec::LeadBrake(_) => lead::fire(inst, world),
+        ScenarioSpec::ObstacleInLane(_) => {}
+    }
+}
+
+fn tick_kind(inst: &mut ScenarioInstance, world: &mut World) {
+    if let ScenarioSpec::LeadBrake(_) = inst.spec {
+        lead::tick(inst, world);
+    }
+}
+
+fn finish_kind(inst: &mut ScenarioInstance, world: &mut World) {
+    // Hazards that are over are no longer threats a privileged driver must anticipate.
+    for &a in &inst.actors {
+        match a {
+            ActorRef::Walker(w) => {
+                if let Some(w) = world.walkers.get_mut(w as usize) {
+                    w.threat = None;
+                }
+            }
+            ActorRef::Vehicle(v) => {
+                if let Some(v) = world.vehicles.get_mut(v as usize) {
+                    v.threat = None;
+                }
+            }
+            _ => {}
+        }
+    }
+}
+
+/// Where on a route a scenario sits: the point, the heading, the road lane, and
+/// how far the road extends to either side of the route there.
+#[derive(Clone, Copy, Debug)]
+pub struct Site {
+    pub pos: Vec2,
+    pub heading: f64,
+    pub lane: LaneId,
+    /// Unit vector to the right of the direction of travel.
+    pub right: Vec2,
+    /// Distance from the route point to the kerb on the right and on the left.
+    pub kerb_right: f64,
+    pub kerb_left: f64,
+}
+
+/// The site at route arc length `at_m` of vehicle `v`'s route; it must lie on a road, clear of junctions.
+pub fn site(world: &World, v: usize, at_m: f64) -> Result<Site, String> {
+    let route = &world.cavs[v].route;
+    if !(at_m.is_finite() && at_m > 0.0 && at_m < route.len()) {
+        return Err(format!("at_m = {at_m} is not on the route (0 to {:.1} m)", route.len()));
+    }
+    let map = &world.map;
+    let piece = route.piece_at(at_m);
+    let lane = &map.lanes[piece.lane];
+    let LaneKind::Road { road, .. } = lane.kind else {
+        return Err(format!("at_m = {at_m} lies inside a junction; place it on a road"));
+    };
+    let lane_s = piece.lane_s0 + (at_m - piece.s0);
+    if lane_s < 6.0 || lane_s > lane.path.len() - 6.0 {
+        return Err(format!("at_m = {at_m} is too close to a junction (keep 6 m clear)"));
+    }
+    let pos = route.path.point_at(at_m);
+    let heading = route.path.heading_at(at_m);
+    let right = Vec2::new(heading.sin(), -heading.cos());
+    let area = map.roads[road].area;
+    let extent = |n: Vec2| -> f64 {
+        if n.x > 0.5 {
+            area.max[0] - pos.x
+        } else if n.x < -0.5 {
+            pos.x - area.min[0]
+        } else if n.y > 0.5 {
+            area.max[1] - pos.y
+        } else {
+            pos.y - area.min[1]
+        }
+    };
+    Ok(Site { pos, heading, lane: piece.lane, right, kerb_right: extent(right), kerb_left: extent(-right) })
+}
