@@ -62,6 +62,8 @@ pub struct RouteResult {
     pub route: String,
     pub hidden_hazard: bool,
     pub vehicles: Vec<VehicleResult>,
+    /// Whether and when each scenario's hazard started.
+    pub scenarios: Vec<crate::scenario::ScenarioOutcome>,
 }
 
 /// Means per vehicle id (the paper's V0 / V1 columns).
@@ -160,7 +162,9 @@ impl TickObserver for () {
 
 /// Runs one route with expert drivers until every vehicle has finished.
 pub fn run_route(map: Arc<Map>, entry: &RouteEntry, index: usize, cfg: &EpisodeConfig, observer: &mut dyn TickObserver) -> Result<RouteResult, EpisodeError> {
-    let mut world = build_world(map.clone(), entry, index, cfg)?;
+    let mut world = build_world(map, entry, index, cfg)?;
+    // Scenarios may retime signals: the world's copy of the map is the one to drive by.
+    let map = world.map.clone();
     let mut experts: Vec<Expert> = (0..world.cavs.len()).map(|_| Expert::new(cfg.driver)).collect();
     let max_ticks = world.cavs.iter().map(|c| c.criteria.route_timeout_s()).fold(0.0, f64::max) / cfg.timing.tick_s() + 10.0;
     let mut controls = vec![Control::STOP; world.cavs.len()];
@@ -207,7 +211,8 @@ pub fn result_of(world: &World, entry: &RouteEntry, protocol: &ScoringProtocol) 
             }
         })
         .collect();
-    RouteResult { route: entry.name.clone(), hidden_hazard: entry.hidden_hazard(), vehicles }
+    let scenarios = world.scenarios.iter().map(|s| s.outcome()).collect();
+    RouteResult { route: entry.name.clone(), hidden_hazard: entry.hidden_hazard(), vehicles, scenarios }
 }
 
 /// Runs a suite's routes on up to `jobs` threads; results come back in suite order.

@@ -23,7 +23,7 @@ use crate::geom::{Vec2, dir};
 use crate::map::{Control as JunctionControl, LaneKind, LightState, Map, Turn};
 use crate::observation::Observation;
 use crate::route::Route;
-use crate::rules::{self, Idm, LaneIndex};
+use crate::rules::{self, Idm, LaneIndex, arrival_time};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -121,6 +121,8 @@ pub struct Expert {
     light_memory: Option<(LightState, f64, f64)>,
     overtake: Option<Overtake>,
     s: f64,
+    /// Time of the observation being handled.
+    now: f64,
     /// Last reason the expert limited its speed (for debugging and rendering).
     pub reason: &'static str,
 }
@@ -148,6 +150,7 @@ impl Expert {
             light_memory: None,
             overtake: None,
             s: 0.0,
+            now: 0.0,
             reason: "start",
         }
     }
@@ -226,6 +229,7 @@ impl Expert {
         let state = VehicleState { pose: obs.pose, speed: obs.speed, steer: obs.steer };
         let v = obs.speed;
         let t = obs.time_s;
+        self.now = t;
 
         // Where we are on the route (tracked, so loops in the route cannot confuse it).
         let pr = route.path.project_window(obs.pose.pos(), self.s.max(obs.route_s) - 5.0, self.s.max(obs.route_s) + 10.0);
@@ -234,6 +238,13 @@ impl Expert {
         let objects = self.perceive(input, me);
         let overtake = self.overtake;
         let offset = move |x: f64| overtake.map_or(0.0, |o| o.at(x));
+
+        // A conflict inside a junction is waited for at its stop line, not in the box
+        // (stopping past the line would run a light that turns red meanwhile).
+        let junction_stop = |s_c: f64| -> Option<f64> {
+            let j = route.next_junction(s)?;
+            (s_c >= j.s_in - 1.0 && s_c <= j.s_out && s + half_len < j.s_in).then(|| j.s_in - s - half_len - 0.6)
+        };
 
         // Target speed: cruise, slowed for curvature ahead.
         let mut v_cap = p.cruise_mps.min(map.speed_limit);
@@ -250,7 +261,8 @@ impl Expert {
 
         // Objects in the corridor, or predicted to be in it when we get there.
         let corridor = |o: &ObjectState| half_w + 0.5 * o.size[1].min(o.size[0]) + p.corridor_margin;
-        let mut blocker: Option<(f64, ObjectState)> = None;
+        // The nearest object in the corridor, and whether it stands for good (an overtaking candidate).
+        let mut nearest: Option<(f64, ObjectState, bool)> = None;
         for o in &objects {
             let rel = o.pos() - obs.pose.pos();
             if rel.norm() > 60.0 {
@@ -269,8 +281,8 @@ impl Expert {
                 let s0 = if o.class == ActorClass::Vehicle && !o.hazard_lights { 4.0 } else { 2.0 };
                 plan.limit(idm.follow(v, v_cap, gap, v_along, s0), "leader");
                 let stands = o.speed() < 0.3 && (o.hazard_lights || o.class == ActorClass::Static);
-                if stands && blocker.is_none_or(|(g, _)| gap < g) {
-                    blocker = Some((gap, *o));
+                if nearest.is_none_or(|(g, _, _)| gap < g) {
+                    nearest = Some((gap, *o, stands));
                 }
                 continue;
             }
@@ -281,8 +293,10 @@ impl Expert {
                 let d_front = s_c - s - half_len - reach;
                 let t_front = arrival_time(d_front, v);
                 let t_rear = arrival_time(d_front + 2.0 * half_len + 2.0 * reach, v);
-                if t_front < t_out + 0.8 && t_rear > t_in - 0.8 && d_front > -half_len {
-                    plan.limit(idm.follow(v, v_cap, (d_front - 1.5).max(0.05), 0.0, 1.0), "crossing");
+                // Once past the point where it could stop short, clearing the path beats stopping in it.
+                let stop_gap = junction_stop(s_c).unwrap_or(d_front - 1.5);
+                if t_front < t_out + 0.8 && t_rear > t_in - 0.8 && stop_gap > 0.0 {
+                    plan.limit(idm.follow(v, v_cap, stop_gap, 0.0, 0.5), "crossing");
                 }
             }
         }
@@ -305,15 +319,20 @@ impl Expert {
             }
         }
 
-        // Privileged anticipation of scripted hazards that have not moved yet.
+        // Privileged anticipation of scripted hazards (cleared once they are over).
         if self.kind == DriverKind::Privileged {
             for o in &objects {
                 let Some(tp) = o.threat else { continue };
                 let on = route.path.project_window(Vec2::new(tp[0], tp[1]), s, s + 40.0);
-                if on.distance > 6.0 || on.s <= s - half_len || on.s > s + 40.0 || o.speed() > 0.3 {
+                if on.distance > 6.0 || on.s <= s - half_len || on.s > s + 40.0 {
                     continue;
                 }
-                let d = (on.s - s - half_len - 3.0).max(0.0);
+                // Inside the junction already: clear it rather than crawl through the conflict.
+                let in_box = route.next_junction(s).is_some_and(|j| on.s >= j.s_in - 1.0 && on.s <= j.s_out && s + half_len >= j.s_in);
+                if in_box {
+                    continue;
+                }
+                let d = junction_stop(on.s).unwrap_or(on.s - s - half_len - 3.0).max(0.0);
                 let cap = (9.0 + 2.0 * p.plan_decel * d).sqrt();
                 plan.limit(idm.free(v, cap.min(v_cap)), "threat");
             }
@@ -374,7 +393,7 @@ impl Expert {
         }
 
         // Around a broken-down vehicle or obstacle in the lane: shift into the neighbouring lane.
-        if let Some((gap, o)) = blocker {
+        if let Some((gap, o, true)) = nearest {
             if self.overtake.is_none() && gap < 30.0 {
                 if let Some(plan) = self.plan_overtake(map, route, s, &o, &objects) {
                     self.overtake = Some(plan);
@@ -408,8 +427,11 @@ impl Expert {
         half_width: f64,
         map: &Map,
     ) -> Option<(f64, f64, f64)> {
-        let accel = self.tracks.iter().find(|tr| tr.state.id == o.id).map_or(0.0, |tr| tr.accel);
+        // Speeding up is extrapolated; slowing down is not (it may not slow down to a stop).
+        let accel = self.tracks.iter().find(|tr| tr.state.id == o.id).map_or(0.0, |tr| tr.accel.max(0.0));
         let path = predicted_path(o, map, self.kind == DriverKind::Privileged);
+        // A privileged driver knows a scripted hazard will not stop.
+        let stops_within = if o.threat.is_some() { None } else { will_stop_at_line(o, map, self.now) };
         let mut entry: Option<(f64, f64)> = None;
         let step = 0.2;
         let mut tt = step;
@@ -418,6 +440,9 @@ impl Expert {
         while tt <= self.params.horizon_s + 1e-9 {
             speed = (speed + accel * step).clamp(0.0, 15.0);
             dist += speed * step;
+            if stops_within.is_some_and(|d| dist > d) {
+                break;
+            }
             let q = path(dist);
             let on = route.path.project_window(q, s, s + 45.0);
             let inside = (on.lateral - offset(on.s)).abs() < half_width && on.s > s && on.s < s + 45.0;
@@ -442,10 +467,16 @@ impl Expert {
             (None, Some(x)) => (x, -1.0),
             _ => return None,
         };
+        // Fully in the other lane a few metres before the obstacle's rear; the shift takes
+        // 14 m when there is room, no less than 7 m.
         let reach = 0.5 * o.size[0];
-        let s0 = (on.s - reach - 22.0).max(s + 2.0);
-        let s1 = s0 + 14.0;
-        let s2 = on.s + reach + 6.0;
+        let half_len = 0.5 * self.vehicle.length;
+        let s1 = on.s - reach - half_len - 2.0;
+        let s0 = (s1 - 14.0).max(s + 1.0);
+        if s1 - s0 < 7.0 {
+            return None;
+        }
+        let s2 = on.s + reach + half_len + 3.0;
         let s3 = s2 + 14.0;
         // Must be back in lane before the next junction.
         if route.next_junction(s).is_some_and(|j| j.s_in < s3 + 3.0) {
@@ -484,16 +515,20 @@ impl Plan {
     }
 }
 
-/// Time to cover `d` metres from speed `v` (accelerating at 2 m/s² up to 8 m/s when slow).
-fn arrival_time(d: f64, v: f64) -> f64 {
-    if d <= 0.0 {
-        return 0.0;
-    }
-    let a = 2.0;
-    let vmax = v.max(8.0);
-    let t_acc = (vmax - v) / a;
-    let d_acc = v * t_acc + 0.5 * a * t_acc * t_acc;
-    if d <= d_acc { (-v + (v * v + 2.0 * a * d).sqrt()) / a } else { t_acc + (d - d_acc) / vmax }
+/// If a vehicle approaches a red light or a stop sign and can still stop comfortably before
+/// its line, the distance it has left: it is expected to stop there.
+fn will_stop_at_line(o: &ObjectState, map: &Map, t: f64) -> Option<f64> {
+    let (lane, s) = o.lane?;
+    let l = &map.lanes[lane];
+    let app = l.approach?;
+    let must_stop = match app.control {
+        JunctionControl::Signal => map.light_for(lane, t) != Some(LightState::Green),
+        JunctionControl::Stop => o.waiting_since.is_none(),
+        JunctionControl::None => false,
+    };
+    let to_line = l.path.len() - s - 0.5 * o.size[0];
+    let v = o.speed();
+    (must_stop && to_line > -0.5 && v * v / (2.0 * 5.0) <= to_line + 1.0).then_some(to_line.max(0.0))
 }
 
 /// Where an object will be after travelling `dist` metres: along its lanes when it

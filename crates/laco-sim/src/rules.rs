@@ -51,6 +51,18 @@ impl Mobil {
     pub const DEFAULT: Mobil = Mobil { politeness: 0.0, min_gain: 0.2, max_imposed_braking: 2.0, min_interval_s: 1.0 };
 }
 
+/// Time to cover `d` metres from speed `v`, accelerating at 2 m/s² up to 8 m/s when slower.
+pub fn arrival_time(d: f64, v: f64) -> f64 {
+    if d <= 0.0 {
+        return 0.0;
+    }
+    let a = 2.0;
+    let vmax = v.max(8.0);
+    let t_acc = (vmax - v) / a;
+    let d_acc = v * t_acc + 0.5 * a * t_acc * t_acc;
+    if d <= d_acc { (-v + (v * v + 2.0 * a * d).sqrt()) / a } else { t_acc + (d - d_acc) / vmax }
+}
+
 /// A vehicle registered on a lane.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Occupant {

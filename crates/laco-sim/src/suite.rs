@@ -32,10 +32,12 @@ pub enum Layout {
     /// alternate behind and ahead, then in the neighbouring lane.
     #[default]
     SameLaneAhead,
-    /// V1 comes the other way into V0's first junction.
+    /// V1 comes the other way into V0's first junction, in the kerb lane.
     Oncoming,
-    /// V1 comes into V0's first junction from the cross street on V0's left.
+    /// V1 comes into V0's first junction from the cross street on V0's left (inner lane).
     CrossStreet,
+    /// V1 comes into V0's first junction from the cross street on V0's right (kerb lane).
+    CrossStreetRight,
 }
 
 /// A connected vehicle with a route of its own.
@@ -92,20 +94,37 @@ impl RouteEntry {
         }
         match self.layout {
             Layout::SameLaneAhead => same_lane_slot(map, &base, k),
-            Layout::Oncoming | Layout::CrossStreet if k == 1 => {
+            Layout::Oncoming | Layout::CrossStreet | Layout::CrossStreetRight if k == 1 => {
                 let node = map.junction_at(base.start.junction).ok_or("start junction is not on the map")?;
                 let heading = base.start.arm.opposite();
-                let arm = if self.layout == Layout::Oncoming { heading } else { heading.left() };
-                if node.arms[arm.index()].is_none() {
+                let arm = match self.layout {
+                    Layout::Oncoming => heading,
+                    Layout::CrossStreet => heading.left(),
+                    _ => heading.right(),
+                };
+                let Some(road) = node.arms[arm.index()] else {
                     return Err(format!("layout {:?} needs a {:?} arm at the first junction", self.layout, arm));
-                }
+                };
                 let mut start = base.start.clone();
                 start.arm = arm;
-                start.lane = 0;
-                Ok(RouteSpec { start, turns: vec![crate::map::Turn::Straight], end_m: base.end_m })
+                // Oncoming and from the right: the kerb lane; from the left: the inner lane
+                // (the cross-street hazards use the other one).
+                start.lane = if self.layout == Layout::CrossStreet { 0 } else { map.roads[road].lanes_per_dir - 1 };
+                // Straight on where the junction allows it, else the turn away from V0's path.
+                let straight = map.approach_lane(node.id, arm, start.lane).is_some_and(|l| {
+                    map.lanes[l].next.iter().any(|&c| map.lanes[c].turn() == Some(crate::map::Turn::Straight))
+                });
+                let turn = if straight {
+                    crate::map::Turn::Straight
+                } else if self.layout == Layout::CrossStreetRight {
+                    crate::map::Turn::Right
+                } else {
+                    crate::map::Turn::Left
+                };
+                Ok(RouteSpec { start, turns: vec![turn], end_m: base.end_m })
             }
             // Further vehicles of these layouts line up behind V0.
-            Layout::Oncoming | Layout::CrossStreet => same_lane_slot(map, &base, k),
+            Layout::Oncoming | Layout::CrossStreet | Layout::CrossStreetRight => same_lane_slot(map, &base, k),
         }
     }
 }
@@ -169,7 +188,7 @@ pub struct Suite {
 /// Errors of suite loading.
 #[derive(Debug, thiserror::Error)]
 pub enum SuiteError {
-    #[error("{0}")]
+    #[error(transparent)]
     Config(#[from] ConfigError),
     #[error("unknown suite `{0}` (built in: full, quick, smoke; or give a .toml file)")]
     Unknown(String),

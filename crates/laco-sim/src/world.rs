@@ -273,6 +273,8 @@ impl World {
             behavior,
             slow_since: None,
             threat: None,
+            reason: "spawn",
+            blocker: None,
             collider,
         };
         v.choose_next(&self.map, &mut self.rng.traffic);

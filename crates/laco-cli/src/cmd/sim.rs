@@ -146,6 +146,10 @@ pub fn print_table(r: &SuiteResult) {
 }
 
 fn print_route(route: &RouteResult) {
+    for sc in &route.scenarios {
+        let when = sc.triggered_at_s.map_or("not triggered".to_string(), |t| format!("triggered at {t:.1} s"));
+        println!("{:<8} scenario {} (V{}): {when}", route.route, sc.kind, sc.vehicle);
+    }
     for v in &route.vehicles {
         println!(
             "{:<8} {:<6} {:>3} {:>7.2} {:>7.2} {:>6.3}  {:<16} {}",

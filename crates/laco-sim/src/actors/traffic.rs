@@ -88,6 +88,9 @@ pub struct TrafficVehicle {
     pub slow_since: Option<f64>,
     /// Ground truth for privileged drivers: where this scripted hazard will cross a route.
     pub threat: Option<[f64; 2]>,
+    /// What limited its speed at the last decision, and who (for debugging and rendering).
+    pub reason: &'static str,
+    pub blocker: Option<ActorRef>,
     pub collider: ColliderHandle,
 }
 
@@ -188,6 +191,13 @@ impl TrafficVehicle {
             }
         }
         let mut acc = idm.free(v, v0);
+        let mut reason = "free";
+        let mut limit = |a: f64, why: &'static str, acc: &mut f64| {
+            if a < *acc {
+                *acc = a;
+                reason = why;
+            }
+        };
 
         // Leaders on our lanes (and on the target lane of a lane change).
         let mut lanes: Vec<(LaneId, f64, f64, bool)> = ahead.iter().map(|&(l, s, d)| (l, s, d, true)).collect();
@@ -203,7 +213,7 @@ impl TrafficVehicle {
                 let obj = &view.objects[o.object];
                 let gap = (o.s - from_s) + dist - half - 0.5 * o.length;
                 let s0 = if obj.hazard_lights { 2.0 } else { idm.s0 };
-                acc = acc.min(idm.follow(v, v0, gap, obj.speed(), s0));
+                limit(idm.follow(v, v0, gap, obj.speed(), s0), "leader", &mut acc);
                 if on_path {
                     break;
                 }
@@ -217,7 +227,12 @@ impl TrafficVehicle {
                 if (o.pos() - self.state.pose.pos()).norm_squared() > 30.0 * 30.0 {
                     continue;
                 }
-                let lim = lim_base + o.radius();
+                // Someone standing on the sidewalk is no obstacle; someone on the road, or walking onto it, is.
+                let on_road = map.on_carriageway(o.pos());
+                if !on_road && o.speed() < 0.2 {
+                    continue;
+                }
+                let lim = lim_base + 0.5 * o.size[1];
                 for &(lane, from_s, dist) in &ahead {
                     if dist > 30.0 {
                         break;
@@ -227,7 +242,7 @@ impl TrafficVehicle {
                     let now = p.project_window(o.pos(), from_s, hi);
                     let soon = p.project_window(o.pos() + o.vel() * 1.5, from_s, hi);
                     let within = |pr: &crate::geom::Projection| pr.lateral.abs() < lim && pr.s >= from_s && pr.s <= hi;
-                    let hit = if within(&now) {
+                    let hit = if on_road && within(&now) {
                         Some(now.s)
                     } else if within(&soon) && soon.lateral.abs() < now.lateral.abs() {
                         Some(soon.s)
@@ -236,7 +251,11 @@ impl TrafficVehicle {
                     };
                     if let Some(s) = hit {
                         let gap = s - from_s + dist - half - o.radius();
-                        acc = acc.min(idm.follow(v, v0, gap.max(0.1), 0.0, 2.0));
+                        let a = idm.follow(v, v0, gap.max(0.1), 0.0, 2.0);
+                        if a < acc {
+                            self.blocker = Some(o.id);
+                        }
+                        limit(a, "walker", &mut acc);
                         break;
                     }
                 }
@@ -253,17 +272,15 @@ impl TrafficVehicle {
                     if go {
                         self.committed = true;
                     } else {
-                        acc = acc.min(idm.follow(v, v0, stop_dist.max(0.05), 0.0, 0.5));
+                        limit(idm.follow(v, v0, stop_dist.max(0.05), 0.0, 0.5), "junction", &mut acc);
                     }
                 }
             }
         }
-        if self.behavior.emergency_brake {
-            acc = -self.params.max_brake;
+        if self.behavior.emergency_brake || self.behavior.hold || self.behavior.parked {
+            limit(-self.params.max_brake, "scripted", &mut acc);
         }
-        if self.behavior.hold || self.behavior.parked {
-            acc = -self.params.max_brake;
-        }
+        self.reason = reason;
         acc
     }
 

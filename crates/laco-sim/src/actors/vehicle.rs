@@ -142,7 +142,7 @@ pub fn pedals_for(state: &VehicleState, p: &VehicleParams, a: f64) -> (f64, f64)
 
 /// Pure-pursuit lookahead distance for a speed.
 pub fn lookahead(speed: f64) -> f64 {
-    (3.0 + 0.9 * speed).clamp(4.0, 14.0)
+    (2.0 + 0.6 * speed).clamp(3.0, 12.0)
 }
 
 #[cfg(test)]

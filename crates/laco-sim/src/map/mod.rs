@@ -260,7 +260,7 @@ pub struct Prop {
 /// Errors of map construction.
 #[derive(Debug, thiserror::Error)]
 pub enum MapError {
-    #[error("{0}")]
+    #[error(transparent)]
     Config(#[from] ConfigError),
 }
 
@@ -334,6 +334,23 @@ impl Map {
     /// The junction whose box contains `p`, if any.
     pub fn junction_containing(&self, p: Vec2) -> Option<NodeId> {
         self.junctions.iter().find(|j| j.area.contains(p)).map(|j| j.id)
+    }
+
+    /// Whether `p` lies on the carriageway: a road, or the cross of roads inside a junction box.
+    pub fn on_carriageway(&self, p: Vec2) -> bool {
+        if self.roads.iter().any(|r| r.area.contains(p)) {
+            return true;
+        }
+        self.junctions.iter().any(|j| {
+            if !j.area.contains(p) {
+                return false;
+            }
+            let half = |vertical: bool| {
+                j.arms.iter().flatten().filter(|&&r| self.roads[r].vertical == vertical).map(|&r| self.roads[r].lanes_per_dir).max().unwrap_or(0) as f64
+                    * self.lane_width
+            };
+            (p.x - j.center.x).abs() <= half(true) || (p.y - j.center.y).abs() <= half(false)
+        })
     }
 
     /// Whether `p` lies on a sidewalk (the ring band of any block).

@@ -60,10 +60,12 @@ pub fn spawn(world: &mut World, spec: &ScenarioSpec, s: &EmergeSpec, class: Acto
     let size = s.occluder.default_size();
     // The occluder stands just upstream of the walker; a kiosk on the sidewalk at the kerb,
     // a truck or bus parked in the kerb lane (then the route must not use that lane there).
+    // Where the walker waits: its front 0.45 m behind the kerb.
+    let half_len = if class == ActorClass::Cyclist { 0.9 } else { 0.3 };
     let (occ_center, start) = match s.occluder {
         PropKind::Kiosk | PropKind::Hedge => (
             kerb_pt + out * (0.5 * size[1] + 0.2) - fwd * (0.5 * size[0] + 0.5),
-            kerb_pt + out * 0.9,
+            kerb_pt + out * (0.45 + half_len),
         ),
         PropKind::Truck | PropKind::Bus => {
             if kerb < world.map.lane_width * 1.2 {
@@ -81,11 +83,12 @@ pub fn spawn(world: &mut World, spec: &ScenarioSpec, s: &EmergeSpec, class: Acto
     }
     world.keep_clear(site.pos, 25.0);
 
-    // The walker should reach the vehicle's path when the vehicle's front is about 2 m short
-    // of it (too late for a vehicle that has not seen the walker).
-    let lane_half = 0.5 * world.map.lane_width;
-    let to_path = ((start - site.pos).dot(&out) - lane_half - 1.0).max(0.0);
-    let trigger_m = s.trigger_m.unwrap_or(HALF_CAR + 2.0 + DESIGN_SPEED * to_path / speed);
+    // The walker should reach the vehicle's path when a vehicle cruising at the design speed
+    // has its front 1 m short of it: too late for a vehicle that has not seen the walker,
+    // in time for one that slowed down because it saw the walker waiting at the kerb.
+    // Distance from the walker's front to the edge of a car driving on the route.
+    let to_path = ((start - site.pos).dot(&out) - half_len - 1.0).max(0.0);
+    let trigger_m = s.trigger_m.unwrap_or(HALF_CAR + 1.0 + DESIGN_SPEED * to_path / speed);
     if !(trigger_m.is_finite() && trigger_m > 0.0) {
         return Err(format!("trigger_m = {trigger_m} must be positive"));
     }
@@ -99,6 +102,8 @@ pub fn spawn(world: &mut World, spec: &ScenarioSpec, s: &EmergeSpec, class: Acto
         actors: vec![walker, occ],
         release_at: None,
         target: Some(target),
+        lane: None,
+        triggered_at: None,
     })
 }
 

@@ -30,6 +30,18 @@ pub struct CrossSpec {
     /// Distance to the conflict point that starts it; default from timing.
     #[serde(default)]
     pub trigger_m: Option<f64>,
+    /// What the cross vehicle does; default straight on, or a left turn from the stem of a T.
+    #[serde(default)]
+    pub turn: Option<Turn>,
+    /// A hedge on the sidewalk corner between the route and the cross traffic, hiding it
+    /// until the last moment (default true).
+    #[serde(default = "yes")]
+    pub corner_hedge: bool,
+    /// At a signal, retime it so the vehicle meets green when it arrives (default true), as
+    /// CARLA's junction scenarios do: otherwise the vehicle usually stops at red and the
+    /// red-light runner passes harmlessly.
+    #[serde(default = "yes")]
+    pub green_on_arrival: bool,
     #[serde(default = "timeout")]
     pub timeout_s: f64,
 }
@@ -41,6 +53,9 @@ pub struct TurnSpec {
     pub vehicle: usize,
     #[serde(default)]
     pub junction: usize,
+    /// As for [`CrossSpec::green_on_arrival`].
+    #[serde(default = "yes")]
+    pub green_on_arrival: bool,
     #[serde(default = "turn_speed")]
     pub speed_mps: f64,
     #[serde(default = "turn_start")]
@@ -51,11 +66,14 @@ pub struct TurnSpec {
     pub timeout_s: f64,
 }
 
+fn yes() -> bool {
+    true
+}
 fn left() -> Side {
     Side::Left
 }
 fn cross_speed() -> f64 {
-    11.0
+    14.0
 }
 fn cross_start() -> f64 {
     30.0
@@ -103,6 +121,9 @@ struct Placed {
     connector: LaneId,
     conflict_s: f64,
     along: f64,
+    /// The route's own approach lane, when it has a light.
+    light: Option<LaneId>,
+    conflict_point: crate::geom::Vec2,
 }
 
 fn place(world: &World, vehicle: usize, junction: usize, arm_of: impl Fn(crate::map::Dir) -> crate::map::Dir, lane_index: impl Fn(usize) -> usize, turn: Turn) -> Result<Placed, String> {
@@ -130,7 +151,15 @@ fn place(world: &World, vehicle: usize, junction: usize, arm_of: impl Fn(crate::
         return Err("that traffic would not cross the route here".into());
     }
     let (conflict_s, along) = conflict(world, rj.connector, rj.s_in, connector).ok_or("paths do not meet")?;
-    Ok(Placed { lane, connector, conflict_s, along })
+    let light = match map.lanes[from].approach.map(|a| a.control) {
+        Some(crate::map::Control::Signal) => Some(from),
+        Some(crate::map::Control::Stop) => {
+            return Err("the route stops at this junction, so cross traffic cannot surprise it; use a signal or the major road of a two-way stop".into());
+        }
+        _ => None,
+    };
+    let conflict_point = map.lanes[connector].path.point_at(along);
+    Ok(Placed { lane, connector, conflict_s, along, light, conflict_point })
 }
 
 fn hazard_vehicle(world: &mut World, p: &Placed, start_m: f64, speed: f64, turn: Turn) -> Result<ActorRef, String> {
@@ -141,7 +170,8 @@ fn hazard_vehicle(world: &mut World, p: &Placed, start_m: f64, speed: f64, turn:
     if !(speed.is_finite() && speed > 1.0 && speed < 25.0) {
         return Err(format!("speed_mps = {speed} must be between 1 and 25"));
     }
-    let behavior = Behavior { obey_rules: false, yields: false, hold: true, speed: Some(speed), turn: Some(turn), ..Behavior::BACKGROUND };
+    // It ignores lights, signs and right of way, but does not drive into the back of anyone.
+    let behavior = Behavior { obey_rules: false, hold: true, speed: Some(speed), turn: Some(turn), ..Behavior::BACKGROUND };
     let s = len - start_m;
     let start = world.map.lanes[p.lane].path.point_at(s);
     let conflict_pt = world.map.lanes[p.connector].path.point_at(p.along);
@@ -149,6 +179,7 @@ fn hazard_vehicle(world: &mut World, p: &Placed, start_m: f64, speed: f64, turn:
     world.keep_clear(conflict_pt, 20.0);
     let v = world.add_vehicle(p.lane, s, 0.0, speed, behavior);
     if let ActorRef::Vehicle(i) = v {
+        world.vehicles[i as usize].params.top_speed = 20.0;
         world.vehicles[i as usize].next = Some(p.connector);
         world.vehicles[i as usize].threat = Some([conflict_pt.x, conflict_pt.y]);
     }
@@ -158,52 +189,151 @@ fn hazard_vehicle(world: &mut World, p: &Placed, start_m: f64, speed: f64, turn:
 pub fn spawn_cross(world: &mut World, spec: &ScenarioSpec, s: &CrossSpec) -> Result<ScenarioInstance, String> {
     let from = s.from;
     // Traffic from the left uses the arm to the left of our heading; its kerb lane is crossed first.
-    let p = place(
-        world,
-        s.vehicle,
-        s.junction,
-        |h| match from {
-            Side::Left => h.left(),
-            Side::Right => h.right(),
+    let arm_of = |h: crate::map::Dir| match from {
+        Side::Left => h.left(),
+        Side::Right => h.right(),
+    };
+    let lane_of = |n: usize| match from {
+        Side::Left => n - 1,
+        Side::Right => 0,
+    };
+    let (p, turn) = match s.turn {
+        Some(t) => (place(world, s.vehicle, s.junction, arm_of, lane_of, t)?, t),
+        None => match place(world, s.vehicle, s.junction, arm_of, lane_of, Turn::Straight) {
+            Ok(p) => (p, Turn::Straight),
+            // The stem of a T has no straight on: the hazard turns left across the route.
+            Err(_) => (place(world, s.vehicle, s.junction, arm_of, |_| 0, Turn::Left)?, Turn::Left),
         },
-        |n| match from {
-            Side::Left => n - 1,
-            Side::Right => 0,
-        },
-        Turn::Straight,
-    )?;
-    let v = hazard_vehicle(world, &p, s.start_m, s.speed_mps, Turn::Straight)?;
-    let within = time_to_cover(s.start_m + p.along, s.speed_mps);
-    Ok(instance(spec, s.vehicle, p.conflict_s, within, s.trigger_m, s.timeout_s, v))
+    };
+    let v = hazard_vehicle(world, &p, s.start_m, s.speed_mps, turn)?;
+    if s.green_on_arrival {
+        green_on_arrival(world, s.vehicle, s.junction);
+    }
+    if s.corner_hedge {
+        corner_hedge(world, s.vehicle, s.junction, from);
+    }
+    // Hidden behind buildings, it is launched at speed when triggered.
+    let within = (s.start_m + p.along) / s.speed_mps;
+    Ok(instance(spec, s.vehicle, &p, within, s.trigger_m, s.timeout_s, v))
 }
 
 pub fn spawn_turn(world: &mut World, spec: &ScenarioSpec, s: &TurnSpec) -> Result<ScenarioInstance, String> {
     // Oncoming traffic comes in on the arm ahead of us and turns left from its inner lane.
     let p = place(world, s.vehicle, s.junction, |h| h, |_| 0, Turn::Left)?;
     let v = hazard_vehicle(world, &p, s.start_m, s.speed_mps, Turn::Left)?;
+    if s.green_on_arrival {
+        green_on_arrival(world, s.vehicle, s.junction);
+    }
     let within = time_to_cover(s.start_m + p.along, s.speed_mps);
-    Ok(instance(spec, s.vehicle, p.conflict_s, within, s.trigger_m, s.timeout_s, v))
+    Ok(instance(spec, s.vehicle, &p, within, s.trigger_m, s.timeout_s, v))
 }
 
-fn instance(spec: &ScenarioSpec, vehicle: usize, conflict_s: f64, within_s: f64, trigger_m: Option<f64>, timeout_s: f64, v: ActorRef) -> ScenarioInstance {
+/// Expected time for a vehicle starting at rest to reach a stop line `d` metres away
+/// (cruising at 8 m/s after accelerating at about 3 m/s²).
+fn expected_arrival_s(d: f64) -> f64 {
+    d / 8.0 + 1.3
+}
+
+/// Retimes the signal of the route's junction so its approach turns green about 4 s before
+/// the first connected vehicle on it is expected there (before it would start to brake).
+fn green_on_arrival(world: &mut World, vehicle: usize, junction: usize) {
+    let route = &world.cavs[vehicle].route;
+    let Some(rj) = route.junctions.get(junction).copied() else { return };
+    let Some(stop) = route.stops.iter().find(|st| st.node == rj.node).copied() else { return };
+    if stop.control != crate::map::Control::Signal {
+        return;
+    }
+    let Some(heading) = world.map.lanes[stop.lane].heading() else { return };
+    let plan = world.map.signals;
+    // Green for the first connected vehicle on this approach (the others follow it).
+    let first = world
+        .cavs
+        .iter()
+        .filter_map(|c| c.route.stops.iter().find(|st| st.lane == stop.lane).map(|st| expected_arrival_s(st.s)))
+        .fold(expected_arrival_s(stop.s), f64::min);
+    let t = first - 4.0;
+    let half = plan.green_s + plan.yellow_s + plan.all_red_s;
+    let shift = if heading.is_vertical() { 0.0 } else { half };
+    let offset = (-t - shift).rem_euclid(plan.cycle_s());
+    std::sync::Arc::make_mut(&mut world.map).junctions[rj.node].signal_offset_s = offset;
+}
+
+/// A hedge filling the sidewalk corner between the route's approach and the arm on `side`.
+fn corner_hedge(world: &mut World, vehicle: usize, junction: usize, side: Side) {
+    let route = &world.cavs[vehicle].route;
+    let Some(rj) = route.junctions.get(junction).copied() else { return };
+    let map = world.map.clone();
+    let LaneKind::Junction { from, .. } = map.lanes[rj.connector].kind else { return };
+    let Some(heading) = map.lanes[from].heading() else { return };
+    let arm = match side {
+        Side::Left => heading.left(),
+        Side::Right => heading.right(),
+    };
+    let j = &map.junctions[rj.node];
+    let half = |d: crate::map::Dir| j.arms[d.index()].map_or(0.0, |r| map.roads[r].lanes_per_dir as f64 * map.lane_width);
+    // Half-width of our road (measured along the cross arm) and of the cross road (along our heading).
+    let ours = half(heading.opposite());
+    let cross = half(arm);
+    let edge = 0.75;
+    let size = map.sidewalk_width + 1.0 - edge;
+    let c = j.center + arm.unit() * (ours + edge + 0.5 * size) - heading.unit() * (cross + edge + 0.5 * size);
+    world.add_static(Some(crate::map::PropKind::Hedge), c, 0.0, [size, size]);
+}
+
+fn instance(spec: &ScenarioSpec, vehicle: usize, p: &Placed, within_s: f64, trigger_m: Option<f64>, timeout_s: f64, v: ActorRef) -> ScenarioInstance {
     ScenarioInstance {
         spec: spec.clone(),
         phase: Phase::Armed,
         vehicle,
-        // The vehicle front should reach the conflict point with the hazard; aim at its centre arriving.
-        trigger: Trigger::Arrival { s: conflict_s, within_s, min_speed: 3.0, distance: trigger_m },
-        hazard_s: conflict_s,
+        // The vehicle's centre should reach the conflict point together with the hazard.
+        trigger: Trigger::Arrival { s: p.conflict_s, within_s, distance: trigger_m, light: p.light },
+        hazard_s: p.conflict_s,
         timeout_s,
         actors: vec![v],
         release_at: None,
-        target: None,
+        target: Some(p.conflict_point),
+        lane: Some(p.connector),
+        triggered_at: None,
     }
 }
 
 pub fn fire(inst: &mut ScenarioInstance, world: &mut World) {
+    let launch = matches!(inst.spec, ScenarioSpec::OccludedJunction(_));
+    sync(inst, world);
     if let Some(&ActorRef::Vehicle(i)) = inst.actors.first() {
         if let Some(v) = world.vehicles.get_mut(i as usize) {
             v.behavior.hold = false;
+            if launch {
+                v.state.speed = v.behavior.speed.unwrap_or(v.desired_speed);
+            }
         }
     }
 }
+
+/// Paces the hazard so it reaches the conflict point when the vehicle does (CARLA's
+/// SyncArrival), until it is close enough to be seen; then it keeps its speed.
+pub fn sync(inst: &mut ScenarioInstance, world: &mut World) {
+    let (Some(&ActorRef::Vehicle(i)), Some(conflict)) = (inst.actors.first(), inst.target) else { return };
+    let Some(cav) = world.cavs.get(inst.vehicle) else { return };
+    let d_ego = inst.hazard_s - cav.progress();
+    let eta = crate::rules::arrival_time(d_ego, cav.state.speed);
+    let exit = inst.lane.and_then(|c| world.map.lanes[c].next.first().copied());
+    let Some(v) = world.vehicles.get_mut(i as usize) else { return };
+    // Once through the junction it is ordinary traffic again.
+    if exit == Some(v.lane) {
+        v.behavior = Behavior::BACKGROUND;
+        v.threat = None;
+        return;
+    }
+    let d_haz = (conflict - v.state.pose.pos()).norm();
+    if d_haz < SYNC_UNTIL_M || d_ego <= 0.0 {
+        return;
+    }
+    let (lo, hi) = SYNC_SPEED;
+    v.behavior.speed = Some((d_haz / eta.max(0.1)).clamp(lo, hi));
+}
+
+/// The hazard stops pacing itself this close to the conflict point (it may be seen from here).
+const SYNC_UNTIL_M: f64 = 25.0;
+/// Speeds the hazard may take while pacing itself, m/s.
+const SYNC_SPEED: (f64, f64) = (10.0, 16.0);

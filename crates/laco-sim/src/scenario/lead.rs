@@ -73,6 +73,8 @@ pub fn spawn(world: &mut World, spec: &ScenarioSpec, s: &LeadBrakeSpec) -> Resul
         actors: vec![v],
         release_at: None,
         target: None,
+        lane: None,
+        triggered_at: None,
     })
 }
 

@@ -83,14 +83,24 @@ pub enum Phase {
     Done,
 }
 
+/// What became of a scenario in an episode (reported with the route's results).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ScenarioOutcome {
+    pub kind: &'static str,
+    pub vehicle: usize,
+    /// Simulation time the hazard started, if it did.
+    pub triggered_at_s: Option<f64>,
+}
+
 /// When a scenario fires.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Trigger {
     /// The vehicle's route progress reaches this arc length.
     Progress(f64),
-    /// The vehicle, moving faster than `min_speed`, would reach route arc length `s` within `within_s` seconds
-    /// (or is closer than `distance`, if given).
-    Arrival { s: f64, within_s: f64, min_speed: f64, distance: Option<f64> },
+    /// The vehicle would reach route arc length `s` within `within_s` seconds (accelerating
+    /// if slow), or is closer than `distance` if given; and, when `light` names its approach
+    /// lane, that lane's light is green (so the vehicle will not stop before the hazard).
+    Arrival { s: f64, within_s: f64, distance: Option<f64>, light: Option<LaneId> },
 }
 
 /// A scenario placed in a world.
@@ -108,6 +118,15 @@ pub struct ScenarioInstance {
     pub release_at: Option<f64>,
     /// Kind-specific destination (e.g. where a crossing walker heads).
     pub target: Option<Vec2>,
+    /// Kind-specific lane (e.g. the connector a hazard vehicle takes).
+    pub lane: Option<LaneId>,
+    pub triggered_at: Option<f64>,
+}
+
+impl ScenarioInstance {
+    pub fn outcome(&self) -> ScenarioOutcome {
+        ScenarioOutcome { kind: self.spec.kind_name(), vehicle: self.vehicle, triggered_at_s: self.triggered_at }
+    }
 }
 
 /// Default time allowed to get past a triggered hazard before a scenario timeout.
@@ -142,16 +161,19 @@ pub fn update(inst: &mut ScenarioInstance, world: &mut World) {
             }
             let fire = match inst.trigger {
                 Trigger::Progress(s) => progress >= s,
-                Trigger::Arrival { s, within_s, min_speed, distance } => {
+                Trigger::Arrival { s, within_s, distance, light } => {
                     let d = s - progress;
-                    match distance {
+                    let green = light.is_none_or(|l| world.map.light_for(l, world.time) == Some(crate::map::LightState::Green));
+                    let near = match distance {
                         Some(limit) => d <= limit,
-                        None => d > 0.0 && speed > min_speed && d / speed.max(0.1) <= within_s,
-                    }
+                        None => d > 0.0 && crate::rules::arrival_time(d, speed) <= within_s,
+                    };
+                    green && near
                 }
             };
             if fire {
                 inst.phase = Phase::Triggered { at: world.time };
+                inst.triggered_at = Some(world.time);
                 fire_kind(inst, world);
             }
         }
@@ -182,8 +204,12 @@ fn fire_kind(inst: &mut ScenarioInstance, world: &mut World) {
 }
 
 fn tick_kind(inst: &mut ScenarioInstance, world: &mut World) {
-    if let ScenarioSpec::LeadBrake(_) = inst.spec {
-        lead::tick(inst, world);
+    match inst.spec {
+        ScenarioSpec::LeadBrake(_) => lead::tick(inst, world),
+        ScenarioSpec::OccludedJunction(_) | ScenarioSpec::TurningVehicle(_) if inst.phase != Phase::Done => {
+            junction::sync(inst, world)
+        }
+        _ => {}
     }
 }
 

@@ -43,5 +43,7 @@ pub fn spawn(world: &mut World, spec: &ScenarioSpec, s: &ObstacleSpec) -> Result
         actors: vec![v],
         release_at: None,
         target: None,
+        lane: None,
+        triggered_at: None,
     })
 }
