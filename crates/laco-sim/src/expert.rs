@@ -82,16 +82,18 @@ struct Track {
     accel: f64,
 }
 
-/// Lateral shift around a blocked lane: ramps to `offset` between `s0` and `s1`,
-/// holds until `s2`, ramps back by `s3`.
+/// A shift into the neighbouring lane `lane` around a blocked one: the weight ramps up
+/// between `s0` and `s1`, holds until `s2`, ramps down by `s3`. The shift is the distance
+/// from the route to that lane, so where the route moves into that lane itself (a lane
+/// change for a turn) the shift fades out by itself.
 #[derive(Clone, Copy, Debug)]
 struct Overtake {
-    offset: f64,
+    lane: usize,
     s: [f64; 4],
 }
 
 impl Overtake {
-    fn at(&self, s: f64) -> f64 {
+    fn weight(&self, s: f64) -> f64 {
         let smooth = |u: f64| {
             let u = u.clamp(0.0, 1.0);
             u * u * (3.0 - 2.0 * u)
@@ -99,12 +101,22 @@ impl Overtake {
         if s < self.s[0] || s > self.s[3] {
             0.0
         } else if s < self.s[1] {
-            self.offset * smooth((s - self.s[0]) / (self.s[1] - self.s[0]))
+            smooth((s - self.s[0]) / (self.s[1] - self.s[0]))
         } else if s <= self.s[2] {
-            self.offset
+            1.0
         } else {
-            self.offset * (1.0 - smooth((s - self.s[2]) / (self.s[3] - self.s[2])))
+            1.0 - smooth((s - self.s[2]) / (self.s[3] - self.s[2]))
         }
+    }
+
+    /// Lateral offset (left positive) from the route at `s`.
+    fn at(&self, s: f64, route: &Route, map: &Map) -> f64 {
+        let w = self.weight(s);
+        if w == 0.0 {
+            return 0.0;
+        }
+        let pr = map.lanes[self.lane].path.project(route.path.point_at(s));
+        -pr.lateral * w
     }
 }
 
@@ -237,7 +249,7 @@ impl Expert {
         let s = self.s;
         let objects = self.perceive(input, me);
         let overtake = self.overtake;
-        let offset = move |x: f64| overtake.map_or(0.0, |o| o.at(x));
+        let offset = move |x: f64| overtake.map_or(0.0, |o| o.at(x, route, map));
 
         // A conflict inside a junction is waited for at its stop line, not in the box
         // (stopping past the line would run a light that turns red meanwhile).
@@ -278,7 +290,14 @@ impl Expert {
                 }
                 let heading = route.path.heading_at(on.s);
                 let v_along = o.vel().dot(&dir(heading)).max(0.0);
-                let s0 = if o.class == ActorClass::Vehicle && !o.hazard_lights { 4.0 } else { 2.0 };
+                // Behind something that will not move, keep room to pull out around it.
+                let s0 = if o.hazard_lights || o.class == ActorClass::Static {
+                    9.0
+                } else if o.class == ActorClass::Vehicle {
+                    4.0
+                } else {
+                    2.0
+                };
                 plan.limit(idm.follow(v, v_cap, gap, v_along, s0), "leader");
                 let stands = o.speed() < 0.3 && (o.hazard_lights || o.class == ActorClass::Static);
                 if nearest.is_none_or(|(g, _, _)| gap < g) {
@@ -356,34 +375,31 @@ impl Expert {
                         };
                         if !go {
                             plan.limit(stop_at_line, "light");
-                        } else if let Some(c) = connector {
-                            if map.lanes[c].turn() == Some(Turn::Left)
-                                && d > -0.5
-                                && (rules::oncoming_conflict(map, &index, &objects, c, me, t)
-                                    || rules::conflict_busy(map, &index, &objects, c, me))
-                            {
-                                plan.limit(stop_at_line, "yield");
-                            }
                         }
                     }
                     JunctionControl::Stop => {
                         let served = self.stops_served.iter().any(|&x| (x - stop.s).abs() < 0.5);
                         if !served {
-                            if d < 1.5 && v < 0.05 {
+                            // The same notion of "stopped at the line" as the world's queueing
+                            // (first come, first served needs everyone to agree on who came first).
+                            if d < crate::world::AT_STOP_LINE_M && v < crate::actors::traffic::STOPPED_MPS {
                                 self.stopped_since.get_or_insert(t);
                             }
                             let ready = self.stopped_since.is_some_and(|t0| t - t0 >= 1.0);
-                            let turn_ok = connector.is_none_or(|c| {
-                                let since = self.stopped_since.unwrap_or(t);
-                                rules::stop_turn(map, &index, &objects, stop.node, c, since, me)
-                                    && !rules::conflict_busy(map, &index, &objects, c, me)
-                                    && rules::exit_clear(map, &index, c, me, self.vehicle.length)
-                            });
-                            if ready && turn_ok {
-                                self.stops_served.push(stop.s);
-                                self.stopped_since = None;
-                            } else {
-                                plan.limit(stop_at_line, "stop_sign");
+                            let since = self.stopped_since.unwrap_or(t);
+                            let wait = match connector {
+                                _ if !ready => Some("stop_sign"),
+                                Some(c) if !rules::stop_turn(map, &index, &objects, stop.node, c, since, me) => Some("stop_priority"),
+                                Some(c) if rules::conflict_busy(map, &index, &objects, c, me) => Some("stop_busy"),
+                                Some(c) if !rules::exit_clear(map, &index, c, me, self.vehicle.length) => Some("stop_exit"),
+                                _ => None,
+                            };
+                            match wait {
+                                None => {
+                                    self.stops_served.push(stop.s);
+                                    self.stopped_since = None;
+                                }
+                                Some(why) => plan.limit(stop_at_line, why),
                             }
                         }
                     }
@@ -392,9 +408,32 @@ impl Expert {
             }
         }
 
+        // Turning left across oncoming traffic: move into the junction and wait for a gap
+        // short of the oncoming lanes (finishing the turn when the light changes, if need be).
+        if let Some(j) = route.next_junction(s).copied() {
+            if j.turn == Turn::Left && j.s_in - s < 30.0 {
+                let control = route.stops.iter().find(|st| st.node == j.node).map_or(JunctionControl::None, |st| st.control);
+                let gap_needed = match control {
+                    JunctionControl::Signal | JunctionControl::None => {
+                        rules::oncoming_conflict(map, &index, &objects, j.connector, me, t)
+                            || rules::conflict_busy(map, &index, &objects, j.connector, me)
+                    }
+                    JunctionControl::Stop => false,
+                };
+                if gap_needed {
+                    // Wait inside only if the whole car is then past the stop line (entering on green).
+                    let along = left_turn_wait_along(map, j.connector);
+                    let wait = if along >= half_len + 1.0 { j.s_in + along - s - half_len } else { j.s_in - s - half_len - 0.6 };
+                    if wait > 0.0 {
+                        plan.limit(idm.follow(v, v_cap, wait, 0.0, 0.2), "yield");
+                    }
+                }
+            }
+        }
+
         // Around a broken-down vehicle or obstacle in the lane: shift into the neighbouring lane.
         if let Some((gap, o, true)) = nearest {
-            if self.overtake.is_none() && gap < 30.0 {
+            if self.overtake.is_none() && gap < 35.0 {
                 if let Some(plan) = self.plan_overtake(map, route, s, &o, &objects) {
                     self.overtake = Some(plan);
                 }
@@ -407,7 +446,7 @@ impl Expert {
         let ld = lookahead(v);
         let x = s + ld;
         let h = route.path.heading_at(x);
-        let shift = self.overtake.map_or(0.0, |o| o.at(x));
+        let shift = self.overtake.map_or(0.0, |o| o.at(x, route, map));
         let target = route.path.point_at(x) + Vec2::new(-h.sin(), h.cos()) * shift;
         let steer = pure_pursuit(&state, &self.vehicle, target);
         let (throttle, brake) = pedals_for(&state, &self.vehicle, plan.acc);
@@ -462,11 +501,7 @@ impl Expert {
         let l = &map.lanes[lane];
         let LaneKind::Road { .. } = l.kind else { return None };
         // Prefer the lane towards the centre line, as when overtaking.
-        let (side, sign) = match (l.left, l.right) {
-            (Some(x), _) => (x, 1.0),
-            (None, Some(x)) => (x, -1.0),
-            _ => return None,
-        };
+        let side = l.left.or(l.right)?;
         // Fully in the other lane a few metres before the obstacle's rear; the shift takes
         // 14 m when there is room, no less than 7 m.
         let reach = 0.5 * o.size[0];
@@ -482,7 +517,8 @@ impl Expert {
         if route.next_junction(s).is_some_and(|j| j.s_in < s3 + 3.0) {
             return None;
         }
-        // The neighbouring lane must be free around us.
+        // The neighbouring lane must be free from behind us to just past the obstacle.
+        let beyond = on.s - s + reach + 8.0;
         let free = objects.iter().all(|x| {
             if x.id == o.id || x.class != ActorClass::Vehicle {
                 return true;
@@ -491,12 +527,12 @@ impl Expert {
                 Some((xl, xs)) if xl == side => {
                     let my = map.lanes[side].path.project(route.path.point_at(s)).s;
                     let ahead = xs - my;
-                    !(-25.0..=35.0).contains(&ahead) || (ahead > 0.0 && x.speed() > 6.0)
+                    !(-25.0..=beyond).contains(&ahead) || (ahead > 0.0 && x.speed() > 6.0)
                 }
                 _ => true,
             }
         });
-        free.then_some(Overtake { offset: sign * map.lane_width, s: [s0, s1, s2, s3] })
+        free.then_some(Overtake { lane: side, s: [s0, s1, s2, s3] })
     }
 }
 
@@ -513,6 +549,25 @@ impl Plan {
             self.reason = why;
         }
     }
+}
+
+/// How far along a left-turn connector its front may advance before the first oncoming lane.
+fn left_turn_wait_along(map: &Map, connector: usize) -> f64 {
+    let ours = &map.lanes[connector];
+    let Some(heading) = map.lanes[ours.prev.first().copied().unwrap_or(connector)].heading() else { return 0.0 };
+    let mut first = ours.path.len();
+    for &c in &ours.conflicts {
+        let LaneKind::Junction { from, .. } = map.lanes[c].kind else { continue };
+        if map.lanes[from].heading() != Some(heading.opposite()) {
+            continue;
+        }
+        let theirs = &map.lanes[c].path;
+        let n = (ours.path.len() / 0.5) as usize;
+        if let Some(k) = (0..=n).find(|&k| theirs.project(ours.path.point_at(k as f64 * 0.5)).distance < 0.5 * map.lane_width + 1.2) {
+            first = first.min(k as f64 * 0.5);
+        }
+    }
+    (first - 1.0).max(0.0)
 }
 
 /// If a vehicle approaches a red light or a stop sign and can still stop comfortably before

@@ -215,7 +215,8 @@ pub fn major_traffic_coming(map: &Map, index: &LaneIndex, objects: &[ObjectState
                 continue;
             }
             let to_line = flen - o.s - 0.5 * o.length;
-            if to_line < 55.0 && o.speed > 0.5 && to_line / o.speed < 6.0 {
+            // Gap acceptance: about 4.5 s to the conflict (left turns from a minor road).
+            if to_line < 45.0 && o.speed > 0.5 && to_line / o.speed < 4.5 {
                 return true;
             }
         }

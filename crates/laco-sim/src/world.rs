@@ -26,6 +26,9 @@ use crate::rules::LaneIndex;
 use crate::scenario::{ScenarioInstance, ScenarioSpec};
 use crate::scoring::{EpisodeSummary, ScoringProtocol};
 
+/// A vehicle whose front is this close to a stop-sign line (and stopped) queues there.
+pub const AT_STOP_LINE_M: f64 = 3.0;
+
 /// Background population (the paper's benchmark: 60 / 60 / 60, half of walkers breaking rules).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -591,9 +594,9 @@ impl World {
             let at_stop = lane.and_then(|(l, s)| {
                 let ln = &map.lanes[l];
                 let app = ln.approach?;
-                (app.control == JunctionControl::Stop && ln.path.len() - s - 0.5 * cav.params.length < 3.0).then_some(())
+                (app.control == JunctionControl::Stop && ln.path.len() - s - 0.5 * cav.params.length < AT_STOP_LINE_M).then_some(())
             });
-            if at_stop.is_some() && cav.state.speed < 0.1 {
+            if at_stop.is_some() && cav.state.speed < crate::actors::traffic::STOPPED_MPS {
                 cav.waiting_since.get_or_insert(self.time);
             } else if at_stop.is_none() {
                 cav.waiting_since = None;

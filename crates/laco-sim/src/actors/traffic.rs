@@ -324,7 +324,7 @@ impl TrafficVehicle {
             }
             JunctionControl::Stop => {
                 if !self.stop_served {
-                    if stop_dist < 2.0 && v < STOPPED_MPS {
+                    if stop_dist < crate::world::AT_STOP_LINE_M && v < STOPPED_MPS {
                         self.waiting_since.get_or_insert(view.time);
                     }
                     let Some(since) = self.waiting_since else { return false };

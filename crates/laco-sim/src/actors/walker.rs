@@ -196,11 +196,14 @@ impl Walker {
         let edge = if options.is_empty() { came } else { options[rng.random_range(0..options.len())] };
         let forward = map.walk.edges[edge].a == node;
         self.mode = match map.walk.edges[edge].kind {
-            WalkEdgeKind::Crosswalk(_) => WalkMode::Waiting {
-                edge,
-                forward,
-                ignore_light: self.rule_breaker && rng.random_bool(0.5),
-            },
+            WalkEdgeKind::Crosswalk(_) => {
+                // Wait a step back from the kerb, facing across (clear of cars turning the corner).
+                let other = map.walk.other(edge, node);
+                let d = (map.walk.nodes[other] - map.walk.nodes[node]).normalize();
+                self.heading = d.y.atan2(d.x);
+                self.pos = map.walk.nodes[node] - d * (0.5 * self.size()[0] + 0.6);
+                WalkMode::Waiting { edge, forward, ignore_light: self.rule_breaker && rng.random_bool(0.5) }
+            }
             WalkEdgeKind::Sidewalk => WalkMode::Edge { edge, forward, s: 0.0 },
         };
     }
