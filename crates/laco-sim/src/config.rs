@@ -78,14 +78,14 @@ impl ConfigDoc {
 
     /// Deserialises the whole document, naming the failing field and its position.
     pub fn parse<T: DeserializeOwned>(&self) -> Result<T, ConfigError> {
-        let de = toml::de::Deserializer::parse(&self.text).map_err(|e| self.from_toml(&e, String::new()))?;
+        let de = toml::de::Deserializer::parse(&self.text).map_err(|e| self.located(&e, String::new()))?;
         serde_path_to_error::deserialize(de).map_err(|e| {
             let field = format_path(e.path());
-            self.from_toml(e.inner(), field)
+            self.located(e.inner(), field)
         })
     }
 
-    fn from_toml(&self, e: &toml::de::Error, field: String) -> ConfigError {
+    fn located(&self, e: &toml::de::Error, field: String) -> ConfigError {
         let (line, column) = match e.span() {
             Some(span) => {
                 let (l, c) = line_col(&self.text, span.start);

@@ -255,7 +255,7 @@ impl Expert {
         // (stopping past the line would run a light that turns red meanwhile).
         let junction_stop = |s_c: f64| -> Option<f64> {
             let j = route.next_junction(s)?;
-            (s_c >= j.s_in - 1.0 && s_c <= j.s_out && s + half_len < j.s_in).then(|| j.s_in - s - half_len - 0.6)
+            (s_c >= j.s_in - 1.0 && s_c <= j.s_out && s + half_len < j.s_in).then_some(j.s_in - s - half_len - 0.6)
         };
 
         // Target speed: cruise, slowed for curvature ahead.

@@ -110,13 +110,10 @@ impl Route {
             let has = |l: LaneId| map.lanes[l].next.iter().copied().find(|&c| map.lanes[c].turn() == Some(turn));
             let (target, connector) = match has(lane) {
                 Some(c) => (lane, c),
-                None => {
-                    let sibling = siblings(map, lane)
-                        .into_iter()
-                        .find_map(|l| has(l).map(|c| (l, c)))
-                        .ok_or_else(|| err(&field, format!("cannot turn {turn:?} at this junction")))?;
-                    sibling
-                }
+                None => siblings(map, lane)
+                    .into_iter()
+                    .find_map(|l| has(l).map(|c| (l, c)))
+                    .ok_or_else(|| err(&field, format!("cannot turn {turn:?} at this junction")))?,
             };
             let llen = map.lanes[lane].path.len();
             if target != lane {

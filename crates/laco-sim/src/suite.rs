@@ -129,33 +129,37 @@ impl RouteEntry {
     }
 }
 
-/// Slot k ≥ 1 of the same-lane layout: +12, −12, +24, −24, ... m along V0's lane; slots that
-/// do not fit on the approach move to the neighbouring lane.
+/// Slot k ≥ 1 of the same-lane layout: +12, −12, +24, −24, ... m along V0's lane, then the
+/// neighbouring lanes; when the 12 m slots run out, gaps are filled down to 8 m spacing.
 fn same_lane_slot(map: &Map, base: &RouteSpec, k: usize) -> Result<RouteSpec, String> {
     let node = map.junction_at(base.start.junction).ok_or("start junction is not on the map")?;
     let road = node.arms[base.start.arm.index()].ok_or("start arm has no road")?;
     let lanes = map.roads[road].lanes_per_dir;
     let len = map.approach_lane(node.id, base.start.arm, 0).map_or(0.0, |l| map.lanes[l].path.len());
-    let mut candidates = Vec::new();
-    for shift in 0..lanes {
-        let lane = (base.start.lane + shift) % lanes;
-        if shift > 0 {
-            candidates.push((lane, 0.0));
-        }
-        for m in 1..=8 {
-            for sign in [1.0, -1.0] {
-                candidates.push((lane, sign * m as f64 * SPACING_M));
+    // At least 20 m before the stop line (room to change lanes) and on the road.
+    let fits = |ahead: f64| {
+        let d = base.start.distance_m - ahead;
+        (20.0..=len - 3.0).contains(&d)
+    };
+    let mut taken: Vec<(usize, f64)> = vec![(base.start.lane, 0.0)];
+    for spacing in [SPACING_M, 8.0] {
+        for shift in 0..lanes {
+            let lane = (base.start.lane + shift) % lanes;
+            let mut offsets = vec![0.0];
+            for m in 1..=12 {
+                offsets.push(m as f64 * spacing);
+                offsets.push(-(m as f64) * spacing);
+            }
+            for ahead in offsets {
+                let clear = taken.iter().all(|&(l, a)| l != lane || (a - ahead).abs() >= 7.5);
+                if clear && fits(ahead) {
+                    taken.push((lane, ahead));
+                }
             }
         }
     }
-    // Keep the slots that fit: at least 10 m before the stop line (room to change lanes) and on the road.
-    let fits = |&(_, ahead): &(usize, f64)| {
-        let d = base.start.distance_m - ahead;
-        d >= 20.0 && d <= len - 3.0
-    };
-    let slots: Vec<(usize, f64)> = candidates.into_iter().filter(fits).collect();
-    let &(lane, ahead) = slots
-        .get(k - 1)
+    let &(lane, ahead) = taken
+        .get(k)
         .ok_or_else(|| format!("no room for vehicle {k} on the start road; give it a [[route.vehicle]] entry"))?;
     let mut start = base.start.clone();
     start.lane = lane;

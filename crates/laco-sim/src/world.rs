@@ -310,6 +310,15 @@ impl World {
         ActorRef::Walker(id)
     }
 
+    /// Puts connected vehicle `i` at `pose` with `speed` (tests, recorded replays, respawns).
+    pub fn teleport_cav(&mut self, i: usize, pose: Pose2, speed: f64) {
+        let cav = &mut self.cavs[i];
+        cav.state = VehicleState::at(pose, speed);
+        self.physics.set_pose(cav.collider, &pose);
+        self.physics.detect();
+        self.refresh();
+    }
+
     /// Keeps background traffic away from a place (scenario sites).
     pub fn keep_clear(&mut self, p: Vec2, radius: f64) {
         self.keep_clear.push((p, radius));
@@ -470,6 +479,8 @@ impl World {
     }
 
     /// Criteria of every connected vehicle after a physics step.
+    // Indexing: a collision mutates other actors of `self` while a vehicle is judged.
+    #[allow(clippy::needless_range_loop)]
     fn judge(&mut self, prev: &[Vec2]) {
         let map = self.map.clone();
         for i in 0..self.cavs.len() {

@@ -4,6 +4,7 @@ use std::process::ExitCode;
 
 use anyhow::{Result, bail};
 
+
 #[derive(clap::Subcommand, Debug)]
 pub enum BenchCommand {
     /// Headless simulator ticks per second (default density, 2 CAVs with front cameras).
@@ -30,15 +31,15 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
             }
             let map = super::sim::load_map(None)?;
             let r = laco_sim::bench::bench_sim(map, a.ticks, a.seed).map_err(anyhow::Error::msg)?;
-            if a.json {
-                println!("{}", serde_json::to_string_pretty(&r)?);
+            let text = if a.json {
+                serde_json::to_string_pretty(&r)? + "\n"
             } else {
-                println!(
-                    "{:.0} ticks/s ({} ticks in {:.2} s; {:.0}x real time; {} CAVs x {} rays, {} vehicles, {} walkers, {} physics steps per tick; one thread)",
+                format!(
+                    "{:.0} ticks/s ({} ticks in {:.2} s; {:.0}x real time; {} CAVs x {} rays, {} vehicles, {} walkers, {} physics steps per tick; one thread)\n",
                     r.ticks_per_s, r.ticks, r.seconds, r.realtime_factor, r.vehicles, r.rays_per_tick / r.vehicles.max(1), r.background_vehicles, r.walkers, r.physics_steps_per_tick
-                );
-            }
-            Ok(ExitCode::SUCCESS)
+                )
+            };
+            super::sim::emit(&text)
         }
     }
 }

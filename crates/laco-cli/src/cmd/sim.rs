@@ -98,23 +98,57 @@ pub fn run(args: SimArgs) -> Result<ExitCode> {
         }
         None => {
             let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-            let quiet = args.json;
-            run_suite(map.clone(), &suite, &cfg, jobs, &|done, total| {
-                if !quiet {
-                    eprint!("\r  {done}/{total} routes");
-                    if done == total {
-                        eprintln!();
-                    }
-                }
-            })?
+            let progress = Progress::new(suite.routes.len() as u64, "routes");
+            let r = run_suite(map.clone(), &suite, &cfg, jobs, &|done, total| progress.set(done as u64, total as u64))?;
+            progress.finish();
+            r
         }
     };
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&result)?);
-    } else {
-        print_table(&result);
-    }
+    let text = if args.json { serde_json::to_string_pretty(&result)? + "\n" } else { table(&result) };
+    emit(&text)
+}
+
+/// Writes to stdout; a closed pipe surfaces as an io error the binary treats as success.
+pub fn emit(text: &str) -> Result<ExitCode> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    out.write_all(text.as_bytes()).context("writing to stdout")?;
+    out.flush().context("writing to stdout")?;
     Ok(ExitCode::SUCCESS)
+}
+
+/// A progress bar with time remaining on a terminal; plain log lines otherwise.
+pub struct Progress {
+    bar: Option<indicatif::ProgressBar>,
+    what: &'static str,
+}
+
+impl Progress {
+    pub fn new(total: u64, what: &'static str) -> Self {
+        use std::io::IsTerminal;
+        let bar = std::io::stderr().is_terminal().then(|| {
+            let bar = indicatif::ProgressBar::new(total);
+            if let Ok(style) = indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} {msg} (eta {eta})") {
+                bar.set_style(style);
+            }
+            bar.set_message(what);
+            bar
+        });
+        Self { bar, what }
+    }
+
+    pub fn set(&self, done: u64, total: u64) {
+        match &self.bar {
+            Some(b) => b.set_position(done),
+            None => tracing::info!("{done}/{total} {} done", self.what),
+        }
+    }
+
+    pub fn finish(&self) {
+        if let Some(b) = &self.bar {
+            b.finish_and_clear();
+        }
+    }
 }
 
 fn infractions_text(v: &laco_sim::episode::VehicleResult) -> String {
@@ -122,36 +156,39 @@ fn infractions_text(v: &laco_sim::episode::VehicleResult) -> String {
     if parts.is_empty() { "-".into() } else { parts.join(",") }
 }
 
-pub fn print_table(r: &SuiteResult) {
-    println!("suite {}  driver {:?}  seed {}  vehicles {}", r.suite, r.driver, r.seed, r.vehicles);
-    println!("{:<8} {:<6} {:>3} {:>7} {:>7} {:>6}  {:<16} infractions", "route", "hidden", "V", "DS", "RC", "IS", "termination");
+/// The human-readable results table.
+pub fn table(r: &SuiteResult) -> String {
+    use std::fmt::Write;
+    let mut o = String::new();
+    let _ = writeln!(o, "suite {}  driver {:?}  seed {}  vehicles {}", r.suite, r.driver, r.seed, r.vehicles);
+    let _ = writeln!(o, "{:<8} {:<6} {:>3} {:>7} {:>7} {:>6}  {:<16} infractions", "route", "hidden", "V", "DS", "RC", "IS", "termination");
     for route in &r.routes {
-        print_route(route);
+        route_rows(&mut o, route);
     }
-    println!(
-        "mean (all vehicles, all routes): DS {:.2}  RC {:.2}  IS {:.3}",
-        r.mean.ds, r.mean.rc, r.mean.is
-    );
+    let _ = writeln!(o, "mean (all vehicles, all routes): DS {:.2}  RC {:.2}  IS {:.3}", r.mean.ds, r.mean.rc, r.mean.is);
     for v in &r.per_vehicle {
-        println!("  V{}: DS {:.2}  RC {:.2}  IS {:.3}", v.id, v.ds, v.rc, v.is);
+        let _ = writeln!(o, "  V{}: DS {:.2}  RC {:.2}  IS {:.3}", v.id, v.ds, v.rc, v.is);
     }
     if r.routes.iter().any(|x| x.hidden_hazard) {
         let h = r.mean_where(true);
-        println!("  routes with hidden hazards: DS {:.2}  RC {:.2}  IS {:.3}", h.ds, h.rc, h.is);
+        let _ = writeln!(o, "  routes with hidden hazards: DS {:.2}  RC {:.2}  IS {:.3}", h.ds, h.rc, h.is);
     }
     if r.routes.iter().any(|x| !x.hidden_hazard) {
         let h = r.mean_where(false);
-        println!("  other routes:               DS {:.2}  RC {:.2}  IS {:.3}", h.ds, h.rc, h.is);
+        let _ = writeln!(o, "  other routes:               DS {:.2}  RC {:.2}  IS {:.3}", h.ds, h.rc, h.is);
     }
+    o
 }
 
-fn print_route(route: &RouteResult) {
+fn route_rows(o: &mut String, route: &RouteResult) {
+    use std::fmt::Write;
     for sc in &route.scenarios {
         let when = sc.triggered_at_s.map_or("not triggered".to_string(), |t| format!("triggered at {t:.1} s"));
-        println!("{:<8} scenario {} (V{}): {when}", route.route, sc.kind, sc.vehicle);
+        let _ = writeln!(o, "{:<8} scenario {} (V{}): {when}", route.route, sc.kind, sc.vehicle);
     }
     for v in &route.vehicles {
-        println!(
+        let _ = writeln!(
+            o,
             "{:<8} {:<6} {:>3} {:>7.2} {:>7.2} {:>6.3}  {:<16} {}",
             route.route,
             if route.hidden_hazard { "yes" } else { "no" },
@@ -163,7 +200,8 @@ fn print_route(route: &RouteResult) {
             infractions_text(v)
         );
         for e in &v.events {
-            println!(
+            let _ = writeln!(
+                o,
                 "{:>18} t={:>6.1}s {} at ({:.1}, {:.1}){}",
                 "",
                 e.time_s,

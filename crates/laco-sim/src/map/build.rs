@@ -101,14 +101,14 @@ pub fn build_map(cfg: &MapConfig, doc: &ConfigDoc) -> Result<Map, ConfigError> {
         junctions[b].arms[up.opposite().index()] = Some(id);
         roads.push(Road { id, vertical, nodes: [a, b], lanes_per_dir: n, center: [p0, p1], lanes_up, lanes_down, area });
     };
-    for i in 0..nx {
+    for (i, &n) in lanes_v.iter().enumerate() {
         for j in 0..ny - 1 {
-            add_road(true, node_id(i, j), node_id(i, j + 1), lanes_v[i], &mut junctions);
+            add_road(true, node_id(i, j), node_id(i, j + 1), n, &mut junctions);
         }
     }
-    for j in 0..ny {
+    for (j, &n) in lanes_h.iter().enumerate() {
         for i in 0..nx - 1 {
-            add_road(false, node_id(i, j), node_id(i + 1, j), lanes_h[j], &mut junctions);
+            add_road(false, node_id(i, j), node_id(i + 1, j), n, &mut junctions);
         }
     }
 
@@ -197,7 +197,8 @@ pub fn build_map(cfg: &MapConfig, doc: &ConfigDoc) -> Result<Map, ConfigError> {
         let c = map.junctions[jn].center;
         let (hv, hh) = (half_v(i), half_h(j));
         // (arm, first block cell and its corner, second block cell and its corner, area)
-        let mut arms: Vec<(Dir, Option<(usize, usize)>, Option<(usize, usize)>, Rect)> = Vec::new();
+        type Side = Option<(usize, usize)>;
+        let mut arms: Vec<(Dir, Side, Side, Rect)> = Vec::new();
         let ok = |ci: isize, cj: isize| {
             (ci >= 0 && cj >= 0 && (ci as usize) < nx - 1 && (cj as usize) < ny - 1)
                 .then(|| cell(ci as usize, cj as usize))
