@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{DEFAULT_TIMEOUT_S, Phase, ScenarioInstance, ScenarioSpec, Side, Trigger, site};
+use super::{DEFAULT_TIMEOUT_S, ScenarioInstance, ScenarioSpec, Side, Trigger, site};
 use crate::actors::ActorClass;
 use crate::actors::walker::WalkMode;
 use crate::map::PropKind;
@@ -92,19 +92,9 @@ pub fn spawn(world: &mut World, spec: &ScenarioSpec, s: &EmergeSpec, class: Acto
     if !(trigger_m.is_finite() && trigger_m > 0.0) {
         return Err(format!("trigger_m = {trigger_m} must be positive"));
     }
-    Ok(ScenarioInstance {
-        spec: spec.clone(),
-        phase: Phase::Armed,
-        vehicle: s.vehicle,
-        trigger: Trigger::Progress(s.at_m - trigger_m),
-        hazard_s: s.at_m,
-        timeout_s: s.timeout_s,
-        actors: vec![walker, occ],
-        release_at: None,
-        target: Some(target),
-        lane: None,
-        triggered_at: None,
-    })
+    let mut inst = ScenarioInstance::new(spec, s.vehicle, Trigger::Progress(s.at_m - trigger_m), s.at_m, s.timeout_s, vec![walker, occ]);
+    inst.target = Some(target);
+    Ok(inst)
 }
 
 pub fn fire(inst: &mut ScenarioInstance, world: &mut World) {

@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{DEFAULT_TIMEOUT_S, Phase, ScenarioInstance, ScenarioSpec, Side, Trigger};
+use super::{DEFAULT_TIMEOUT_S, ScenarioInstance, ScenarioSpec, Side, Trigger};
 use crate::actors::ActorRef;
 use crate::actors::traffic::Behavior;
 use crate::map::{LaneId, LaneKind, Turn};
@@ -281,20 +281,12 @@ fn corner_hedge(world: &mut World, vehicle: usize, junction: usize, side: Side) 
 }
 
 fn instance(spec: &ScenarioSpec, vehicle: usize, p: &Placed, within_s: f64, trigger_m: Option<f64>, timeout_s: f64, v: ActorRef) -> ScenarioInstance {
-    ScenarioInstance {
-        spec: spec.clone(),
-        phase: Phase::Armed,
-        vehicle,
-        // The vehicle's centre should reach the conflict point together with the hazard.
-        trigger: Trigger::Arrival { s: p.conflict_s, within_s, distance: trigger_m, light: p.light },
-        hazard_s: p.conflict_s,
-        timeout_s,
-        actors: vec![v],
-        release_at: None,
-        target: Some(p.conflict_point),
-        lane: Some(p.connector),
-        triggered_at: None,
-    }
+    // The vehicle's centre should reach the conflict point together with the hazard.
+    let trigger = Trigger::Arrival { s: p.conflict_s, within_s, distance: trigger_m, light: p.light };
+    let mut inst = ScenarioInstance::new(spec, vehicle, trigger, p.conflict_s, timeout_s, vec![v]);
+    inst.target = Some(p.conflict_point);
+    inst.lane = Some(p.connector);
+    inst
 }
 
 pub fn fire(inst: &mut ScenarioInstance, world: &mut World) {

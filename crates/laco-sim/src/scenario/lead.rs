@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{DEFAULT_TIMEOUT_S, Phase, ScenarioInstance, ScenarioSpec, Trigger};
+use super::{DEFAULT_TIMEOUT_S, ScenarioInstance, ScenarioSpec, Trigger};
 use crate::actors::ActorRef;
 use crate::actors::traffic::Behavior;
 use crate::world::World;
@@ -63,19 +63,7 @@ pub fn spawn(world: &mut World, spec: &ScenarioSpec, s: &LeadBrakeSpec) -> Resul
     let p = route.path.point_at(s.gap_m);
     world.keep_clear(p, 20.0);
     let v = world.add_vehicle(piece.lane, lane_s, s.speed_mps, s.speed_mps, behavior);
-    Ok(ScenarioInstance {
-        spec: spec.clone(),
-        phase: Phase::Armed,
-        vehicle: s.vehicle,
-        trigger: Trigger::Progress(s.at_m),
-        hazard_s: s.at_m + s.gap_m + 10.0,
-        timeout_s: s.timeout_s,
-        actors: vec![v],
-        release_at: None,
-        target: None,
-        lane: None,
-        triggered_at: None,
-    })
+    Ok(ScenarioInstance::new(spec, s.vehicle, Trigger::Progress(s.at_m), s.at_m + s.gap_m + 10.0, s.timeout_s, vec![v]))
 }
 
 pub fn fire(inst: &mut ScenarioInstance, world: &mut World) {

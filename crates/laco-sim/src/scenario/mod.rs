@@ -124,6 +124,23 @@ pub struct ScenarioInstance {
 }
 
 impl ScenarioInstance {
+    /// An armed scenario: it fires on `trigger` and is over once `vehicle` passes `hazard_s`.
+    pub fn new(spec: &ScenarioSpec, vehicle: usize, trigger: Trigger, hazard_s: f64, timeout_s: f64, actors: Vec<ActorRef>) -> Self {
+        Self {
+            spec: spec.clone(),
+            phase: Phase::Armed,
+            vehicle,
+            trigger,
+            hazard_s,
+            timeout_s,
+            actors,
+            release_at: None,
+            target: None,
+            lane: None,
+            triggered_at: None,
+        }
+    }
+
     pub fn outcome(&self) -> ScenarioOutcome {
         ScenarioOutcome { kind: self.spec.kind_name(), vehicle: self.vehicle, triggered_at_s: self.triggered_at }
     }

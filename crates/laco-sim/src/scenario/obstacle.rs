@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{DEFAULT_TIMEOUT_S, Phase, ScenarioInstance, ScenarioSpec, Trigger, site};
+use super::{DEFAULT_TIMEOUT_S, ScenarioInstance, ScenarioSpec, Trigger, site};
 use crate::actors::traffic::Behavior;
 use crate::world::World;
 
@@ -37,17 +37,5 @@ pub fn spawn(world: &mut World, spec: &ScenarioSpec, s: &ObstacleSpec) -> Result
     let behavior = Behavior { parked: true, hold: true, ..Behavior::BACKGROUND };
     world.keep_clear(site.pos, 20.0);
     let v = world.add_vehicle(site.lane, lane_s, 0.0, 0.0, behavior);
-    Ok(ScenarioInstance {
-        spec: spec.clone(),
-        phase: Phase::Armed,
-        vehicle: s.vehicle,
-        trigger: Trigger::Progress(s.at_m - 40.0),
-        hazard_s: s.at_m,
-        timeout_s: s.timeout_s,
-        actors: vec![v],
-        release_at: None,
-        target: None,
-        lane: None,
-        triggered_at: None,
-    })
+    Ok(ScenarioInstance::new(spec, s.vehicle, Trigger::Progress(s.at_m - 40.0), s.at_m, s.timeout_s, vec![v]))
 }
