@@ -23,6 +23,9 @@ pub struct EpisodeConfig {
     pub density: Density,
     pub timing: Timing,
     pub protocol: ScoringProtocol,
+    /// Sensor drivers also receive the other vehicles' detections of the same tick
+    /// (ideal perception sharing, no channel): an in-process reference for late fusion.
+    pub share_perception: bool,
 }
 
 impl Default for EpisodeConfig {
@@ -35,6 +38,7 @@ impl Default for EpisodeConfig {
             density: Density::default(),
             timing: Timing::default(),
             protocol: ScoringProtocol::default(),
+            share_perception: false,
         }
     }
 }
@@ -169,17 +173,28 @@ pub fn run_route(map: Arc<Map>, entry: &RouteEntry, index: usize, cfg: &EpisodeC
     let max_ticks = world.cavs.iter().map(|c| c.criteria.route_timeout_s()).fold(0.0, f64::max) / cfg.timing.tick_s() + 10.0;
     let mut controls = vec![Control::STOP; world.cavs.len()];
     while !world.done() && (world.tick as f64) < max_ticks {
+        let obs: Vec<_> = (0..world.cavs.len())
+            .map(|i| match cfg.driver {
+                DriverKind::Privileged => world.observe_nav(i),
+                DriverKind::Sensor => world.observe(i, &cfg.rig),
+            })
+            .collect();
         for (i, expert) in experts.iter_mut().enumerate() {
             if !world.cavs[i].active() {
                 controls[i] = Control::STOP;
                 continue;
             }
-            let obs = match cfg.driver {
-                DriverKind::Privileged => world.observe_nav(i),
-                DriverKind::Sensor => world.observe(i, &cfg.rig),
-            };
             let truth = (cfg.driver == DriverKind::Privileged).then(|| world.objects());
-            let input = DriverInput { obs: &obs, map: &map, route: &world.cavs[i].route, truth, shared: &[] };
+            let shared: Vec<_> = if cfg.share_perception {
+                obs.iter()
+                    .enumerate()
+                    .filter(|&(j, _)| j != i && world.cavs[j].active())
+                    .flat_map(|(_, o)| o.sensor.detections.iter().copied())
+                    .collect()
+            } else {
+                Vec::new()
+            };
+            let input = DriverInput { obs: &obs[i], map: &map, route: &world.cavs[i].route, truth, shared: &shared };
             controls[i] = expert.drive(&input);
         }
         world.step(&controls);

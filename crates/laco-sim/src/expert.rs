@@ -52,10 +52,14 @@ pub struct ExpertParams {
     pub plan_decel: f64,
     /// Extra half-width of the path corridor, m.
     pub corridor_margin: f64,
-    /// How long the sensor driver remembers an object it no longer sees, s.
+    /// How long the sensor driver remembers a moving object it no longer sees, s.
     pub memory_s: f64,
+    /// ... and one that stood still when last seen.
+    pub still_memory_s: f64,
     /// Prediction horizon for objects entering the corridor, s.
     pub horizon_s: f64,
+    /// A walker this close to the carriageway (centre to kerb), standing, may step out.
+    pub kerb_band_m: f64,
     /// Speed when passing a pedestrian standing at the kerb.
     pub kerb_pass_mps: f64,
 }
@@ -68,8 +72,10 @@ impl Default for ExpertParams {
             plan_decel: 3.0,
             corridor_margin: 0.35,
             memory_s: 2.0,
+            still_memory_s: 30.0,
             horizon_s: 4.0,
-            kerb_pass_mps: 2.5,
+            kerb_band_m: 1.6,
+            kerb_pass_mps: 2.0,
         }
     }
 }
@@ -191,8 +197,10 @@ impl Expert {
                 None => self.tracks.push(Track { state: o, seen_at: t, accel: 0.0 }),
             }
         }
-        let memory = if self.kind == DriverKind::Privileged { 0.0 } else { self.params.memory_s };
-        self.tracks.retain(|tr| t - tr.seen_at <= memory + 1e-9);
+        // Something standing still is remembered longer than something moving (it is still there).
+        let (memory, still_memory) =
+            if self.kind == DriverKind::Privileged { (0.0, 0.0) } else { (self.params.memory_s, self.params.still_memory_s) };
+        self.tracks.retain(|tr| t - tr.seen_at <= if tr.state.speed() < 0.3 { still_memory } else { memory } + 1e-9);
         self.tracks.sort_by_key(|tr| tr.state.id);
         // Extrapolate what is remembered but not seen now.
         self.tracks
@@ -331,8 +339,9 @@ impl Expert {
             }
             let lane = route.lane_at(on.s);
             let Some(road) = map.lanes[lane].road() else { continue };
-            if map.roads[road].area.distance(o.pos()) < 1.2 {
-                let d = (on.s - s - half_len - 1.0).max(0.0);
+            if map.roads[road].area.distance(o.pos()) < p.kerb_band_m {
+                // Slow enough to stop 3 m short of it should it step out.
+                let d = (on.s - s - half_len - 3.0).max(0.0);
                 let cap = (p.kerb_pass_mps.powi(2) + 2.0 * p.plan_decel * d).sqrt();
                 plan.limit(idm.free(v, cap.min(v_cap)), "kerb");
             }

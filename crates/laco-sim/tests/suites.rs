@@ -1,6 +1,7 @@
 //! The route suites load, and the experts meet the bars on the quick suite:
-//! the privileged expert drives well, and the sensor expert does clearly worse on the
-//! routes whose hazards are hidden from it.
+//! the privileged expert drives well, the sensor expert does clearly worse on the
+//! routes whose hazards are hidden from it, and sharing detections between the
+//! vehicles closes most of that gap (what the suite is for).
 
 use std::sync::Arc;
 
@@ -53,15 +54,19 @@ fn four_vehicles_fit_on_every_route_and_eight_on_two_lane_starts() {
 fn privileged_drives_well_and_sensor_suffers_from_hidden_hazards() {
     let m = map();
     let quick = Suite::load("quick", &m).expect("quick");
-    let run = |driver| {
-        let cfg = EpisodeConfig { driver, seed: 0, ..EpisodeConfig::default() };
+    let run = |driver, share_perception| {
+        let cfg = EpisodeConfig { driver, seed: 0, share_perception, ..EpisodeConfig::default() };
         run_suite(m.clone(), &quick, &cfg, 2, &|_, _| {}).expect("suite runs")
     };
-    let privileged = run(DriverKind::Privileged);
-    let sensor = run(DriverKind::Sensor);
+    let privileged = run(DriverKind::Privileged, false);
+    let sensor = run(DriverKind::Sensor, false);
+    let sharing = run(DriverKind::Sensor, true);
     assert!(privileged.mean.ds >= 85.0, "privileged DS {:.2}", privileged.mean.ds);
     let (ph, sh) = (privileged.mean_where(true).ds, sensor.mean_where(true).ds);
     assert!(sh <= ph - 10.0, "hidden hazards: privileged {ph:.2}, sensor {sh:.2}");
+    // What one vehicle sees helps the other: sharing detections recovers most of the gap.
+    let shared = sharing.mean_where(true).ds;
+    assert!(shared >= sh + 10.0, "hidden hazards: sensor {sh:.2}, with shared perception {shared:.2}");
     // Every scenario of the quick suite fires under both drivers.
     for r in privileged.routes.iter().chain(&sensor.routes) {
         for s in &r.scenarios {

@@ -53,6 +53,10 @@ pub struct SimArgs {
     /// Routes run in parallel (default: the number of cores).
     #[arg(long)]
     pub jobs: Option<usize>,
+    /// Sensor drivers also get the other vehicles' detections of the same tick (ideal
+    /// perception sharing in one process; `laco run` does it over a real channel).
+    #[arg(long)]
+    pub share_perception: bool,
 }
 
 pub fn load_map(path: Option<&PathBuf>) -> Result<Arc<Map>> {
@@ -81,6 +85,7 @@ pub fn run(args: SimArgs) -> Result<ExitCode> {
         vehicles: args.vehicles,
         seed: args.seed,
         protocol: ScoringProtocol::preset(args.preset),
+        share_perception: args.share_perception,
         ..EpisodeConfig::default()
     };
     let result = match &args.render {
