@@ -40,7 +40,7 @@ pub fn bench_sim(map: Arc<Map>, ticks: u64, seed: u64) -> Result<SimBench, Strin
     let mut vehicles = 0;
     while done < ticks {
         let entry = &suite.routes[route % suite.routes.len()];
-        let mut world = build_world(map.clone(), entry, route, &cfg).map_err(|e| e.to_string())?;
+        let mut world = build_world(map.clone(), entry, &cfg).map_err(|e| e.to_string())?;
         let map = world.map.clone();
         walkers = world.walkers.len();
         vehicles = world.vehicles.len();

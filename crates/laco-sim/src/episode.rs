@@ -135,13 +135,16 @@ pub enum EpisodeError {
     Setup { route: String, message: String },
 }
 
-/// The world seed of a route: the run seed mixed with the route's position in the suite.
-pub fn route_seed(seed: u64, index: usize) -> u64 {
-    seed.wrapping_mul(1_000_003).wrapping_add(index as u64)
+/// The world seed of a route: the run seed mixed with the route's name, so a route gets the
+/// same world whether it runs alone or in any suite.
+pub fn route_seed(seed: u64, route: &str) -> u64 {
+    // FNV-1a of the name.
+    let name = route.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
+    seed.wrapping_mul(1_000_003) ^ name
 }
 
 /// Builds the world of a route for `cfg.vehicles` connected vehicles.
-pub fn build_world(map: Arc<Map>, entry: &RouteEntry, index: usize, cfg: &EpisodeConfig) -> Result<World, EpisodeError> {
+pub fn build_world(map: Arc<Map>, entry: &RouteEntry, cfg: &EpisodeConfig) -> Result<World, EpisodeError> {
     let err = |message: String| EpisodeError::Setup { route: entry.name.clone(), message };
     let routes = Suite::plan_vehicles(&map, entry, cfg.vehicles).map_err(err)?;
     let setup = WorldSetup {
@@ -149,7 +152,7 @@ pub fn build_world(map: Arc<Map>, entry: &RouteEntry, index: usize, cfg: &Episod
         scenarios: entry.scenarios.clone(),
         density: cfg.density,
         timing: cfg.timing,
-        seed: route_seed(cfg.seed, index),
+        seed: route_seed(cfg.seed, &entry.name),
         protocol: cfg.protocol.clone(),
     };
     World::new(map, setup).map_err(|e| err(e.to_string()))
@@ -165,8 +168,8 @@ impl TickObserver for () {
 }
 
 /// Runs one route with expert drivers until every vehicle has finished.
-pub fn run_route(map: Arc<Map>, entry: &RouteEntry, index: usize, cfg: &EpisodeConfig, observer: &mut dyn TickObserver) -> Result<RouteResult, EpisodeError> {
-    let mut world = build_world(map, entry, index, cfg)?;
+pub fn run_route(map: Arc<Map>, entry: &RouteEntry, cfg: &EpisodeConfig, observer: &mut dyn TickObserver) -> Result<RouteResult, EpisodeError> {
+    let mut world = build_world(map, entry, cfg)?;
     // Scenarios may retime signals: the world's copy of the map is the one to drive by.
     let map = world.map.clone();
     let mut experts: Vec<Expert> = (0..world.cavs.len()).map(|_| Expert::new(cfg.driver)).collect();
@@ -244,7 +247,7 @@ pub fn run_suite(map: Arc<Map>, suite: &Suite, cfg: &EpisodeConfig, jobs: usize,
                     if i >= n {
                         break;
                     }
-                    let r = run_route(map.clone(), &suite.routes[i], i, cfg, &mut ());
+                    let r = run_route(map.clone(), &suite.routes[i], cfg, &mut ());
                     if let Ok(mut slot) = results[i].lock() {
                         *slot = Some(r);
                     }

@@ -53,6 +53,21 @@ pub struct SimArgs {
     /// Routes run in parallel (default: the number of cores).
     #[arg(long)]
     pub jobs: Option<usize>,
+    /// Only these routes of the suite (comma-separated names).
+    #[arg(long, value_delimiter = ',', value_name = "NAMES")]
+    pub route: Vec<String>,
+    /// Background vehicles.
+    #[arg(long, default_value_t = 60)]
+    pub traffic_vehicles: usize,
+    /// Background pedestrians.
+    #[arg(long, default_value_t = 60)]
+    pub traffic_pedestrians: usize,
+    /// Background cyclists.
+    #[arg(long, default_value_t = 60)]
+    pub traffic_cyclists: usize,
+    /// Share of pedestrians and cyclists that jaywalk and cross on red.
+    #[arg(long, default_value_t = 0.5)]
+    pub rule_breakers: f64,
     /// Sensor drivers also get the other vehicles' detections of the same tick (ideal
     /// perception sharing in one process; `laco run` does it over a real channel).
     #[arg(long)]
@@ -78,7 +93,18 @@ pub fn run(args: SimArgs) -> Result<ExitCode> {
         Some(p) => p.display().to_string(),
         None => args.suite.clone(),
     };
-    let suite = Suite::load(&source, &map)?;
+    let mut suite = Suite::load(&source, &map)?;
+    if !args.route.is_empty() {
+        for name in &args.route {
+            if !suite.routes.iter().any(|r| &r.name == name) {
+                bail!("--route: suite `{}` has no route `{name}`", suite.name);
+            }
+        }
+        suite.routes.retain(|r| args.route.contains(&r.name));
+    }
+    if !(0.0..=1.0).contains(&args.rule_breakers) {
+        bail!("--rule-breakers must be a share in [0, 1], got {}", args.rule_breakers);
+    }
     let cfg = EpisodeConfig {
         driver: args.driver,
         rig,
@@ -86,15 +112,21 @@ pub fn run(args: SimArgs) -> Result<ExitCode> {
         seed: args.seed,
         protocol: ScoringProtocol::preset(args.preset),
         share_perception: args.share_perception,
+        density: laco_sim::world::Density {
+            vehicles: args.traffic_vehicles,
+            pedestrians: args.traffic_pedestrians,
+            cyclists: args.traffic_cyclists,
+            rule_breaker_share: args.rule_breakers,
+        },
         ..EpisodeConfig::default()
     };
     let result = match &args.render {
         Some(dir) => {
             std::fs::create_dir_all(dir).with_context(|| format!("--render: cannot create {}", dir.display()))?;
             let mut routes = Vec::new();
-            for (i, r) in suite.routes.iter().enumerate() {
+            for r in &suite.routes {
                 let mut obs = Renderer { dir: dir.clone(), route: r.name.clone(), every: args.render_every.max(1), rig: cfg.rig.clone(), events: 0, error: None };
-                routes.push(run_route(map.clone(), r, i, &cfg, &mut obs)?);
+                routes.push(run_route(map.clone(), r, &cfg, &mut obs)?);
                 if let Some(e) = obs.error {
                     bail!("--render: {e}");
                 }
