@@ -13,8 +13,8 @@ use crate::sensors::RigSpec;
 use crate::suite::{RouteEntry, Suite};
 use crate::world::{Density, Timing, World, WorldSetup};
 
-/// How to run an episode.
-#[derive(Clone, Debug)]
+/// How to run an episode (also what a multi-process run hands to its processes).
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct EpisodeConfig {
     pub driver: DriverKind,
     pub rig: RigSpec,
@@ -25,6 +25,7 @@ pub struct EpisodeConfig {
     pub protocol: ScoringProtocol,
     /// Sensor drivers also receive the other vehicles' detections of the same tick
     /// (ideal perception sharing, no channel): an in-process reference for late fusion.
+    #[serde(default)]
     pub share_perception: bool,
 }
 
