@@ -2,13 +2,56 @@
 
 use std::process::ExitCode;
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 
 
 #[derive(clap::Subcommand, Debug)]
 pub enum BenchCommand {
     /// Headless simulator ticks per second (default density, 2 CAVs with front cameras).
     Sim(SimBenchArgs),
+    /// Payload delivery between two processes: iceoryx2 zero-copy against a Unix socket and TCP loopback.
+    Throughput(ThroughputArgs),
+    /// The peer process of `bench throughput` (started by it, not by hand).
+    #[command(hide = true)]
+    ThroughputPeer(ThroughputPeerArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ThroughputArgs {
+    /// Payload sizes, comma-separated, in B, KiB or MiB.
+    #[arg(long, value_parser = parse_sizes, default_value = "1KiB,64KiB,1MiB,8MiB,16MiB")]
+    pub sizes: Sizes,
+    /// Measured iterations per size (default: 512 MiB worth, between 100 and 2000).
+    #[arg(long)]
+    pub iters: Option<usize>,
+    /// Rewrite every payload byte before each send (default: each buffer once, then only the checked bytes).
+    #[arg(long)]
+    pub write_payload: bool,
+    /// Print {"results": [{"transport", "bytes", "p50_us", "p99_us", "mib_per_s", ...}]} as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ThroughputPeerArgs {
+    #[arg(long, value_parser = laco_bus::RunId::parse)]
+    pub run_id: laco_bus::RunId,
+    #[arg(long, value_parser = parse_transport)]
+    pub transport: laco_bus::bench::Transport,
+    #[arg(long)]
+    pub connect: Option<String>,
+}
+
+/// A list of payload sizes in bytes.
+#[derive(Debug, Clone)]
+pub struct Sizes(pub Vec<usize>);
+
+fn parse_sizes(s: &str) -> Result<Sizes, String> {
+    laco_bus::bench::parse_sizes(s).map(Sizes)
+}
+
+fn parse_transport(s: &str) -> Result<laco_bus::bench::Transport, String> {
+    s.parse()
 }
 
 #[derive(clap::Args, Debug)]
@@ -25,6 +68,23 @@ pub struct SimBenchArgs {
 
 pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
     match cmd {
+        BenchCommand::Throughput(a) => {
+            use laco_bus::bench::{BenchOptions, PeerCommand, run_bench};
+            if a.iters == Some(0) {
+                bail!("--iters must be at least 1");
+            }
+            let program = std::env::current_exe().context("finding the laco executable to start the benchmark peer")?;
+            let peer = PeerCommand { program, args: vec!["bench".into(), "throughput-peer".into()] };
+            let opts = BenchOptions { sizes: a.sizes.0, iters: a.iters, write_payload: a.write_payload, ..BenchOptions::new(peer) };
+            let report = run_bench(&opts)?;
+            let text = if a.json { serde_json::to_string_pretty(&report)? + "\n" } else { report.table() };
+            super::sim::emit(&text)
+        }
+        BenchCommand::ThroughputPeer(a) => {
+            let args = laco_bus::bench::PeerArgs { run_id: a.run_id, transport: a.transport, connect: a.connect };
+            laco_bus::bench::run_peer(&args)?;
+            Ok(ExitCode::SUCCESS)
+        }
         BenchCommand::Sim(a) => {
             if a.ticks == 0 {
                 bail!("--ticks must be at least 1");

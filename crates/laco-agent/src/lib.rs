@@ -1,0 +1,4 @@
+//! laco-agent: the vehicle agent process. It receives its observation and the delivered
+//! V2V payloads, fuses what arrived, decides, and publishes its control and its own payload.
+
+pub mod late_fusion;

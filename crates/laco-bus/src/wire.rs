@@ -1,0 +1,184 @@
+//! The runtime's messages, named by direction, and the versioned V2V payload format.
+//!
+//! | service | from → to | header | body |
+//! |---|---|---|---|
+//! | `sim/obs/<v>` | sim → agent v | [`ObsHeader`] | the observation, encoded by the sender |
+//! | `agent/ctrl/<v>` | agent v → sim | [`ControlMsg`] | empty |
+//! | `sim/truth` | sim → orchestrator | [`TruthHeader`] | empty |
+//! | `orch/deliver/<v>` | orchestrator → agent v | [`PermitHeader`] | empty |
+//! | `orch/sim` | orchestrator → sim | [`VehicleEndHeader`] | empty |
+//! | `v2v/out/<v>` | agent v → other agents, orchestrator | [`PayloadHeader`] | the payload |
+//!
+//! Every header is `#[repr(C)]` with a fixed type name; every field that came from another
+//! process is checked by its reader before use.
+
+use crate::ZeroCopySend;
+
+/// Most connected vehicles a run may have (fixed-size arrays in the headers).
+pub const MAX_VEHICLES: usize = 32;
+/// Most delivery decisions one permit carries.
+pub const MAX_PERMITS: usize = 128;
+/// Most flipped byte offsets one delivery decision carries.
+pub const MAX_FLIPS: usize = 8;
+
+pub mod service {
+    //! Service names under a run's prefix.
+    pub fn obs(v: u32) -> String {
+        format!("laco/sim/obs/{v}")
+    }
+    pub fn ctrl(v: u32) -> String {
+        format!("laco/agent/ctrl/{v}")
+    }
+    pub const TRUTH: &str = "laco/sim/truth";
+    pub const ORCH_TO_SIM: &str = "laco/orch/sim";
+    pub fn deliver(v: u32) -> String {
+        format!("laco/orch/deliver/{v}")
+    }
+    pub fn v2v(v: u32) -> String {
+        format!("laco/v2v/out/{v}")
+    }
+}
+
+/// An observation for one vehicle and tick.
+#[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("laco::ObsHeader/1")]
+pub struct ObsHeader {
+    pub tick: u64,
+    pub time_s: f64,
+    pub vehicle: u32,
+    /// 1 while the vehicle drives its route, 0 once its route has ended.
+    pub active: u32,
+    pub body_len: u64,
+}
+
+/// A control decision (CARLA convention: steer in [-1, 1], positive right).
+#[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("laco::ControlMsg/1")]
+pub struct ControlMsg {
+    pub tick: u64,
+    pub vehicle: u32,
+    /// 1 if a V2V payload was published for this tick.
+    pub sent_payload: u32,
+    pub steer: f64,
+    pub throttle: f64,
+    pub brake: f64,
+    /// Time the agent took to decide, nanoseconds.
+    pub decide_ns: u64,
+}
+
+/// One connected vehicle in the ground truth of a tick.
+#[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+pub struct TruthEntry {
+    pub x: f64,
+    pub y: f64,
+    pub yaw: f64,
+    pub speed: f64,
+    /// 1 while driving its route.
+    pub active: u32,
+    pub _pad: u32,
+}
+
+/// The ground truth the orchestrator needs: where every connected vehicle is.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("laco::TruthHeader/1")]
+pub struct TruthHeader {
+    pub tick: u64,
+    pub time_s: f64,
+    /// 1 once every vehicle has finished (the run is over).
+    pub done: u32,
+    pub vehicles: u32,
+    pub entries: [TruthEntry; MAX_VEHICLES],
+}
+
+impl Default for TruthHeader {
+    fn default() -> Self {
+        Self { tick: 0, time_s: 0.0, done: 0, vehicles: 0, entries: [TruthEntry::default(); MAX_VEHICLES] }
+    }
+}
+
+/// What a receiver does with one message.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum PermitKind {
+    /// Consume it this tick.
+    Deliver = 0,
+    /// It will never be delivered (lost, out of range, expired): release it.
+    Discard = 1,
+    /// Consume it with `flips` bytes flipped (corrupted in transit).
+    DeliverFlipped = 2,
+    /// Consume only its first `param` bytes (truncated in transit).
+    DeliverTruncated = 3,
+}
+
+impl PermitKind {
+    pub fn from_u32(v: u32) -> Option<PermitKind> {
+        match v {
+            0 => Some(PermitKind::Deliver),
+            1 => Some(PermitKind::Discard),
+            2 => Some(PermitKind::DeliverFlipped),
+            3 => Some(PermitKind::DeliverTruncated),
+            _ => None,
+        }
+    }
+}
+
+/// The orchestrator's decision on one message for one receiver.
+#[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+pub struct PermitEntry {
+    pub sender: u32,
+    /// A [`PermitKind`].
+    pub kind: u32,
+    pub seq: u64,
+    /// Truncated length, or the number of flips used.
+    pub param: u64,
+    /// Simulated delay of the delivery, nanoseconds.
+    pub delay_ns: u64,
+    pub flips: [u64; MAX_FLIPS],
+}
+
+/// Which messages a receiver may consume at a tick.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("laco::PermitHeader/1")]
+pub struct PermitHeader {
+    pub tick: u64,
+    pub vehicle: u32,
+    pub count: u32,
+    pub entries: [PermitEntry; MAX_PERMITS],
+}
+
+impl Default for PermitHeader {
+    fn default() -> Self {
+        Self { tick: 0, vehicle: 0, count: 0, entries: [PermitEntry::default(); MAX_PERMITS] }
+    }
+}
+
+/// Why the orchestrator ended a vehicle's route.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum VehicleEnd {
+    AgentCrashed = 1,
+    CommTimeout = 2,
+}
+
+/// Orchestrator → sim: vehicles whose agents are gone.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("laco::VehicleEndHeader/1")]
+pub struct VehicleEndHeader {
+    pub count: u32,
+    pub _pad: u32,
+    /// (vehicle, reason as [`VehicleEnd`]) pairs.
+    pub ended: [[u32; 2]; MAX_VEHICLES],
+}
+
+impl Default for VehicleEndHeader {
+    fn default() -> Self {
+        Self { count: 0, _pad: 0, ended: [[0; 2]; MAX_VEHICLES] }
+    }
+}
