@@ -111,7 +111,7 @@ fn a_peer_killed_mid_run_is_an_error_and_leaves_no_files() {
     use std::time::{Duration, Instant};
     for transport in ["iceoryx2", "uds"] {
         let bench = laco()
-            .args(["bench", "throughput", "--sizes", "1KiB", "--iters", "1000000", "--json"])
+            .args(["bench", "throughput", "--sizes", "1KiB", "--iters", "1000000", "--transports", transport, "--json"])
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::piped())
             .spawn()

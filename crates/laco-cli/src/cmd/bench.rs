@@ -24,6 +24,9 @@ pub struct ThroughputArgs {
     /// Measured iterations per size (default: 512 MiB worth, between 100 and 2000).
     #[arg(long)]
     pub iters: Option<usize>,
+    /// Transports to measure (default: iceoryx2,uds,tcp).
+    #[arg(long, value_delimiter = ',', value_parser = parse_transport)]
+    pub transports: Vec<laco_bus::bench::Transport>,
     /// Rewrite every payload byte before each send (default: each buffer once, then only the checked bytes).
     #[arg(long)]
     pub write_payload: bool,
@@ -75,7 +78,10 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
             }
             let program = std::env::current_exe().context("finding the laco executable to start the benchmark peer")?;
             let peer = PeerCommand { program, args: vec!["bench".into(), "throughput-peer".into()] };
-            let opts = BenchOptions { sizes: a.sizes.0, iters: a.iters, write_payload: a.write_payload, ..BenchOptions::new(peer) };
+            let mut opts = BenchOptions { sizes: a.sizes.0, iters: a.iters, write_payload: a.write_payload, ..BenchOptions::new(peer) };
+            if !a.transports.is_empty() {
+                opts.transports = a.transports;
+            }
             let report = run_bench(&opts)?;
             let text = if a.json { serde_json::to_string_pretty(&report)? + "\n" } else { report.table() };
             super::sim::emit(&text)
