@@ -2,3 +2,4 @@
 //! V2V payloads, fuses what arrived, decides, and publishes its control and its own payload.
 
 pub mod late_fusion;
+pub mod process;

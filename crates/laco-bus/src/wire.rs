@@ -66,6 +66,11 @@ pub struct ControlMsg {
     pub brake: f64,
     /// Time the agent took to decide, nanoseconds.
     pub decide_ns: u64,
+    /// Payloads addressed to this vehicle so far: accepted, rejected as corrupt, permitted but
+    /// missing (never held: its buffer overflowed).
+    pub accepted: u64,
+    pub rejected: u64,
+    pub missing: u64,
 }
 
 /// One connected vehicle in the ground truth of a tick.

@@ -13,8 +13,13 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run connected vehicles as separate processes over iceoryx2 with a V2V channel, and score them.
+    Run(cmd::run::RunArgs),
     /// Run a route suite in one process with expert drivers and score every vehicle.
     Sim(cmd::sim::SimArgs),
+    /// A vehicle's agent process (started by `laco run`).
+    #[command(hide = true)]
+    Agent(cmd::run::AgentArgs),
     /// Score episode summaries with the paper's protocol (or a CARLA preset).
     Score(cmd::score::ScoreArgs),
     /// Benchmarks.
@@ -26,7 +31,9 @@ fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     init_logging();
     let result = match cli.command {
+        Command::Run(args) => cmd::run::run(args),
         Command::Sim(args) => cmd::sim::run(args),
+        Command::Agent(args) => cmd::run::agent(args),
         Command::Score(args) => cmd::score::run(args),
         Command::Bench(cmd) => cmd::bench::run(cmd),
     };

@@ -29,7 +29,7 @@ pub const COLLISION_DEDUP_S: f64 = 5.0;
 pub const COMPLETION_MARGIN_M: f64 = 1.0;
 
 /// One recorded infraction.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct InfractionEvent {
     pub kind: InfractionKind,
     pub time_s: f64,

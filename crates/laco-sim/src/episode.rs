@@ -45,7 +45,7 @@ impl Default for EpisodeConfig {
 }
 
 /// One vehicle's result on one route.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct VehicleResult {
     pub id: u32,
     pub ds: f64,
@@ -62,7 +62,7 @@ pub struct VehicleResult {
 }
 
 /// One route's result.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct RouteResult {
     pub route: String,
     pub hidden_hazard: bool,
@@ -72,7 +72,7 @@ pub struct RouteResult {
 }
 
 /// Means per vehicle id (the paper's V0 / V1 columns).
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct VehicleMean {
     pub id: u32,
     pub ds: f64,

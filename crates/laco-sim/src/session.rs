@@ -50,6 +50,13 @@ impl Session {
         Ok(Arc::new(map))
     }
 
+    /// The map as the episode's world uses it (scenarios may retime signals): what a driver
+    /// in another process must drive by to agree with the simulator.
+    pub fn driving_map(&self) -> Result<Arc<Map>, String> {
+        let world = crate::episode::build_world(self.load_map()?, &self.route, &self.episode).map_err(|e| e.to_string())?;
+        Ok(world.map.clone())
+    }
+
     /// The planned routes of every vehicle (the agents need their own).
     pub fn routes(&self, map: &Map) -> Result<Vec<Route>, String> {
         Suite::plan_vehicles(map, &self.route, self.episode.vehicles)

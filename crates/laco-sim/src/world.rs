@@ -319,6 +319,17 @@ impl World {
         self.refresh();
     }
 
+    /// Ends connected vehicle `i`'s route from outside (its agent crashed or timed out):
+    /// it leaves the world and is scored with what it achieved.
+    pub fn end_vehicle(&mut self, i: usize, termination: crate::scoring::Termination) {
+        let Some(cav) = self.cavs.get_mut(i) else { return };
+        if cav.active() {
+            cav.criteria.end(Some(termination), self.time);
+            self.physics.set_enabled(cav.collider, false);
+            self.refresh();
+        }
+    }
+
     /// Keeps background traffic away from a place (scenario sites).
     pub fn keep_clear(&mut self, p: Vec2, radius: f64) {
         self.keep_clear.push((p, radius));

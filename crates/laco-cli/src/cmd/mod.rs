@@ -1,5 +1,6 @@
 //! One module per subcommand.
 
 pub mod bench;
+pub mod run;
 pub mod score;
 pub mod sim;

@@ -68,6 +68,13 @@ pub struct SimArgs {
     /// Share of pedestrians and cyclists that jaywalk and cross on red.
     #[arg(long, default_value_t = 0.5)]
     pub rule_breakers: f64,
+    /// Serve as the simulator process of a `laco run` (internal).
+    #[arg(long, hide = true, requires_all = ["run_id", "session"])]
+    pub serve: bool,
+    #[arg(long, hide = true)]
+    pub run_id: Option<String>,
+    #[arg(long, hide = true)]
+    pub session: Option<PathBuf>,
     /// Sensor drivers also get the other vehicles' detections of the same tick (ideal
     /// perception sharing in one process; `laco run` does it over a real channel).
     #[arg(long)]
@@ -83,6 +90,11 @@ pub fn load_map(path: Option<&PathBuf>) -> Result<Arc<Map>> {
 }
 
 pub fn run(args: SimArgs) -> Result<ExitCode> {
+    if args.serve {
+        let (Some(run_id), Some(session)) = (&args.run_id, &args.session) else { bail!("--serve needs --run-id and --session") };
+        laco_orch::sim_server::serve(session, run_id)?;
+        return Ok(ExitCode::SUCCESS);
+    }
     if args.vehicles == 0 || args.vehicles > 32 {
         bail!("--vehicles must be 1 to 32, got {}", args.vehicles);
     }

@@ -84,9 +84,9 @@ pub enum Phase {
 }
 
 /// What became of a scenario in an episode (reported with the route's results).
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ScenarioOutcome {
-    pub kind: &'static str,
+    pub kind: String,
     pub vehicle: usize,
     /// Simulation time the hazard started, if it did.
     pub triggered_at_s: Option<f64>,
@@ -142,7 +142,7 @@ impl ScenarioInstance {
     }
 
     pub fn outcome(&self) -> ScenarioOutcome {
-        ScenarioOutcome { kind: self.spec.kind_name(), vehicle: self.vehicle, triggered_at_s: self.triggered_at }
+        ScenarioOutcome { kind: self.spec.kind_name().to_string(), vehicle: self.vehicle, triggered_at_s: self.triggered_at }
     }
 }
 

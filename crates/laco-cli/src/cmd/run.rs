@@ -1,0 +1,221 @@
+//! `laco run`: the orchestrator of a multi-process run, and `laco agent`, its vehicle processes.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{Context, Result, bail};
+use laco_bus::payload::CommMode;
+use laco_orch::channel::Latency;
+use laco_orch::profile::{ChannelOverrides, Faults, assemble, load_channel, load_faults};
+use laco_orch::run::{RunOptions, RunReport, run_route};
+use laco_sim::episode::EpisodeConfig;
+use laco_sim::expert::DriverKind;
+use laco_sim::scoring::{ScoringPreset, ScoringProtocol};
+use laco_sim::sensors::RigSpec;
+use laco_sim::suite::Suite;
+
+use super::sim::{Progress, emit, load_map};
+
+/// Arguments of `laco run`.
+#[derive(clap::Args, Debug)]
+pub struct RunArgs {
+    /// A scenario: a suite .toml file, or the name of a route of the full suite (e.g. r03).
+    #[arg(long, value_name = "FILE|NAME", conflicts_with = "suite")]
+    pub scenario: Option<String>,
+    /// A route suite: full, quick, smoke, or a suite file (default: the smoke suite's route).
+    #[arg(long)]
+    pub suite: Option<String>,
+    /// Connected vehicles per route.
+    #[arg(long, default_value_t = 2)]
+    pub vehicles: usize,
+    /// Communication mode: noncollab, perception (the modes of the model come with it).
+    #[arg(long, default_value = "perception")]
+    pub comm: CommMode,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Channel profile: default, urban, or a profile file.
+    #[arg(long, default_value = "default", value_name = "NAME|FILE")]
+    pub channel: String,
+    /// Communication range, metres (overrides the profile).
+    #[arg(long, value_name = "M")]
+    pub range_m: Option<f64>,
+    /// Latency: none, 100ms, fixed:100, uniform:50-150, normal:100,20, measured.
+    #[arg(long, value_name = "SPEC")]
+    pub latency: Option<Latency>,
+    /// Independent loss probability (overrides the profile's loss model).
+    #[arg(long, value_name = "P")]
+    pub drop: Option<f64>,
+    /// Per-sender bandwidth, Mbit/s: payload size becomes delay.
+    #[arg(long, value_name = "B")]
+    pub bandwidth_mbps: Option<f64>,
+    /// Fault file: process faults (kill, hang), outages, corruption.
+    #[arg(long, value_name = "FILE")]
+    pub faults: Option<PathBuf>,
+    /// Seconds without a control before a vehicle's route ends (communication timeout).
+    #[arg(long, default_value_t = 60.0)]
+    pub comm_timeout_s: f64,
+    /// Largest V2V payload, bytes.
+    #[arg(long, default_value_t = 1 << 20)]
+    pub max_payload_bytes: usize,
+    /// Only these routes (comma-separated names).
+    #[arg(long, value_delimiter = ',', value_name = "NAMES")]
+    pub route: Vec<String>,
+    #[arg(long, value_name = "FILE")]
+    pub map: Option<PathBuf>,
+    #[arg(long, default_value = "paper")]
+    pub preset: ScoringPreset,
+    /// Write run.json, config.json and V*/results.json (leaderboard layout) into DIR.
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Print the run's results as one JSON document.
+    #[arg(long)]
+    pub json: bool,
+    /// Leave wall-clock measurements out (payload generation times, wall time, process ids):
+    /// the same seed then prints byte-identical results. Not with a measured latency.
+    #[arg(long)]
+    pub deterministic: bool,
+}
+
+fn options(args: &RunArgs) -> Result<(RunOptions, Suite)> {
+    if args.vehicles == 0 || args.vehicles > laco_bus::wire::MAX_VEHICLES {
+        bail!("--vehicles must be 1 to {}, got {}", laco_bus::wire::MAX_VEHICLES, args.vehicles);
+    }
+    if !matches!(args.comm, CommMode::Noncollab | CommMode::Perception) {
+        bail!("--comm {}: this mode needs the driving model, which is not built yet (available: noncollab, perception)", args.comm);
+    }
+    if !(args.comm_timeout_s.is_finite() && args.comm_timeout_s > 0.0) {
+        bail!("--comm-timeout-s must be positive");
+    }
+    let map = load_map(args.map.as_ref())?;
+    let mut suite = match (&args.scenario, &args.suite) {
+        (Some(s), _) if s.ends_with(".toml") || std::path::Path::new(s).exists() => Suite::load(s, &map)?,
+        (Some(name), _) => {
+            let mut full = Suite::load("full", &map)?;
+            full.routes.retain(|r| &r.name == name);
+            if full.routes.is_empty() {
+                bail!("--scenario: `{name}` is neither a file nor a route of the full suite");
+            }
+            full
+        }
+        (None, Some(s)) => Suite::load(s, &map)?,
+        (None, None) => Suite::load("smoke", &map)?,
+    };
+    if !args.route.is_empty() {
+        for name in &args.route {
+            if !suite.routes.iter().any(|r| &r.name == name) {
+                bail!("--route: suite `{}` has no route `{name}`", suite.name);
+            }
+        }
+        suite.routes.retain(|r| args.route.contains(&r.name));
+    }
+    for r in &suite.routes {
+        Suite::plan_vehicles(&map, r, args.vehicles).map_err(|e| anyhow::anyhow!("route `{}`: {e}", r.name))?;
+    }
+    let profile = load_channel(&args.channel)?;
+    let faults = match &args.faults {
+        Some(p) => load_faults(p, args.vehicles)?,
+        None => Faults::default(),
+    };
+    let overrides = ChannelOverrides { range_m: args.range_m, latency: args.latency, drop: args.drop, bandwidth_mbps: args.bandwidth_mbps };
+    let channel = assemble(profile, &faults, &overrides).map_err(anyhow::Error::msg)?;
+    if args.deterministic && !channel.is_deterministic() {
+        bail!("--deterministic: a measured latency depends on the wall clock; choose another latency model");
+    }
+    let work_dir = match &args.out {
+        Some(d) => d.join("processes"),
+        None => std::env::temp_dir().join("laco-runs"),
+    };
+    let opts = RunOptions {
+        episode: EpisodeConfig {
+            driver: DriverKind::Sensor,
+            rig: RigSpec::front(),
+            vehicles: args.vehicles,
+            seed: args.seed,
+            protocol: ScoringProtocol::preset(args.preset),
+            ..EpisodeConfig::default()
+        },
+        comm: args.comm,
+        channel,
+        faults,
+        map: args.map.clone(),
+        comm_timeout_s: args.comm_timeout_s,
+        max_payload_bytes: args.max_payload_bytes.max(1024),
+        work_dir,
+        deterministic: args.deterministic,
+        program: std::env::current_exe().context("finding the laco binary to spawn")?,
+    };
+    Ok((opts, suite))
+}
+
+pub fn run(args: RunArgs) -> Result<ExitCode> {
+    let (opts, suite) = options(&args)?;
+    let progress = Progress::new(suite.routes.len() as u64, "routes");
+    let mut routes = Vec::new();
+    for (k, r) in suite.routes.iter().enumerate() {
+        routes.push(run_route(&opts, r).with_context(|| format!("route `{}`", r.name))?);
+        progress.set(k as u64 + 1, suite.routes.len() as u64);
+    }
+    progress.finish();
+    let run_id = routes.first().map(|r| r.run_id.clone()).unwrap_or_default();
+    let report = RunReport::new(run_id, &opts, routes);
+    if let Some(dir) = &args.out {
+        laco_orch::results::write_out(dir, &report, &opts)?;
+    }
+    let text = if args.json { serde_json::to_string_pretty(&report)? + "\n" } else { table(&report) };
+    emit(&text)
+}
+
+fn table(r: &RunReport) -> String {
+    use std::fmt::Write;
+    let mut o = String::new();
+    let _ = writeln!(o, "run {}  comm {}  seed {}  deterministic {}", r.run_id, r.comm, r.seed, r.deterministic);
+    let _ = writeln!(
+        o,
+        "{:<8} {:>3} {:>7} {:>7} {:>6}  {:<14} {:>5} {:>5} {:>5} {:>5} {:>5} {:>8} {:>8}",
+        "route", "V", "DS", "RC", "IS", "termination", "sent", "deliv", "lost", "range", "bad", "lat ms", "bytes"
+    );
+    for route in &r.routes {
+        for v in &route.vehicles {
+            let c = &v.comm;
+            let _ = writeln!(
+                o,
+                "{:<8} {:>3} {:>7.2} {:>7.2} {:>6.3}  {:<14} {:>5} {:>5} {:>5} {:>5} {:>5} {:>8.2} {:>8.0}",
+                route.route,
+                format!("V{}", v.result.id),
+                v.result.ds,
+                v.result.rc,
+                v.result.is,
+                v.result.termination.key(),
+                c.sent,
+                c.delivered,
+                c.lost,
+                c.out_of_range,
+                c.rejected_corrupt,
+                c.mean_latency_ms,
+                c.mean_payload_bytes
+            );
+        }
+    }
+    let _ = writeln!(o, "mean: DS {:.2}  RC {:.2}  IS {:.3}", r.mean.ds, r.mean.rc, r.mean.is);
+    for v in &r.per_vehicle {
+        let _ = writeln!(o, "  V{}: DS {:.2}  RC {:.2}  IS {:.3}", v.id, v.ds, v.rc, v.is);
+    }
+    o
+}
+
+/// Arguments of `laco agent` (a child of `laco run`).
+#[derive(clap::Args, Debug)]
+pub struct AgentArgs {
+    #[arg(long)]
+    pub vehicle: u32,
+    #[arg(long)]
+    pub run_id: String,
+    #[arg(long)]
+    pub session: PathBuf,
+}
+
+pub fn agent(args: AgentArgs) -> Result<ExitCode> {
+    let counts = laco_agent::process::run_agent(&args.session, &args.run_id, args.vehicle)?;
+    tracing::info!(vehicle = args.vehicle, ?counts, "route ended");
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,16 @@
+//! Errors of a run.
+
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// Configuration or input that cannot work; named before any process starts where possible.
+    #[error("{0}")]
+    Setup(String),
+    #[error(transparent)]
+    Bus(#[from] laco_bus::BusError),
+    #[error("{what}: {source}")]
+    Io { what: String, source: std::io::Error },
+    #[error("interrupted")]
+    Interrupted,
+    #[error("the simulator process failed: {0}")]
+    Simulator(String),
+}

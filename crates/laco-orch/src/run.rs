@@ -1,0 +1,446 @@
+//! The orchestrator (`laco run`): for each route it creates the run's iceoryx2 services,
+//! spawns `laco sim --serve` and one `laco agent` per vehicle from the same binary, enforces
+//! the V2V channel from payload headers alone (publishing delivery permits), injects process
+//! faults, watches for dead agents, and collects the scored results. Every child is reaped
+//! and the run's shared-memory files removed however the route ends.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+
+use laco_bus::payload::{CommMode, PayloadHeader};
+use laco_bus::wire::{
+    ControlMsg, MAX_FLIPS, MAX_PERMITS, MAX_VEHICLES, ObsHeader, PermitEntry, PermitHeader, PermitKind, TruthEntry, TruthHeader, VehicleEnd,
+    VehicleEndHeader, service,
+};
+use laco_bus::{Run, RunGuard, SliceChannel, SliceChannelConfig, WaitOutcome, Waiter};
+use laco_sim::episode::{EpisodeConfig, RouteResult, VehicleMean};
+use laco_sim::scoring::{MeanScore, RouteScore, mean_scores};
+use laco_sim::session::Session;
+use laco_sim::suite::RouteEntry;
+
+use crate::channel::{Channel, ChannelConfig, ChannelStats, Damage, Fate, MessageInfo, StatsBuilder};
+use crate::error::RunError;
+use crate::profile::{Faults, ProcessFaultKind};
+
+/// Everything a run needs, validated by the caller before any process starts.
+#[derive(Clone, Debug, Serialize)]
+pub struct RunOptions {
+    pub episode: EpisodeConfig,
+    pub comm: CommMode,
+    pub channel: ChannelConfig,
+    pub faults: Faults,
+    pub map: Option<PathBuf>,
+    pub comm_timeout_s: f64,
+    pub max_payload_bytes: usize,
+    /// Where run directories (sessions, logs, results) go.
+    pub work_dir: PathBuf,
+    /// Leave wall-clock measurements (payload generation times, wall time, the run's process
+    /// id) out of the results, so the same seed and configuration give byte-identical output.
+    pub deterministic: bool,
+    /// The binary to spawn children from (normally `std::env::current_exe()`).
+    #[serde(skip)]
+    pub program: PathBuf,
+}
+
+/// One vehicle's result on one route, with what the channel did to its messages.
+#[derive(Clone, Debug, Serialize)]
+pub struct VehicleRun {
+    #[serde(flatten)]
+    pub result: laco_sim::episode::VehicleResult,
+    pub comm: ChannelStats,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct RouteRun {
+    pub route: String,
+    pub hidden_hazard: bool,
+    pub vehicles: Vec<VehicleRun>,
+    pub scenarios: Vec<laco_sim::scenario::ScenarioOutcome>,
+    pub run_id: String,
+    pub wall_s: f64,
+    pub ticks: u64,
+}
+
+/// A whole run.
+#[derive(Clone, Debug, Serialize)]
+pub struct RunReport {
+    pub run_id: String,
+    pub seed: u64,
+    pub comm: CommMode,
+    /// Same seed and configuration give byte-identical results (false with a measured latency).
+    pub deterministic: bool,
+    pub routes: Vec<RouteRun>,
+    pub mean: MeanScore,
+    pub per_vehicle: Vec<VehicleMean>,
+}
+
+impl RunReport {
+    pub fn new(run_id: String, opts: &RunOptions, mut routes: Vec<RouteRun>) -> Self {
+        let run_id = if opts.deterministic {
+            for r in &mut routes {
+                r.run_id = String::new();
+                r.wall_s = 0.0;
+            }
+            deterministic_id(opts)
+        } else {
+            run_id
+        };
+        let score = |v: &VehicleRun| RouteScore { rc: v.result.rc, is: v.result.is, ds: v.result.ds, success: v.result.success };
+        let all: Vec<RouteScore> = routes.iter().flat_map(|r| r.vehicles.iter().map(score)).collect();
+        let per_vehicle = (0..opts.episode.vehicles as u32)
+            .map(|id| {
+                let s: Vec<RouteScore> = routes.iter().flat_map(|r| r.vehicles.iter().filter(|v| v.result.id == id).map(score)).collect();
+                let m = mean_scores(&s);
+                VehicleMean { id, ds: m.ds, rc: m.rc, is: m.is }
+            })
+            .collect();
+        Self {
+            run_id,
+            seed: opts.episode.seed,
+            comm: opts.comm,
+            deterministic: opts.deterministic && opts.channel.is_deterministic(),
+            mean: mean_scores(&all),
+            per_vehicle,
+            routes,
+        }
+    }
+}
+
+/// A run id that depends only on the configuration (for deterministic output).
+fn deterministic_id(opts: &RunOptions) -> String {
+    let text = serde_json::to_string(opts).unwrap_or_default();
+    let h = text.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
+    format!("laco_det_{h:016x}")
+}
+
+/// Children of one route; killed and reaped on drop, whatever happened.
+struct Children {
+    sim: Option<Child>,
+    agents: Vec<Option<Child>>,
+}
+
+impl Children {
+    fn kill_all(&mut self) {
+        for c in self.agents.iter_mut().chain(std::iter::once(&mut self.sim)).flatten() {
+            // SIGCONT first: a stopped (hung) child cannot die otherwise until continued.
+            unsafe {
+                libc::kill(c.id() as i32, libc::SIGCONT);
+            }
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+        self.sim = None;
+        for a in &mut self.agents {
+            *a = None;
+        }
+    }
+}
+
+impl Drop for Children {
+    fn drop(&mut self) {
+        self.kill_all();
+    }
+}
+
+fn spawn(program: &Path, args: &[String], log: &Path) -> Result<Child, RunError> {
+    let err = std::fs::File::create(log).map_err(|e| RunError::Io { what: format!("{}", log.display()), source: e })?;
+    Command::new(program)
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::from(err))
+        .spawn()
+        .map_err(|e| RunError::Io { what: format!("spawning {} {}", program.display(), args.join(" ")), source: e })
+}
+
+/// Samples a receiver may hold waiting for their permit: the channel's expiry in ticks, plus slack.
+pub fn max_held(channel: &ChannelConfig, tick_s: f64) -> usize {
+    (channel.expiry_s / tick_s).ceil() as usize + 2
+}
+
+/// Runs one route with its processes.
+pub fn run_route(opts: &RunOptions, entry: &RouteEntry) -> Result<RouteRun, RunError> {
+    let n = opts.episode.vehicles;
+    if n == 0 || n > MAX_VEHICLES {
+        return Err(RunError::Setup(format!("--vehicles must be 1 to {MAX_VEHICLES}")));
+    }
+    let tick_s = opts.episode.timing.tick_s();
+    let started = Instant::now();
+    let guard = RunGuard::generate()?;
+    let run: Run = guard.run().clone();
+    let run_id = run.id().to_string();
+    let node = run.node("orch")?;
+    let dir = opts.work_dir.join(&run_id);
+    std::fs::create_dir_all(&dir).map_err(|e| RunError::Io { what: format!("{}", dir.display()), source: e })?;
+
+    // Services, sized before anyone opens them.
+    let small = |subs: usize| SliceChannelConfig { max_slice_len: 1, max_subscribers: subs, subscriber_buffer: 4, ..SliceChannelConfig::default() };
+    let obs_cfg = SliceChannelConfig { max_slice_len: 4 << 20, max_subscribers: 1, ..SliceChannelConfig::default() };
+    let held = max_held(&opts.channel, tick_s);
+    let sends = opts.comm != CommMode::Noncollab;
+    let v2v_cfg = SliceChannelConfig {
+        max_slice_len: opts.max_payload_bytes,
+        max_subscribers: n.max(2),
+        subscriber_buffer: held + 2,
+        subscriber_max_borrowed: held + 2,
+        ..SliceChannelConfig::default()
+    };
+    let mut keep_obs = Vec::new();
+    let mut ctrl_subs = Vec::new();
+    let mut permit_pubs = Vec::new();
+    let mut v2v_subs = Vec::new();
+    let mut keep = Vec::new();
+    let mut keep_v2v = Vec::new();
+    for v in 0..n as u32 {
+        keep_obs.push(SliceChannel::<ObsHeader>::create(&node, &service::obs(v), &obs_cfg)?);
+        let ctrl = SliceChannel::<ControlMsg>::create(&node, &service::ctrl(v), &small(2))?;
+        ctrl_subs.push(ctrl.subscriber()?);
+        keep.push(ctrl);
+        let permits = SliceChannel::<PermitHeader>::create(&node, &service::deliver(v), &small(1))?;
+        permit_pubs.push(permits.publisher()?);
+        if sends {
+            let ch = SliceChannel::<PayloadHeader>::create(&node, &service::v2v(v), &v2v_cfg)?;
+            v2v_subs.push((v, ch.subscriber()?));
+            keep_v2v.push(ch);
+        }
+    }
+    let truth = SliceChannel::<TruthHeader>::create(&node, service::TRUTH, &small(1))?;
+    let truth_sub = truth.subscriber()?;
+    let to_sim = SliceChannel::<VehicleEndHeader>::create(&node, service::ORCH_TO_SIM, &small(1))?;
+    let to_sim_pub = to_sim.publisher()?;
+
+    // The session every child reads.
+    let session = Session {
+        run_id: run_id.clone(),
+        map: opts.map.clone(),
+        route: entry.clone(),
+        episode: opts.episode.clone(),
+        comm: opts.comm.name().to_string(),
+        comm_timeout_s: opts.comm_timeout_s,
+        max_payload_bytes: opts.max_payload_bytes,
+        max_held_payloads: held,
+        results: dir.join("sim_results.json"),
+    };
+    let session_path = dir.join("session.json");
+    session.save(&session_path).map_err(RunError::Setup)?;
+    let sp = session_path.display().to_string();
+    let mut children = Children { sim: None, agents: Vec::new() };
+    children.sim = Some(spawn(&opts.program, &["sim".into(), "--serve".into(), "--run-id".into(), run_id.clone(), "--session".into(), sp.clone()], &dir.join("sim.log"))?);
+    for v in 0..n {
+        let args = ["agent".into(), "--vehicle".into(), v.to_string(), "--run-id".into(), run_id.clone(), "--session".into(), sp.clone()];
+        children.agents.push(Some(spawn(&opts.program, &args, &dir.join(format!("agent{v}.log")))?));
+    }
+
+    let waiter = Waiter::new(&node)?;
+    let _t = waiter.attach(&truth_sub)?;
+    let mut channel = Channel::new(opts.channel.clone(), tick_s, opts.episode.seed ^ 0xc0ffee);
+    let mut history: BTreeMap<u64, [TruthEntry; MAX_VEHICLES]> = BTreeMap::new();
+    let mut schedule: Vec<Vec<(u64, PermitEntry)>> = vec![Vec::new(); n];
+    let mut stats: Vec<StatsBuilder> = vec![StatsBuilder::default(); n];
+    let mut counts: Vec<(u64, u64, u64)> = vec![(0, 0, 0); n];
+    let mut dead = vec![false; n];
+    let mut active = vec![true; n];
+    let mut faults_done = vec![false; opts.faults.processes.len()];
+    let mut last_tick = 0u64;
+    let mut finished = false;
+    while !finished {
+        match waiter.wait(Duration::from_millis(200))? {
+            WaitOutcome::Interrupted => return Err(RunError::Interrupted),
+            WaitOutcome::TimedOut | WaitOutcome::Ready => {}
+        }
+        // Dead children: an agent that exits while its vehicle drives has crashed.
+        let mut ended = VehicleEndHeader::default();
+        for (v, slot) in children.agents.iter_mut().enumerate() {
+            let Some(c) = slot else { continue };
+            if let Ok(Some(status)) = c.try_wait() {
+                *slot = None;
+                if active[v] && !dead[v] {
+                    tracing::warn!(vehicle = v, "agent exited while driving ({status})");
+                    dead[v] = true;
+                    ended.ended[ended.count as usize] = [v as u32, VehicleEnd::AgentCrashed as u32];
+                    ended.count += 1;
+                }
+            }
+        }
+        if ended.count > 0 {
+            to_sim_pub.publish(ended, &[])?;
+        }
+        if let Some(c) = &mut children.sim {
+            if let Ok(Some(status)) = c.try_wait() {
+                children.sim = None;
+                if !status.success() {
+                    let log = std::fs::read_to_string(dir.join("sim.log")).unwrap_or_default();
+                    return Err(RunError::Simulator(format!("{status}: {}", log.trim())));
+                }
+                break;
+            }
+        }
+        let mut truths = Vec::new();
+        truth_sub.drain(|s| truths.push(*s.header()))?;
+        for t in truths {
+            last_tick = t.tick;
+            history.insert(t.tick, t.entries);
+            while history.len() > held + 4 {
+                history.pop_first();
+            }
+            for v in 0..n {
+                active[v] = t.entries[v].active == 1 && !dead[v];
+            }
+            // Process faults due by now.
+            for (k, f) in opts.faults.processes.iter().enumerate() {
+                if faults_done[k] || t.time_s < f.at_s {
+                    continue;
+                }
+                faults_done[k] = true;
+                if let Some(Some(c)) = children.agents.get(f.vehicle as usize) {
+                    let sig = match f.kind {
+                        ProcessFaultKind::Kill => libc::SIGKILL,
+                        ProcessFaultKind::Hang => libc::SIGSTOP,
+                    };
+                    tracing::info!(vehicle = f.vehicle, ?f.kind, at_s = t.time_s, "injecting a process fault");
+                    unsafe {
+                        libc::kill(c.id() as i32, sig);
+                    }
+                }
+            }
+            // Messages sent during the previous tick: decide their fate per receiver.
+            let mut msgs: Vec<MessageInfo> = Vec::new();
+            for (sender, sub) in &v2v_subs {
+                sub.drain(|s| {
+                    let h = s.header();
+                    if h.sender == *sender {
+                        msgs.push(MessageInfo {
+                            sender: h.sender,
+                            seq: h.seq,
+                            tick: h.tick,
+                            bytes: s.len(),
+                            // Measured on the wall clock: left out of deterministic results.
+                            generation_s: if opts.deterministic { 0.0 } else { h.generation_ns as f64 * 1e-9 },
+                            sender_pos: [h.pose[0], h.pose[1]],
+                        });
+                    }
+                })?;
+            }
+            msgs.sort_by_key(|m| (m.tick, m.sender, m.seq));
+            for m in &msgs {
+                stats[m.sender as usize].sent(m.bytes);
+                let tx = channel.transmit(m);
+                let Some(at_send) = history.get(&m.tick) else { continue };
+                for r in 0..n {
+                    if r == m.sender as usize || dead[r] || at_send[r].active == 0 {
+                        continue;
+                    }
+                    let fate = channel.fate(m, tx, r as u32, [at_send[r].x, at_send[r].y]);
+                    let latency_ms = (m.generation_s + if let Fate::Deliver { delay_s, .. } = &fate { *delay_s } else { 0.0 }) * 1e3;
+                    stats[r].received(&fate, latency_ms);
+                    let mut e = PermitEntry { sender: m.sender, seq: m.seq, kind: PermitKind::Discard as u32, ..PermitEntry::default() };
+                    let at = match &fate {
+                        Fate::Deliver { at_tick, delay_s, damage } => {
+                            e.delay_ns = (delay_s * 1e9) as u64;
+                            match damage {
+                                None => e.kind = PermitKind::Deliver as u32,
+                                Some(Damage::Truncate(len)) => {
+                                    e.kind = PermitKind::DeliverTruncated as u32;
+                                    e.param = *len;
+                                }
+                                Some(Damage::Flip(at)) => {
+                                    e.kind = PermitKind::DeliverFlipped as u32;
+                                    e.param = at.len().min(MAX_FLIPS) as u64;
+                                    for (slot, &a) in e.flips.iter_mut().zip(at) {
+                                        *slot = a;
+                                    }
+                                }
+                            }
+                            *at_tick
+                        }
+                        _ => t.tick,
+                    };
+                    schedule[r].push((at, e));
+                }
+            }
+            // Permits of this tick for every driving vehicle (empty ones too: they release it).
+            for r in 0..n {
+                if !active[r] {
+                    schedule[r].clear();
+                    continue;
+                }
+                let mut p = PermitHeader { tick: t.tick, vehicle: r as u32, ..PermitHeader::default() };
+                let mut later = Vec::new();
+                for (at, e) in schedule[r].drain(..) {
+                    if at <= t.tick && (p.count as usize) < MAX_PERMITS {
+                        p.entries[p.count as usize] = e;
+                        p.count += 1;
+                    } else {
+                        later.push((at, e));
+                    }
+                }
+                schedule[r] = later;
+                permit_pubs[r].publish(p, &[])?;
+            }
+            if t.done == 1 {
+                finished = true;
+            }
+        }
+        for (v, sub) in ctrl_subs.iter().enumerate() {
+            sub.drain(|s| {
+                let c = s.header();
+                counts[v] = (c.accepted, c.rejected, c.missing);
+            })?;
+        }
+    }
+    // The simulator writes its results and exits; agents end with their routes.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while let Some(c) = &mut children.sim {
+        match c.try_wait() {
+            Ok(Some(status)) => {
+                children.sim = None;
+                if !status.success() {
+                    let log = std::fs::read_to_string(dir.join("sim.log")).unwrap_or_default();
+                    return Err(RunError::Simulator(format!("{status}: {}", log.trim())));
+                }
+            }
+            _ if Instant::now() > deadline => return Err(RunError::Simulator("did not exit after the last tick".into())),
+            _ => std::thread::sleep(Duration::from_millis(10)),
+        }
+    }
+    for (v, sub) in ctrl_subs.iter().enumerate() {
+        sub.drain(|s| {
+            let c = s.header();
+            counts[v] = (c.accepted, c.rejected, c.missing);
+        })?;
+    }
+    children.kill_all();
+    let text = std::fs::read_to_string(&session.results).map_err(|e| RunError::Io { what: format!("{}", session.results.display()), source: e })?;
+    let result: RouteResult = serde_json::from_str(&text).map_err(|e| RunError::Simulator(format!("unreadable results: {e}")))?;
+    let vehicles = result
+        .vehicles
+        .into_iter()
+        .map(|r| {
+            let v = r.id as usize;
+            let mut s = stats.get(v).cloned().unwrap_or_default();
+            let (_, rejected, missing) = counts.get(v).copied().unwrap_or_default();
+            s.rejected_corrupt = rejected;
+            s.lost += missing;
+            s.delivered = s.delivered.saturating_sub(missing);
+            VehicleRun { result: r, comm: s.finish() }
+        })
+        .collect();
+    drop(_t);
+    drop(waiter);
+    drop((keep_obs, keep, keep_v2v, truth, to_sim, permit_pubs, v2v_subs, ctrl_subs, truth_sub, to_sim_pub));
+    drop(node);
+    guard.cleanup()?;
+    Ok(RouteRun {
+        route: result.route,
+        hidden_hazard: result.hidden_hazard,
+        vehicles,
+        scenarios: result.scenarios,
+        run_id,
+        wall_s: started.elapsed().as_secs_f64(),
+        ticks: last_tick,
+    })
+}
