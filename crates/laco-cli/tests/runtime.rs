@@ -200,3 +200,25 @@ fn ctrl_c_reaps_every_child_and_cleans_up() {
     let left: Vec<_> = std::fs::read_dir("/dev/shm").unwrap().flatten().filter(|e| e.file_name().to_string_lossy().starts_with(&prefix)).collect();
     assert!(left.is_empty(), "{left:?}");
 }
+
+#[test]
+fn malformed_channel_and_fault_files_are_named_before_anything_starts() {
+    let dir = std::env::temp_dir().join(format!("laco-runtime-bad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let ch = dir.join("channel.toml");
+    std::fs::write(&ch, "range_m = 200.0\n[loss]\nmodel = \"independent\"\np = 7.0\n").unwrap();
+    let out = laco().args(["run", "--channel", ch.to_str().unwrap()]).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("channel.toml:4:") && err.contains("loss.p"), "{err}");
+    let f = dir.join("faults.toml");
+    std::fs::write(&f, "[[process]]\nkind = \"kill\"\nvehicle = 0\nat_s = -1.0\n").unwrap();
+    let out = laco().args(["run", "--faults", f.to_str().unwrap()]).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("faults.toml:4:") && err.contains("process[0].at_s"), "{err}");
+    let out = laco().args(["run", "--latency", "sometimes"]).output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--latency"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
