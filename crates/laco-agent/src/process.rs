@@ -11,7 +11,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use laco_bus::payload::{CommMode, PayloadHeader};
-use laco_bus::wire::{ControlMsg, ObsHeader, PermitHeader, PermitKind, MAX_FLIPS, MAX_PERMITS, service};
+use laco_bus::wire::{ControlMsg, MAX_FLIPS, MAX_PERMITS, ObsHeader, PermitHeader, PermitKind, READY_TICK, service};
 use laco_bus::{Run, RunId, SliceChannel, SliceSample, WaitOutcome, Waiter, monotonic_ns};
 use laco_sim::actors::ObjectState;
 use laco_sim::expert::{DriverInput, DriverKind, Expert};
@@ -69,6 +69,9 @@ pub fn run_agent(session_path: &Path, run_id: &str, vehicle: u32) -> Result<Rece
     let waiter = Waiter::new(&node)?;
     let _a = waiter.attach(&obs_sub)?;
     let _b = waiter.attach(&permit_sub)?;
+
+    // Every port exists: say so (the simulator starts once everyone has).
+    ctrl_pub.publish(ControlMsg { tick: READY_TICK, vehicle, ..ControlMsg::default() }, &[])?;
 
     let mut expert = Expert::new(DriverKind::Sensor);
     let mut counts = ReceiveCounts::default();

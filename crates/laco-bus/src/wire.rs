@@ -14,6 +14,11 @@
 
 use crate::ZeroCopySend;
 
+/// The tick value of the start-up handshake: the simulator (on `sim/truth`) and every agent
+/// (on `agent/ctrl/<v>`) announce with it that all their ports exist; the orchestrator then
+/// tells the simulator to start, so nobody publishes before everyone listens.
+pub const READY_TICK: u64 = u64::MAX;
+
 /// Most connected vehicles a run may have (fixed-size arrays in the headers).
 pub const MAX_VEHICLES: usize = 32;
 /// Most delivery decisions one permit carries.
@@ -171,19 +176,20 @@ pub enum VehicleEnd {
     CommTimeout = 2,
 }
 
-/// Orchestrator → sim: vehicles whose agents are gone.
+/// Orchestrator → sim: start (once everyone is ready), and vehicles whose agents are gone.
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[repr(C)]
-#[type_name("laco::VehicleEndHeader/1")]
+#[type_name("laco::VehicleEndHeader/2")]
 pub struct VehicleEndHeader {
+    /// 1: every process is ready, start ticking.
+    pub start: u32,
     pub count: u32,
-    pub _pad: u32,
     /// (vehicle, reason as [`VehicleEnd`]) pairs.
     pub ended: [[u32; 2]; MAX_VEHICLES],
 }
 
 impl Default for VehicleEndHeader {
     fn default() -> Self {
-        Self { count: 0, _pad: 0, ended: [[0; 2]; MAX_VEHICLES] }
+        Self { start: 0, count: 0, ended: [[0; 2]; MAX_VEHICLES] }
     }
 }

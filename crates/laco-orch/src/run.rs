@@ -13,8 +13,8 @@ use serde::Serialize;
 
 use laco_bus::payload::{CommMode, PayloadHeader};
 use laco_bus::wire::{
-    ControlMsg, MAX_FLIPS, MAX_PERMITS, MAX_VEHICLES, ObsHeader, PermitEntry, PermitHeader, PermitKind, TruthEntry, TruthHeader, VehicleEnd,
-    VehicleEndHeader, service,
+    ControlMsg, MAX_FLIPS, MAX_PERMITS, MAX_VEHICLES, ObsHeader, PermitEntry, PermitHeader, PermitKind, READY_TICK, TruthEntry, TruthHeader,
+    VehicleEnd, VehicleEndHeader, service,
 };
 use laco_bus::{Run, RunGuard, SliceChannel, SliceChannelConfig, WaitOutcome, Waiter};
 use laco_sim::episode::{EpisodeConfig, RouteResult, VehicleMean};
@@ -157,6 +157,24 @@ fn spawn(program: &Path, args: &[String], log: &Path) -> Result<Child, RunError>
         .map_err(|e| RunError::Io { what: format!("spawning {} {}", program.display(), args.join(" ")), source: e })
 }
 
+/// A child that already exited during start-up, as an error carrying its log.
+fn child_failed(children: &mut Children, dir: &Path) -> Option<RunError> {
+    let log = |name: &str| std::fs::read_to_string(dir.join(name)).unwrap_or_default();
+    if let Some(c) = &mut children.sim {
+        if let Ok(Some(status)) = c.try_wait() {
+            return Some(RunError::Simulator(format!("exited during start-up ({status}): {}", log("sim.log").trim())));
+        }
+    }
+    for (v, slot) in children.agents.iter_mut().enumerate() {
+        if let Some(c) = slot {
+            if let Ok(Some(status)) = c.try_wait() {
+                return Some(RunError::Setup(format!("agent {v} exited during start-up ({status}): {}", log(&format!("agent{v}.log")).trim())));
+            }
+        }
+    }
+    None
+}
+
 /// Samples a receiver may hold waiting for their permit: the channel's expiry in ticks, plus slack.
 pub fn max_held(channel: &ChannelConfig, tick_s: f64) -> usize {
     (channel.expiry_s / tick_s).ceil() as usize + 2
@@ -237,6 +255,31 @@ pub fn run_route(opts: &RunOptions, entry: &RouteEntry) -> Result<RouteRun, RunE
 
     let waiter = Waiter::new(&node)?;
     let _t = waiter.attach(&truth_sub)?;
+    let _c: Vec<_> = ctrl_subs.iter().map(|c| waiter.attach(c)).collect::<Result<_, _>>()?;
+    // Start-up handshake: wait until the simulator and every agent have their ports, so no
+    // message is published before its subscribers exist; then let the simulator start.
+    let mut ready_sim = false;
+    let mut ready_agents = vec![false; n];
+    let since = Instant::now();
+    while !(ready_sim && ready_agents.iter().all(|&r| r)) {
+        truth_sub.drain(|s| ready_sim |= s.header().tick == READY_TICK)?;
+        for (v, sub) in ctrl_subs.iter().enumerate() {
+            sub.drain(|s| ready_agents[v] |= s.header().tick == READY_TICK)?;
+        }
+        if ready_sim && ready_agents.iter().all(|&r| r) {
+            break;
+        }
+        if let Some(e) = child_failed(&mut children, &dir) {
+            return Err(e);
+        }
+        if since.elapsed() > Duration::from_secs(60) {
+            return Err(RunError::Setup(format!("processes did not come up within 60 s (simulator ready: {ready_sim}, agents: {ready_agents:?})")));
+        }
+        if waiter.wait(Duration::from_millis(100))? == WaitOutcome::Interrupted {
+            return Err(RunError::Interrupted);
+        }
+    }
+    to_sim_pub.publish(VehicleEndHeader { start: 1, ..VehicleEndHeader::default() }, &[])?;
     let mut channel = Channel::new(opts.channel.clone(), tick_s, opts.episode.seed ^ 0xc0ffee);
     let mut history: BTreeMap<u64, [TruthEntry; MAX_VEHICLES]> = BTreeMap::new();
     let mut schedule: Vec<Vec<(u64, PermitEntry)>> = vec![Vec::new(); n];
@@ -280,7 +323,11 @@ pub fn run_route(opts: &RunOptions, entry: &RouteEntry) -> Result<RouteRun, RunE
             }
         }
         let mut truths = Vec::new();
-        truth_sub.drain(|s| truths.push(*s.header()))?;
+        truth_sub.drain(|s| {
+            if s.header().tick != READY_TICK {
+                truths.push(*s.header())
+            }
+        })?;
         for t in truths {
             last_tick = t.tick;
             history.insert(t.tick, t.entries);
@@ -429,6 +476,7 @@ pub fn run_route(opts: &RunOptions, entry: &RouteEntry) -> Result<RouteRun, RunE
             VehicleRun { result: r, comm: s.finish() }
         })
         .collect();
+    drop(_c);
     drop(_t);
     drop(waiter);
     drop((keep_obs, keep, keep_v2v, truth, to_sim, permit_pubs, v2v_subs, ctrl_subs, truth_sub, to_sim_pub));

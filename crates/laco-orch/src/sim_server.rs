@@ -10,7 +10,7 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use laco_bus::wire::{ControlMsg, MAX_VEHICLES, ObsHeader, TruthEntry, TruthHeader, VehicleEnd, VehicleEndHeader, service};
+use laco_bus::wire::{ControlMsg, MAX_VEHICLES, ObsHeader, READY_TICK, TruthEntry, TruthHeader, VehicleEnd, VehicleEndHeader, service};
 use laco_bus::{Run, RunId, SliceChannel, Waiter, WaitOutcome};
 use laco_sim::actors::Control;
 use laco_sim::episode::{build_world, result_of};
@@ -42,6 +42,22 @@ pub fn serve(session_path: &Path, run_id: &str) -> Result<(), RunError> {
     let _attached: Vec<_> = ctrl_sub.iter().map(|s| waiter.attach(s)).collect::<Result<_, _>>()?;
     let _end_attached = waiter.attach(&end_sub)?;
     let timeout = Duration::from_secs_f64(session.comm_timeout_s.max(0.1));
+    // Start-up handshake: announce our ports, wait for the orchestrator's go.
+    truth_pub.publish(TruthHeader { tick: READY_TICK, ..TruthHeader::default() }, &[])?;
+    let start = Instant::now();
+    let mut go = false;
+    while !go {
+        end_sub.drain(|s| go |= s.header().start == 1)?;
+        if go {
+            break;
+        }
+        if start.elapsed() > Duration::from_secs(120) {
+            return Err(RunError::Setup("the orchestrator never said start".into()));
+        }
+        if waiter.wait(Duration::from_millis(200))? == WaitOutcome::Interrupted {
+            return Err(RunError::Interrupted);
+        }
+    }
     let rig = session.episode.rig.clone();
     let mut controls = vec![Control::STOP; n];
     let mut buf = Vec::new();
