@@ -22,6 +22,9 @@ enum Command {
     Agent(cmd::run::AgentArgs),
     /// Score episode summaries with the paper's protocol (or a CARLA preset).
     Score(cmd::score::ScoreArgs),
+    /// Inspect a model checkpoint (logits).
+    #[command(subcommand)]
+    Model(cmd::model::ModelCommand),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(cmd::bench::BenchCommand),
@@ -35,6 +38,7 @@ fn main() -> std::process::ExitCode {
         Command::Sim(args) => cmd::sim::run(args),
         Command::Agent(args) => cmd::run::agent(args),
         Command::Score(args) => cmd::score::run(args),
+        Command::Model(cmd) => cmd::model::run(cmd),
         Command::Bench(cmd) => cmd::bench::run(cmd),
     };
     match result {

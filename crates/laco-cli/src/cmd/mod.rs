@@ -1,6 +1,7 @@
 //! One module per subcommand.
 
 pub mod bench;
+pub mod model;
 pub mod run;
 pub mod score;
 pub mod sim;
