@@ -582,6 +582,39 @@ impl Model {
         self.forward_embeds(&e, cache, opts)
     }
 
+    /// A batch of independent sequences from empty caches, for training: `embeds` is
+    /// `[B, T, hidden_size]`, every sequence at positions `0..T` with causal attention;
+    /// returns the final hidden states `[B, T, hidden_size]`. Shorter sequences may be
+    /// right-padded with anything: causal attention keeps padding out of the real
+    /// positions, whose outputs equal a [`Model::forward_embeds`] of that sequence alone.
+    /// No cache is kept and no foreign KV is attended to.
+    pub fn forward_batch(&self, embeds: &Tensor, exec: Exec) -> Result<Tensor> {
+        if embeds.rank() != 3 || embeds.dims()[2] != self.cfg.hidden_size {
+            return Err(ModelError::Input(format!(
+                "batched input embeddings must be [B, T, {}]; got {:?}",
+                self.cfg.hidden_size,
+                embeds.dims()
+            )));
+        }
+        let (b, t, d) = embeds.dims3()?;
+        if b == 0 || t == 0 {
+            return Err(ModelError::Input("empty batch".into()));
+        }
+        let offsets: Vec<i64> = (0..t as i64).collect();
+        let rope = self.rope.tables(&offsets, self.dtype, &self.device)?;
+        let mask = if t > 1 {
+            Some(causal_mask(t, 0, &self.device)?)
+        } else {
+            None
+        };
+        let mut x = embeds.to_dtype(self.dtype)?.reshape((b * t, d))?;
+        for block in &self.blocks {
+            x = self.block_forward_batch(block, &x, b, t, &rope, mask.as_ref(), exec)?;
+        }
+        let hidden = self.rms_norm(&x, &self.norm, exec)?;
+        Ok(hidden.reshape((b, t, d))?)
+    }
+
     /// Logits `[T, vocab_size]` of final hidden states `[T, hidden_size]`.
     pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
         Ok(hidden.matmul(&self.lm_head.t()?)?)
@@ -857,6 +890,69 @@ struct BlockStep {
     x: Tensor,
     kv: LayerKv,
     probs: Option<Tensor>,
+}
+
+impl Model {
+    /// One layer over a flattened batch `x [B·T, d]` (see [`Model::forward_batch`]).
+    #[allow(clippy::too_many_arguments)]
+    fn block_forward_batch(
+        &self,
+        blk: &Block,
+        x: &Tensor,
+        b: usize,
+        t: usize,
+        rope: &RopeTables,
+        mask: Option<&Tensor>,
+        exec: Exec,
+    ) -> Result<Tensor> {
+        let cfg = &self.cfg;
+        let (nh, nkv, hd) = (
+            cfg.num_attention_heads,
+            cfg.num_key_value_heads,
+            cfg.head_dim,
+        );
+        let group = nh / nkv;
+        let h = self.rms_norm(x, &blk.input_norm, exec)?;
+        // [B·T, n·hd] -> [B·n, T, hd]
+        let heads = |y: Tensor, n: usize| -> Result<Tensor> {
+            Ok(y.reshape((b, t, n, hd))?
+                .transpose(1, 2)?
+                .contiguous()?
+                .reshape((b * n, t, hd))?)
+        };
+        let q = heads(blk.q.forward(&h)?, nh)?;
+        let k = heads(blk.k.forward(&h)?, nkv)?;
+        let v = heads(blk.v.forward(&h)?, nkv)?;
+        let (q, k) = match exec {
+            Exec::Differentiable => (rope.apply_slow(&q)?, rope.apply_slow(&k)?),
+            Exec::Fused => (rope.apply_fused(&q)?, rope.apply_fused(&k)?),
+        };
+        // Query heads of one KV group stacked along the rows: [B·nkv, group·T, hd].
+        let qg = q.contiguous()?.reshape((b * nkv, group * t, hd))?;
+        let scores = (qg.matmul(&k.t()?)? * (1.0 / (hd as f64).sqrt()))?;
+        let mut scores = scores.reshape((b * nh, t, t))?.to_dtype(DType::F32)?;
+        if let Some(m) = mask {
+            scores = scores.broadcast_add(m)?;
+        }
+        let probs = match exec {
+            Exec::Differentiable => softmax_last_dim_diff(&scores)?,
+            Exec::Fused => candle_nn::ops::softmax_last_dim(&scores)?,
+        };
+        let attn = probs
+            .to_dtype(self.dtype)?
+            .reshape((b * nkv, group * t, t))?
+            .matmul(&v)?
+            .reshape((b, nh, t, hd))?
+            .transpose(1, 2)?
+            .contiguous()?
+            .reshape((b * t, nh * hd))?;
+        let x = (x + blk.o.forward(&attn)?)?;
+        let h2 = self.rms_norm(&x, &blk.post_norm, exec)?;
+        let mlp = blk
+            .down
+            .forward(&(blk.gate.forward(&h2)?.silu()? * blk.up.forward(&h2)?)?)?;
+        Ok((x + mlp)?)
+    }
 }
 
 /// Additive mask `[t, past + t]`: new query `i` sees cache entries `0 ..= past + i`.

@@ -225,3 +225,35 @@ fn from_var_builder_accepts_any_backend() {
     };
     assert!(bit_identical(&run(&model), &run(&again)));
 }
+
+#[test]
+fn a_batch_equals_its_sequences_run_alone() {
+    // Two sequences of different length, the shorter right-padded with garbage.
+    for cfg in configs() {
+        let (model, varmap) = Model::new_trainable(cfg.clone(), 9).unwrap();
+        let d = cfg.hidden_size;
+        let a = model.embed_tokens(&SEQ).unwrap();
+        let b_short = model.embed_tokens(&SEQ[2..8]).unwrap();
+        let pad = Tensor::full(3.0f32, (4, d), &Device::Cpu).unwrap();
+        let b = Tensor::cat(&[&b_short, &pad], 0).unwrap();
+        let batch = Tensor::stack(&[&a, &b], 0).unwrap();
+        for exec in [Exec::Differentiable, Exec::Fused] {
+            let out = model.forward_batch(&batch, exec).unwrap();
+            assert_eq!(out.dims(), &[2, SEQ.len(), d]);
+            let opts = ForwardOptions { exec, ..Default::default() };
+            let alone_a = model.forward_embeds(&a, &mut model.new_cache(), &opts).unwrap().hidden;
+            let alone_b = model.forward_embeds(&b_short, &mut model.new_cache(), &opts).unwrap().hidden;
+            let got_a = out.get(0).unwrap();
+            let got_b = out.get(1).unwrap().narrow(0, 0, 6).unwrap();
+            assert!(max_abs_diff(&got_a, &alone_a) < 1e-5, "{:?} {exec:?}", cfg.architecture);
+            assert!(max_abs_diff(&got_b, &alone_b) < 1e-5, "{:?} {exec:?}", cfg.architecture);
+        }
+        // And it trains: every parameter gets a gradient through the batched path.
+        let out = model.forward_batch(&batch, Exec::Differentiable).unwrap();
+        let logits = model.logits(&out.reshape((2 * SEQ.len(), d)).unwrap()).unwrap();
+        let target: Vec<u32> = SEQ.iter().chain(SEQ.iter()).map(|&t| (t + 1) % 32).collect();
+        let target = Tensor::from_vec(target, 2 * SEQ.len(), &Device::Cpu).unwrap();
+        let loss = candle_nn::loss::cross_entropy(&logits, &target).unwrap();
+        assert_all_grads_nonzero(&varmap, &loss, "batched");
+    }
+}
