@@ -6,7 +6,8 @@ use std::sync::Arc;
 use serde::Serialize;
 
 use crate::actors::Control;
-use crate::expert::{DriverInput, DriverKind, Expert};
+use crate::driver::{Driver, DriverFactory, DriverInput};
+use crate::expert::DriverKind;
 use crate::map::Map;
 use crate::scoring::{Infractions, MeanScore, RouteScore, ScoringProtocol, Termination, mean_scores};
 use crate::sensors::RigSpec;
@@ -161,34 +162,41 @@ pub fn build_world(map: Arc<Map>, entry: &RouteEntry, cfg: &EpisodeConfig) -> Re
 
 /// Called after every tick (rendering, recording).
 pub trait TickObserver {
-    fn on_tick(&mut self, world: &World, experts: &[Expert]);
+    fn on_tick(&mut self, world: &World, drivers: &[Box<dyn Driver>]);
 }
 
 impl TickObserver for () {
-    fn on_tick(&mut self, _: &World, _: &[Expert]) {}
+    fn on_tick(&mut self, _: &World, _: &[Box<dyn Driver>]) {}
 }
 
-/// Runs one route with expert drivers until every vehicle has finished.
-pub fn run_route(map: Arc<Map>, entry: &RouteEntry, cfg: &EpisodeConfig, observer: &mut dyn TickObserver) -> Result<RouteResult, EpisodeError> {
+/// Runs one route until every vehicle has finished, each driven by what `drivers` makes
+/// for it (privileged drivers get the ground truth, the others their sensor frame).
+pub fn run_route(
+    map: Arc<Map>,
+    entry: &RouteEntry,
+    cfg: &EpisodeConfig,
+    drivers: &DriverFactory,
+    observer: &mut dyn TickObserver,
+) -> Result<RouteResult, EpisodeError> {
     let mut world = build_world(map, entry, cfg)?;
     // Scenarios may retime signals: the world's copy of the map is the one to drive by.
     let map = world.map.clone();
-    let mut experts: Vec<Expert> = (0..world.cavs.len()).map(|_| Expert::new(cfg.driver)).collect();
+    let mut experts: Vec<Box<dyn Driver>> = (0..world.cavs.len())
+        .map(drivers)
+        .collect::<Result<_, _>>()
+        .map_err(|message| EpisodeError::Setup { route: entry.name.clone(), message })?;
     let max_ticks = world.cavs.iter().map(|c| c.criteria.route_timeout_s()).fold(0.0, f64::max) / cfg.timing.tick_s() + 10.0;
     let mut controls = vec![Control::STOP; world.cavs.len()];
     while !world.done() && (world.tick as f64) < max_ticks {
         let obs: Vec<_> = (0..world.cavs.len())
-            .map(|i| match cfg.driver {
-                DriverKind::Privileged => world.observe_nav(i),
-                DriverKind::Sensor => world.observe(i, &cfg.rig),
-            })
+            .map(|i| if cfg.driver.privileged() { world.observe_nav(i) } else { world.observe(i, &cfg.rig) })
             .collect();
         for (i, expert) in experts.iter_mut().enumerate() {
             if !world.cavs[i].active() {
                 controls[i] = Control::STOP;
                 continue;
             }
-            let truth = (cfg.driver == DriverKind::Privileged).then(|| world.objects());
+            let truth = cfg.driver.privileged().then(|| world.objects());
             let shared: Vec<_> = if cfg.share_perception {
                 obs.iter()
                     .enumerate()
@@ -235,7 +243,14 @@ pub fn result_of(world: &World, entry: &RouteEntry, protocol: &ScoringProtocol) 
 }
 
 /// Runs a suite's routes on up to `jobs` threads; results come back in suite order.
-pub fn run_suite(map: Arc<Map>, suite: &Suite, cfg: &EpisodeConfig, jobs: usize, progress: &(dyn Fn(usize, usize) + Sync)) -> Result<SuiteResult, EpisodeError> {
+pub fn run_suite(
+    map: Arc<Map>,
+    suite: &Suite,
+    cfg: &EpisodeConfig,
+    drivers: &DriverFactory,
+    jobs: usize,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<SuiteResult, EpisodeError> {
     let n = suite.routes.len();
     let next = std::sync::atomic::AtomicUsize::new(0);
     let done = std::sync::atomic::AtomicUsize::new(0);
@@ -248,7 +263,7 @@ pub fn run_suite(map: Arc<Map>, suite: &Suite, cfg: &EpisodeConfig, jobs: usize,
                     if i >= n {
                         break;
                     }
-                    let r = run_route(map.clone(), &suite.routes[i], cfg, &mut ());
+                    let r = run_route(map.clone(), &suite.routes[i], cfg, drivers, &mut ());
                     if let Ok(mut slot) = results[i].lock() {
                         *slot = Some(r);
                     }

@@ -17,11 +17,11 @@
 
 use serde::{Deserialize, Serialize};
 
+pub use crate::driver::{Driver, DriverInput};
 use crate::actors::vehicle::{lookahead, pedals_for, pure_pursuit};
 use crate::actors::{ActorClass, ActorRef, Control, ObjectState, VehicleParams, VehicleState};
 use crate::geom::{Vec2, dir};
 use crate::map::{Control as JunctionControl, LaneKind, LightState, Map, Turn};
-use crate::observation::Observation;
 use crate::route::Route;
 use crate::rules::{self, Idm, LaneIndex, arrival_time};
 
@@ -30,6 +30,16 @@ use crate::rules::{self, Idm, LaneIndex, arrival_time};
 pub enum DriverKind {
     Privileged,
     Sensor,
+    /// The trained driving model (built outside this crate, see `laco-agent`): it sees
+    /// what a sensor driver sees.
+    Model,
+}
+
+impl DriverKind {
+    /// Whether drivers of this kind are given the ground truth (else their own sensor frame).
+    pub fn privileged(self) -> bool {
+        self == DriverKind::Privileged
+    }
 }
 
 impl std::str::FromStr for DriverKind {
@@ -38,7 +48,8 @@ impl std::str::FromStr for DriverKind {
         match s {
             "privileged" => Ok(DriverKind::Privileged),
             "sensor" => Ok(DriverKind::Sensor),
-            other => Err(format!("unknown driver `{other}` (expected privileged or sensor)")),
+            "model" => Ok(DriverKind::Model),
+            other => Err(format!("unknown driver `{other}` (expected privileged, sensor or model)")),
         }
     }
 }
@@ -143,17 +154,27 @@ pub struct Expert {
     now: f64,
     /// Last reason the expert limited its speed (for debugging and rendering).
     pub reason: &'static str,
+    /// What the last decision was made of (the driving model's training labels).
+    pub trace: PlanTrace,
 }
 
-/// What the driver is given each tick besides its observation.
-pub struct DriverInput<'a> {
-    pub obs: &'a Observation,
-    pub map: &'a Map,
-    pub route: &'a Route,
-    /// Ground truth (privileged driver only).
-    pub truth: Option<&'a [ObjectState]>,
-    /// Objects delivered by other vehicles (perception sharing), in addition to its own detections.
-    pub shared: &'a [ObjectState],
+/// The parts of one expert decision, in the form a learned driver can reproduce:
+/// `acc = min(idm.free(v, v_des), idm.follow(v, v_des, stop_m + 0.5, lead_mps, 0.5))`
+/// (the follow term only when `stop_m` is some), steering by pure pursuit towards the
+/// route point one lookahead ahead, shifted left by `shift_m`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct PlanTrace {
+    /// The acceleration decided, m/s².
+    pub acc: f64,
+    /// Desired free speed: cruise capped by curvature, kerb caution and anticipation, m/s.
+    pub v_des: f64,
+    /// Where the front bumper must come to rest behind the binding obstacle, stop line or
+    /// wait point, metres ahead (the IDM gap less its standstill distance).
+    pub stop_m: Option<f64>,
+    /// Speed of what is followed (0 for lines and waits), m/s.
+    pub lead_mps: f64,
+    /// Lateral shift of the pursuit point (left positive), m: overtaking.
+    pub shift_m: f64,
 }
 
 impl Expert {
@@ -170,6 +191,7 @@ impl Expert {
             s: 0.0,
             now: 0.0,
             reason: "start",
+            trace: PlanTrace::default(),
         }
     }
 
@@ -222,7 +244,7 @@ impl Expert {
         let t = input.obs.time_s;
         match self.kind {
             DriverKind::Privileged => input.map.light_for(stop_lane, t),
-            DriverKind::Sensor => {
+            DriverKind::Sensor | DriverKind::Model => {
                 if let Some(l) = input.obs.sensor.light {
                     self.light_memory = Some((l.state, t, l.distance_m));
                     return Some(l.state);
@@ -277,7 +299,7 @@ impl Expert {
             }
             x += 2.0;
         }
-        let mut plan = Plan { acc: idm.free(v, v_cap), reason: "cruise" };
+        let mut plan = Plan { acc: idm.free(v, v_cap), reason: "cruise", v_des: v_cap, stop: None };
 
         // Objects in the corridor, or predicted to be in it when we get there.
         let corridor = |o: &ObjectState| half_w + 0.5 * o.size[1].min(o.size[0]) + p.corridor_margin;
@@ -306,7 +328,7 @@ impl Expert {
                 } else {
                     2.0
                 };
-                plan.limit(idm.follow(v, v_cap, gap, v_along, s0), "leader");
+                plan.follow(&idm, v, v_cap, gap, v_along, s0, "leader");
                 let stands = o.speed() < 0.3 && (o.hazard_lights || o.class == ActorClass::Static);
                 if nearest.is_none_or(|(g, _, _)| gap < g) {
                     nearest = Some((gap, *o, stands));
@@ -323,7 +345,7 @@ impl Expert {
                 // Once past the point where it could stop short, clearing the path beats stopping in it.
                 let stop_gap = junction_stop(s_c).unwrap_or(d_front - 1.5);
                 if t_front < t_out + 0.8 && t_rear > t_in - 0.8 && stop_gap > 0.0 {
-                    plan.limit(idm.follow(v, v_cap, stop_gap, 0.0, 0.5), "crossing");
+                    plan.follow(&idm, v, v_cap, stop_gap, 0.0, 0.5, "crossing");
                 }
             }
         }
@@ -343,7 +365,7 @@ impl Expert {
                 // Slow enough to stop 3 m short of it should it step out.
                 let d = (on.s - s - half_len - 3.0).max(0.0);
                 let cap = (p.kerb_pass_mps.powi(2) + 2.0 * p.plan_decel * d).sqrt();
-                plan.limit(idm.free(v, cap.min(v_cap)), "kerb");
+                plan.cap(&idm, v, cap.min(v_cap), "kerb");
             }
         }
 
@@ -362,7 +384,7 @@ impl Expert {
                 }
                 let d = junction_stop(on.s).unwrap_or(on.s - s - half_len - 3.0).max(0.0);
                 let cap = (9.0 + 2.0 * p.plan_decel * d).sqrt();
-                plan.limit(idm.free(v, cap.min(v_cap)), "threat");
+                plan.cap(&idm, v, cap.min(v_cap), "threat");
             }
         }
 
@@ -372,7 +394,7 @@ impl Expert {
             let d = stop.s - s - half_len;
             let connector = route.next_junction(stop.s).map(|j| j.connector);
             if d < 50.0 {
-                let stop_at_line = idm.follow(v, v_cap, (d - 0.6).max(0.02), 0.0, 0.2);
+                let stop_at_line = |plan: &mut Plan, why| plan.follow(&idm, v, v_cap, (d - 0.6).max(0.02), 0.0, 0.2, why);
                 match stop.control {
                     JunctionControl::Signal => {
                         let go = match self.light_state(input, stop.lane) {
@@ -383,7 +405,7 @@ impl Expert {
                             None => false,
                         };
                         if !go {
-                            plan.limit(stop_at_line, "light");
+                            stop_at_line(&mut plan, "light");
                         }
                     }
                     JunctionControl::Stop => {
@@ -408,7 +430,7 @@ impl Expert {
                                     self.stops_served.push(stop.s);
                                     self.stopped_since = None;
                                 }
-                                Some(why) => plan.limit(stop_at_line, why),
+                                Some(why) => stop_at_line(&mut plan, why),
                             }
                         }
                     }
@@ -434,7 +456,7 @@ impl Expert {
                     let along = left_turn_wait_along(map, j.connector);
                     let wait = if along >= half_len + 1.0 { j.s_in + along - s - half_len } else { j.s_in - s - half_len - 0.6 };
                     if wait > 0.0 {
-                        plan.limit(idm.follow(v, v_cap, wait, 0.0, 0.2), "yield");
+                        plan.follow(&idm, v, v_cap, wait, 0.0, 0.2, "yield");
                     }
                 }
             }
@@ -460,6 +482,13 @@ impl Expert {
         let steer = pure_pursuit(&state, &self.vehicle, target);
         let (throttle, brake) = pedals_for(&state, &self.vehicle, plan.acc);
         self.reason = plan.reason;
+        self.trace = PlanTrace {
+            acc: plan.acc,
+            v_des: plan.v_des,
+            stop_m: plan.stop.map(|(_, m, _)| m),
+            lead_mps: plan.stop.map_or(0.0, |(_, _, l)| l),
+            shift_m: shift,
+        };
         let brake = if v < 0.05 && plan.acc < 0.0 { 1.0 } else { brake };
         Control { steer, throttle, brake }
     }
@@ -545,10 +574,23 @@ impl Expert {
     }
 }
 
-/// The most restrictive acceleration so far and why.
+impl Driver for Expert {
+    fn drive(&mut self, input: &DriverInput) -> Control {
+        Expert::drive(self, input)
+    }
+
+    fn reason(&self) -> &str {
+        self.reason
+    }
+}
+
+/// The most restrictive acceleration so far and why, with its parts (see [`PlanTrace`]).
 struct Plan {
     acc: f64,
     reason: &'static str,
+    v_des: f64,
+    /// The most restrictive follow term: (its acceleration, stop distance, lead speed).
+    stop: Option<(f64, f64, f64)>,
 }
 
 impl Plan {
@@ -557,6 +599,22 @@ impl Plan {
             self.acc = a;
             self.reason = why;
         }
+    }
+
+    /// A cap on the free speed.
+    fn cap(&mut self, idm: &Idm, v: f64, cap: f64, why: &'static str) {
+        self.v_des = self.v_des.min(cap);
+        self.limit(idm.free(v, cap), why);
+    }
+
+    /// IDM behind something `gap` ahead at `v_lead`, keeping `s0`.
+    #[allow(clippy::too_many_arguments)]
+    fn follow(&mut self, idm: &Idm, v: f64, v0: f64, gap: f64, v_lead: f64, s0: f64, why: &'static str) {
+        let a = idm.follow(v, v0, gap, v_lead, s0);
+        if self.stop.is_none_or(|(b, _, _)| a < b) {
+            self.stop = Some((a, gap - s0, v_lead));
+        }
+        self.limit(a, why);
     }
 }
 

@@ -9,6 +9,7 @@ pub mod actors;
 pub mod bench;
 pub mod config;
 pub mod criteria;
+pub mod driver;
 pub mod episode;
 pub mod expert;
 pub mod geom;

@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use anyhow::{Context, Result, bail};
 use laco_sim::episode::{EpisodeConfig, RouteResult, SuiteResult, TickObserver, run_route, run_suite};
-use laco_sim::expert::{DriverKind, Expert};
+use laco_sim::expert::DriverKind;
 use laco_sim::map::Map;
 use laco_sim::render::{self, View};
 use laco_sim::scoring::{ScoringPreset, ScoringProtocol};
@@ -132,13 +132,14 @@ pub fn run(args: SimArgs) -> Result<ExitCode> {
         },
         ..EpisodeConfig::default()
     };
+    let drivers = laco_sim::driver::experts(args.driver);
     let result = match &args.render {
         Some(dir) => {
             std::fs::create_dir_all(dir).with_context(|| format!("--render: cannot create {}", dir.display()))?;
             let mut routes = Vec::new();
             for r in &suite.routes {
                 let mut obs = Renderer { dir: dir.clone(), route: r.name.clone(), every: args.render_every.max(1), rig: cfg.rig.clone(), events: 0, error: None };
-                routes.push(run_route(map.clone(), r, &cfg, &mut obs)?);
+                routes.push(run_route(map.clone(), r, &cfg, &drivers, &mut obs)?);
                 if let Some(e) = obs.error {
                     bail!("--render: {e}");
                 }
@@ -148,7 +149,7 @@ pub fn run(args: SimArgs) -> Result<ExitCode> {
         None => {
             let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
             let progress = Progress::new(suite.routes.len() as u64, "routes");
-            let r = run_suite(map.clone(), &suite, &cfg, jobs, &|done, total| progress.set(done as u64, total as u64))?;
+            let r = run_suite(map.clone(), &suite, &cfg, &drivers, jobs, &|done, total| progress.set(done as u64, total as u64))?;
             progress.finish();
             r
         }
@@ -274,7 +275,7 @@ struct Renderer {
 }
 
 impl TickObserver for Renderer {
-    fn on_tick(&mut self, world: &World, _experts: &[Expert]) {
+    fn on_tick(&mut self, world: &World, _drivers: &[Box<dyn laco_sim::driver::Driver>]) {
         if self.error.is_some() {
             return;
         }
