@@ -193,6 +193,44 @@ impl WeightFiles {
     }
 }
 
+/// Reads the tensors `specs` names from a folder's weights, checking each.
+pub(crate) fn read_named_tensors(
+    dir: &Path,
+    specs: impl Iterator<Item = TensorSpec>,
+    dtype: DType,
+) -> Result<HashMap<String, Tensor>> {
+    WeightFiles::open(dir)?.read(specs, dtype, &Device::Cpu)
+}
+
+/// The same from the bytes of one safetensors file (`path` only names it in errors).
+pub(crate) fn weights_from_bytes(
+    path: PathBuf,
+    bytes: Vec<u8>,
+    specs: impl Iterator<Item = TensorSpec>,
+    dtype: DType,
+) -> Result<HashMap<String, Tensor>> {
+    WeightFiles {
+        files: vec![(path, bytes)],
+        routing: None,
+    }
+    .read(specs, dtype, &Device::Cpu)
+}
+
+/// Writes named tensors as one safetensors file (PyTorch-compatible metadata).
+pub(crate) fn write_safetensors(path: &Path, named: &[(String, Tensor)]) -> Result<()> {
+    let tensors: Vec<(String, Tensor)> = named
+        .iter()
+        .map(|(n, t)| Ok((n.clone(), t.detach().contiguous()?)))
+        .collect::<Result<_>>()?;
+    let metadata = HashMap::from([("format".to_string(), "pt".to_string())]);
+    safetensors::tensor::serialize_to_file(tensors, Some(metadata), path).map_err(|e| {
+        ModelError::Safetensors {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        }
+    })
+}
+
 fn read_checkpoint(dir: &Path, dtype: DType) -> Result<(ModelConfig, HashMap<String, Tensor>)> {
     let cfg = ModelConfig::from_file(&dir.join(CONFIG))?;
     let tensors = WeightFiles::open(dir)?.read(tensor_specs(&cfg), dtype, &Device::Cpu)?;
@@ -237,19 +275,6 @@ impl Model {
             }
         })?;
         std::fs::write(&cfg_path, text + "\n").map_err(io_err(&cfg_path))?;
-        let weights = dir.join(WEIGHTS);
-        let tensors: Vec<(String, Tensor)> = self
-            .named_parameters()
-            .iter()
-            .map(|(n, t)| Ok((n.clone(), t.detach().contiguous()?)))
-            .collect::<Result<_>>()?;
-        let metadata = HashMap::from([("format".to_string(), "pt".to_string())]);
-        safetensors::tensor::serialize_to_file(tensors, Some(metadata), &weights).map_err(|e| {
-            ModelError::Safetensors {
-                path: weights.clone(),
-                message: e.to_string(),
-            }
-        })?;
-        Ok(())
+        write_safetensors(&dir.join(WEIGHTS), self.named_parameters())
     }
 }

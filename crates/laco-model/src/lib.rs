@@ -26,6 +26,7 @@ mod error;
 mod io;
 mod model;
 mod rope;
+pub mod vla;
 
 use std::path::Path;
 

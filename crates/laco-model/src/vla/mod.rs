@@ -1,0 +1,572 @@
+//! The driving VLA: the Llama-family backbone ([`Model`]) with an observation encoder in
+//! front and a motion head behind, plus a word-level vocabulary for scene descriptions.
+//!
+//! # Input sequence
+//! ```text
+//! <bos> <obs> o_1 … o_N <state> s <route> r_1 … r_M [<vis> <agent> k v_1 … v_n]* <inst> words…
+//!       [<ctx> words…] <act>            (driving: the motion head reads <act>'s final hidden state)
+//!                      <desc> words… <eos>   (description: decoded by the LM head)
+//! ```
+//! `o_i`, `s`, `r_j` are projections of float features ([`Frame`]) by small MLPs (the
+//! "projector" of a VLM); `<vis>` blocks are another vehicle's already projected
+//! observation tokens (visual baseline); `<ctx>` carries text from other vehicles
+//! (language baseline). Everything else is an ordinary token through `W_in`.
+//!
+//! What the float features mean is the producer's business (`laco-agent` computes them
+//! from the simulator's observation, in the world frame, see its `features` module); the
+//! config records the layout's name and widths, and a frame of other widths is refused.
+//!
+//! # Output
+//! [`Motion`]: desired speed, where to stop (if anywhere) and behind what speed, a lateral
+//! shift of the pursuit point and the acceleration, all from one MLP on `<act>`'s hidden
+//! state; a controller turns it into pedals and steering.
+//!
+//! # Files
+//! One Hugging Face folder: `config.json` holds the backbone's usual fields plus a
+//! `laco_vla` object ([`VlaConfig`]); `model.safetensors` holds the backbone's tensors under
+//! the standard names plus `vla.*` for the encoder and head. [`Model::load`] reads the same
+//! folder as a plain language model (extra tensors and keys are ignored).
+
+mod train;
+mod vocab;
+
+use std::collections::HashMap;
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarMap;
+use serde::{Deserialize, Serialize};
+
+use crate::cache::{ForeignKv, KvCache};
+use crate::config::ModelConfig;
+use crate::error::{ModelError, Result};
+use crate::io::{read_named_tensors, weights_from_bytes};
+use crate::model::{Exec, ForwardOptions, ForwardOutput, InitKind, Model, TensorSpec, tensor_specs};
+
+pub use train::{AdamW, Batch, LossParts, Sample, StepRecord, Task, TrainConfig, Trainer};
+pub use vocab::{SPECIALS, Vocab, special};
+
+/// Width of the motion head's output (see [`Motion`]).
+pub const MOTION_OUT: usize = 6;
+
+/// What the VLA adds to a backbone config (`config.json` → `laco_vla`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VlaConfig {
+    /// Format version of this object.
+    pub format: u32,
+    /// Name of the feature layout the encoder was trained on (e.g. `laco-world-v1`).
+    pub features: String,
+    /// Floats per observation token, state token and route token.
+    pub obs_dim: usize,
+    pub state_dim: usize,
+    pub route_dim: usize,
+    /// The non-special words of the vocabulary, in id order after [`SPECIALS`].
+    pub vocab: Vec<String>,
+}
+
+impl VlaConfig {
+    pub const FORMAT: u32 = 1;
+
+    fn check(&self, path: &Path, lm: &ModelConfig) -> Result<()> {
+        let bad = |field: &str, reason: String| ModelError::Config {
+            path: path.to_path_buf(),
+            field: format!("laco_vla.{field}"),
+            reason,
+        };
+        if self.format != Self::FORMAT {
+            return Err(bad("format", format!("version {} is not supported (this build reads {})", self.format, Self::FORMAT)));
+        }
+        for (f, v) in [("obs_dim", self.obs_dim), ("state_dim", self.state_dim), ("route_dim", self.route_dim)] {
+            if v == 0 || v > 65_536 {
+                return Err(bad(f, format!("{v} is not a usable width (1 to 65536)")));
+            }
+        }
+        let vocab = Vocab::new(&self.vocab).map_err(|e| bad("vocab", e))?;
+        if vocab.len() != lm.vocab_size {
+            return Err(bad(
+                "vocab",
+                format!("{} specials + {} words = {} tokens, but vocab_size is {}", SPECIALS.len(), vocab.words().len(), vocab.len(), lm.vocab_size),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// One observation as float features: `n_obs` tokens of `obs_dim`, one state token, `n_route`
+/// route tokens, row-major.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Frame {
+    pub obs: Vec<f32>,
+    pub n_obs: usize,
+    pub state: Vec<f32>,
+    pub route: Vec<f32>,
+    pub n_route: usize,
+}
+
+/// The decided motion (see the module docs).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Motion {
+    /// Desired free speed, m/s.
+    pub v_des: f32,
+    /// Where the front must come to rest, metres ahead; `None`: nothing to stop for.
+    pub stop_m: Option<f32>,
+    /// Speed of what is followed, m/s (meaningful with `stop_m`).
+    pub lead_mps: f32,
+    /// Lateral shift of the pursuit point, left positive, m.
+    pub shift_m: f32,
+    /// Acceleration, m/s².
+    pub acc: f32,
+}
+
+/// Scales of the motion head's outputs: `[v_des, stop logit, stop_m, lead, shift, acc]`.
+const SCALE: [f32; MOTION_OUT] = [10.0, 1.0, 40.0, 10.0, 3.5, 4.0];
+/// Beyond this a stop is no constraint (the label reads `None`).
+pub const STOP_HORIZON_M: f32 = 40.0;
+
+impl Motion {
+    /// The head's raw outputs → motion.
+    pub fn from_raw(raw: &[f32]) -> Motion {
+        let g = |i: usize| raw.get(i).copied().unwrap_or(0.0) * SCALE[i];
+        let stop = raw.get(1).copied().unwrap_or(-10.0) > 0.0;
+        Motion {
+            v_des: g(0).max(0.0),
+            stop_m: stop.then(|| g(2).clamp(0.0, STOP_HORIZON_M)),
+            lead_mps: g(3).max(0.0),
+            shift_m: g(4),
+            acc: g(5),
+        }
+    }
+
+    /// Regression targets `[v_des, stop flag (0/1), stop_m, lead, shift, acc]`, normalised.
+    pub fn targets(&self) -> [f32; MOTION_OUT] {
+        let stop = self.stop_m.filter(|&m| m < STOP_HORIZON_M);
+        [
+            self.v_des / SCALE[0],
+            if stop.is_some() { 1.0 } else { 0.0 },
+            stop.unwrap_or(STOP_HORIZON_M) / SCALE[2],
+            if stop.is_some() { self.lead_mps / SCALE[3] } else { 0.0 },
+            self.shift_m / SCALE[4],
+            self.acc / SCALE[5],
+        ]
+    }
+}
+
+/// Another vehicle's projected observation tokens, for the visual baseline.
+#[derive(Clone, Debug)]
+pub struct VisualTokens {
+    /// The word naming the sender (e.g. its index as a number word).
+    pub agent_word: u32,
+    /// `[n, hidden_size]`.
+    pub tokens: Tensor,
+}
+
+/// What goes into one decision or description.
+#[derive(Clone, Copy, Debug)]
+pub struct Prompt<'a> {
+    pub frame: &'a Frame,
+    pub instruction: &'a [u32],
+    /// Text from other vehicles (already tagged by the caller), placed after `<ctx>`; empty: none.
+    pub context: &'a [u32],
+    pub visual: &'a [VisualTokens],
+}
+
+/// Where each part of a prompt sits in the sequence.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct PromptLayout {
+    pub obs: Range<usize>,
+    pub state: usize,
+    pub route: Range<usize>,
+    /// Each received visual block's tokens.
+    pub visual: Vec<Range<usize>>,
+    pub instruction: Range<usize>,
+    pub context: Range<usize>,
+    /// `<act>` or `<desc>`: the last position.
+    pub tail: usize,
+    pub len: usize,
+}
+
+/// Embedding pieces in order, with the running length.
+#[derive(Default)]
+struct Seq {
+    parts: Vec<Tensor>,
+    len: usize,
+}
+
+impl Seq {
+    fn push(&mut self, t: Tensor) -> Range<usize> {
+        let n = t.dims()[0];
+        self.parts.push(t);
+        self.len += n;
+        self.len - n..self.len
+    }
+}
+
+/// Linear → SiLU → Linear.
+#[derive(Clone, Debug)]
+struct Mlp {
+    w1: Tensor,
+    b1: Tensor,
+    w2: Tensor,
+    b2: Tensor,
+}
+
+impl Mlp {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let h = x.matmul(&self.w1.t()?)?.broadcast_add(&self.b1)?.silu()?;
+        Ok(h.matmul(&self.w2.t()?)?.broadcast_add(&self.b2)?)
+    }
+}
+
+/// The parameters of the encoder and head, `(name, shape, init)`.
+fn vla_specs(vc: &VlaConfig, d: usize) -> Vec<(String, Vec<usize>, InitKind, f64)> {
+    let mut out = Vec::new();
+    let mut mlp = |name: &str, inp: usize, outp: usize, last_std: f64| {
+        out.push((format!("vla.{name}.fc1.weight"), vec![d, inp], InitKind::Normal, 1.0 / (inp as f64).sqrt()));
+        out.push((format!("vla.{name}.fc1.bias"), vec![d], InitKind::Zero, 0.0));
+        out.push((format!("vla.{name}.fc2.weight"), vec![outp, d], InitKind::Normal, last_std));
+        out.push((format!("vla.{name}.fc2.bias"), vec![outp], InitKind::Zero, 0.0));
+    };
+    mlp("obs_proj", vc.obs_dim, d, 0.02);
+    mlp("state_proj", vc.state_dim, d, 0.02);
+    mlp("route_proj", vc.route_dim, d, 0.02);
+    mlp("motion_head", d, MOTION_OUT, 0.02);
+    out
+}
+
+/// The driving VLA (see the module docs).
+#[derive(Clone, Debug)]
+pub struct Vla {
+    pub lm: Model,
+    cfg: VlaConfig,
+    vocab: Vocab,
+    obs_proj: Mlp,
+    state_proj: Mlp,
+    route_proj: Mlp,
+    head: Mlp,
+    /// The `vla.*` parameters under their names, for saving.
+    params: Vec<(String, Tensor)>,
+}
+
+const CONFIG: &str = "config.json";
+const WEIGHTS: &str = "model.safetensors";
+
+impl Vla {
+    fn build(lm: Model, cfg: VlaConfig, tensors: &HashMap<String, Tensor>) -> Result<Vla> {
+        let d = lm.config().hidden_size;
+        let vocab = Vocab::new(&cfg.vocab).map_err(ModelError::Input)?;
+        let mut params = Vec::new();
+        for (name, shape, _, _) in vla_specs(&cfg, d) {
+            let t = tensors.get(&name).ok_or_else(|| ModelError::MissingTensor { path: PathBuf::from("<vla>"), name: name.clone() })?;
+            if t.dims() != shape.as_slice() {
+                return Err(ModelError::ShapeMismatch { path: PathBuf::from("<vla>"), name, expected: shape, found: t.dims().to_vec() });
+            }
+            params.push((name, t.clone()));
+        }
+        let get = |n: &str| -> Tensor { params.iter().find(|(k, _)| k == n).map(|(_, t)| t.clone()).expect("spec listed above") };
+        let mlp = |n: &str| Mlp {
+            w1: get(&format!("vla.{n}.fc1.weight")),
+            b1: get(&format!("vla.{n}.fc1.bias")),
+            w2: get(&format!("vla.{n}.fc2.weight")),
+            b2: get(&format!("vla.{n}.fc2.bias")),
+        };
+        Ok(Vla {
+            obs_proj: mlp("obs_proj"),
+            state_proj: mlp("state_proj"),
+            route_proj: mlp("route_proj"),
+            head: mlp("motion_head"),
+            lm,
+            cfg,
+            vocab,
+            params,
+        })
+    }
+
+    /// A freshly initialised, trainable VLA (f32): the backbone from `lm_cfg` (its
+    /// `vocab_size` is set from the vocabulary) and the encoder/head, all seeded by `seed`.
+    pub fn new_trainable(mut lm_cfg: ModelConfig, cfg: VlaConfig, seed: u64) -> Result<(Vla, VarMap)> {
+        let vocab = Vocab::new(&cfg.vocab).map_err(ModelError::Input)?;
+        lm_cfg.vocab_size = vocab.len();
+        lm_cfg.bos_token_id = Some(special::BOS);
+        lm_cfg.eos_token_ids = vec![special::EOS];
+        cfg.check(Path::new("<new>"), &lm_cfg)?;
+        let (lm, varmap) = Model::new_trainable(lm_cfg, seed)?;
+        let d = lm.config().hidden_size;
+        let mut rng = crate::model::SplitMix64(seed ^ 0x5A5A_1234_9876_ABCD);
+        let mut tensors = HashMap::new();
+        {
+            let mut data = varmap.data().lock().map_err(|_| ModelError::Input("VarMap lock poisoned".into()))?;
+            for (name, shape, init, std) in vla_specs(&cfg, d) {
+                let n: usize = shape.iter().product();
+                let t = match init {
+                    InitKind::Normal => Tensor::from_vec((0..n).map(|_| (rng.normal() * std) as f32).collect::<Vec<f32>>(), shape.as_slice(), &Device::Cpu)?,
+                    InitKind::One => Tensor::ones(shape.as_slice(), DType::F32, &Device::Cpu)?,
+                    InitKind::Zero => Tensor::zeros(shape.as_slice(), DType::F32, &Device::Cpu)?,
+                };
+                let var = candle_core::Var::from_tensor(&t)?;
+                tensors.insert(name.clone(), var.as_tensor().clone());
+                data.insert(name, var);
+            }
+        }
+        Ok((Vla::build(lm, cfg, &tensors)?, varmap))
+    }
+
+    /// Loads a VLA folder (f32).
+    pub fn load(dir: impl AsRef<Path>) -> Result<Vla> {
+        let dir = dir.as_ref();
+        let cfg_path = dir.join(CONFIG);
+        let text = std::fs::read_to_string(&cfg_path).map_err(|error| ModelError::Io { path: cfg_path.clone(), error })?;
+        let (lm_cfg, vc) = parse_config(&text, &cfg_path)?;
+        let specs = all_specs(&lm_cfg, &vc);
+        let tensors = read_named_tensors(dir, specs.into_iter(), DType::F32)?;
+        Self::from_parts(lm_cfg, vc, tensors)
+    }
+
+    /// A VLA from the bytes of its two files (the model compiled into the binary).
+    pub fn from_bytes(config_json: &str, safetensors: &[u8], origin: &str) -> Result<Vla> {
+        let cfg_path = PathBuf::from(format!("{origin}/{CONFIG}"));
+        let (lm_cfg, vc) = parse_config(config_json, &cfg_path)?;
+        let specs = all_specs(&lm_cfg, &vc);
+        let tensors = weights_from_bytes(PathBuf::from(format!("{origin}/{WEIGHTS}")), safetensors.to_vec(), specs.into_iter(), DType::F32)?;
+        Self::from_parts(lm_cfg, vc, tensors)
+    }
+
+    /// Loads a VLA folder as trainable variables (to resume or fine-tune).
+    pub fn load_trainable(dir: impl AsRef<Path>) -> Result<(Vla, VarMap)> {
+        let vla = Self::load(dir)?;
+        let varmap = VarMap::new();
+        let mut tensors = HashMap::new();
+        {
+            let mut data = varmap.data().lock().map_err(|_| ModelError::Input("VarMap lock poisoned".into()))?;
+            for (name, t) in vla.named_parameters() {
+                let var = candle_core::Var::from_tensor(&t)?;
+                tensors.insert(name.clone(), var.as_tensor().clone());
+                data.insert(name, var);
+            }
+        }
+        let vla = Self::from_parts(vla.lm.config().clone(), vla.cfg.clone(), tensors)?;
+        Ok((vla, varmap))
+    }
+
+    fn from_parts(lm_cfg: ModelConfig, vc: VlaConfig, tensors: HashMap<String, Tensor>) -> Result<Vla> {
+        let lm = Model::from_tensors(lm_cfg, &tensors, DType::F32)?;
+        Vla::build(lm, vc, &tensors)
+    }
+
+    /// Every parameter (backbone under Hugging Face names, then `vla.*`).
+    pub fn named_parameters(&self) -> Vec<(String, Tensor)> {
+        self.lm.named_parameters().iter().cloned().chain(self.params.iter().cloned()).collect()
+    }
+
+    /// Number of scalar parameters.
+    pub fn parameter_count(&self) -> usize {
+        self.named_parameters().iter().map(|(_, t)| t.elem_count()).sum()
+    }
+
+    /// Writes `dir/config.json` and `dir/model.safetensors` (creating `dir`).
+    pub fn save(&self, dir: impl AsRef<Path>) -> Result<()> {
+        let dir = dir.as_ref();
+        std::fs::create_dir_all(dir).map_err(|error| ModelError::Io { path: dir.to_path_buf(), error })?;
+        let cfg_path = dir.join(CONFIG);
+        let mut json = self.lm.config().to_hf_json();
+        json["laco_vla"] = serde_json::to_value(&self.cfg).map_err(|e| ModelError::Json { path: cfg_path.clone(), field: "laco_vla".into(), message: e.to_string() })?;
+        let text = serde_json::to_string_pretty(&json).map_err(|e| ModelError::Json { path: cfg_path.clone(), field: ".".into(), message: e.to_string() })?;
+        std::fs::write(&cfg_path, text + "\n").map_err(|error| ModelError::Io { path: cfg_path.clone(), error })?;
+        crate::io::write_safetensors(&dir.join(WEIGHTS), &self.named_parameters())
+    }
+
+    pub fn config(&self) -> &VlaConfig {
+        &self.cfg
+    }
+
+    pub fn vocab(&self) -> &Vocab {
+        &self.vocab
+    }
+
+    pub fn hidden_size(&self) -> usize {
+        self.lm.config().hidden_size
+    }
+
+    /// Checks a frame against the encoder's widths.
+    pub fn check_frame(&self, f: &Frame) -> Result<()> {
+        let c = &self.cfg;
+        let bad = |what: &str, got: usize, want: usize| Err(ModelError::Input(format!("frame: {what} has {got} floats, expected {want}")));
+        if f.n_obs == 0 || f.n_route == 0 {
+            return Err(ModelError::Input(format!("frame: needs observation and route tokens (got {} and {})", f.n_obs, f.n_route)));
+        }
+        if f.obs.len() != f.n_obs * c.obs_dim {
+            return bad("obs", f.obs.len(), f.n_obs * c.obs_dim);
+        }
+        if f.state.len() != c.state_dim {
+            return bad("state", f.state.len(), c.state_dim);
+        }
+        if f.route.len() != f.n_route * c.route_dim {
+            return bad("route", f.route.len(), f.n_route * c.route_dim);
+        }
+        if let Some(i) = f.obs.iter().chain(&f.state).chain(&f.route).position(|x| !x.is_finite()) {
+            return Err(ModelError::Input(format!("frame: feature {i} is not finite")));
+        }
+        Ok(())
+    }
+
+    /// Projected observation tokens `[n_obs, d]` (what the visual baseline sends).
+    pub fn encode_obs(&self, f: &Frame) -> Result<Tensor> {
+        self.check_frame(f)?;
+        let x = Tensor::from_vec(f.obs.clone(), (f.n_obs, self.cfg.obs_dim), self.lm.device())?;
+        self.obs_proj.forward(&x)
+    }
+
+    /// The embedded prompt `[T, d]` ending in `tail` (`<act>` or `<desc>`), and its layout.
+    pub fn embed_prompt(&self, p: &Prompt, tail: u32) -> Result<(Tensor, PromptLayout)> {
+        self.check_frame(p.frame)?;
+        let f = p.frame;
+        let dev = self.lm.device();
+        let obs = self.obs_proj.forward(&Tensor::from_vec(f.obs.clone(), (f.n_obs, self.cfg.obs_dim), dev)?)?;
+        let state = self.state_proj.forward(&Tensor::from_vec(f.state.clone(), (1, self.cfg.state_dim), dev)?)?;
+        let route = self.route_proj.forward(&Tensor::from_vec(f.route.clone(), (f.n_route, self.cfg.route_dim), dev)?)?;
+        self.assemble(&obs, &state, &route, p, tail)
+    }
+
+    /// Puts projected parts and prompt text in sequence order.
+    pub(crate) fn assemble(&self, obs: &Tensor, state: &Tensor, route: &Tensor, p: &Prompt, tail: u32) -> Result<(Tensor, PromptLayout)> {
+        let d = self.hidden_size();
+        let mut seq = Seq::default();
+        let tok = |ids: &[u32]| self.lm.embed_tokens(ids);
+        let mut layout = PromptLayout::default();
+        seq.push(tok(&[special::BOS, special::OBS])?);
+        layout.obs = seq.push(obs.clone());
+        seq.push(tok(&[special::STATE])?);
+        layout.state = seq.push(state.clone()).start;
+        seq.push(tok(&[special::ROUTE])?);
+        layout.route = seq.push(route.clone());
+        for v in p.visual {
+            if v.tokens.rank() != 2 || v.tokens.dims()[1] != d || v.tokens.dims()[0] == 0 {
+                return Err(ModelError::Input(format!("visual tokens must be [n > 0, {d}]; got {:?}", v.tokens.dims())));
+            }
+            seq.push(tok(&[special::VIS, special::AGENT, v.agent_word])?);
+            layout.visual.push(seq.push(v.tokens.to_dtype(DType::F32)?));
+        }
+        seq.push(tok(&[special::INST])?);
+        layout.instruction = if p.instruction.is_empty() { seq.len..seq.len } else { seq.push(tok(p.instruction)?) };
+        layout.context = if p.context.is_empty() {
+            seq.len..seq.len
+        } else {
+            seq.push(tok(&[special::CTX])?);
+            seq.push(tok(p.context)?)
+        };
+        layout.tail = seq.push(tok(&[tail])?).start;
+        layout.len = seq.len;
+        Ok((Tensor::cat(&seq.parts, 0)?, layout))
+    }
+
+    /// The motion head on hidden states `[n, d]` → raw outputs `[n, MOTION_OUT]`.
+    pub fn motion_raw(&self, hidden: &Tensor) -> Result<Tensor> {
+        self.head.forward(hidden)
+    }
+
+    /// Prefills a decision prompt into `cache` (fused kernels unless `opts` says otherwise)
+    /// and returns the forward output and layout; the decision is [`Vla::motion_at`] of
+    /// the output's last row.
+    pub fn prefill(&self, p: &Prompt, cache: &mut KvCache, opts: &ForwardOptions) -> Result<(ForwardOutput, PromptLayout)> {
+        let (e, layout) = self.embed_prompt(p, special::ACT)?;
+        let out = self.lm.forward_embeds(&e, cache, opts)?;
+        Ok((out, layout))
+    }
+
+    /// The motion read from row `row` of final hidden states.
+    pub fn motion_at(&self, hidden: &Tensor, row: usize) -> Result<Motion> {
+        let h = hidden.narrow(0, row, 1)?;
+        let raw = self.motion_raw(&h)?.squeeze(0)?.to_vec1::<f32>()?;
+        Ok(Motion::from_raw(&raw))
+    }
+
+    /// One driving decision from a fresh cache (ego only, or with foreign KV).
+    pub fn decide(&self, p: &Prompt, foreign: Option<&ForeignKv>) -> Result<Motion> {
+        let mut cache = self.lm.new_cache();
+        let opts = ForwardOptions { exec: Exec::Fused, foreign, ..Default::default() };
+        let (out, layout) = self.prefill(p, &mut cache, &opts)?;
+        self.motion_at(&out.hidden, layout.tail)
+    }
+
+    /// Describes the scene by greedy decoding after `<desc>` (at most `max_words`), as ids
+    /// (without `<eos>`).
+    pub fn describe_ids(&self, p: &Prompt, max_words: usize) -> Result<Vec<u32>> {
+        let (e, layout) = self.embed_prompt(p, special::DESC)?;
+        let mut cache = self.lm.new_cache();
+        let opts = ForwardOptions { exec: Exec::Fused, ..Default::default() };
+        let out = self.lm.forward_embeds(&e, &mut cache, &opts)?;
+        let logits = self.lm.logits(&out.hidden.narrow(0, layout.tail, 1)?)?.squeeze(0)?.to_vec1::<f32>()?;
+        let first = argmax(&logits);
+        if first == special::EOS || max_words == 0 {
+            return Ok(Vec::new());
+        }
+        let mut ids = vec![first];
+        if max_words > 1 {
+            ids.extend(self.lm.generate_greedy_cached(&mut cache, &[first], max_words - 1, Some(special::EOS), &opts)?);
+        }
+        if ids.last() == Some(&special::EOS) {
+            ids.pop();
+        }
+        Ok(ids)
+    }
+
+    /// [`Vla::describe_ids`] as text.
+    pub fn describe(&self, p: &Prompt, max_words: usize) -> Result<String> {
+        Ok(self.vocab.decode(&self.describe_ids(p, max_words)?))
+    }
+}
+
+fn argmax(v: &[f32]) -> u32 {
+    let mut best = (0usize, f32::NEG_INFINITY);
+    for (i, &x) in v.iter().enumerate() {
+        if x > best.1 {
+            best = (i, x);
+        }
+    }
+    best.0 as u32
+}
+
+fn parse_config(text: &str, path: &Path) -> Result<(ModelConfig, VlaConfig)> {
+    let lm = ModelConfig::from_json_str(text, path)?;
+    let doc: serde_json::Value = serde_json::from_str(text).map_err(|e| ModelError::Json { path: path.to_path_buf(), field: ".".into(), message: e.to_string() })?;
+    let Some(raw) = doc.get("laco_vla") else {
+        return Err(ModelError::Config {
+            path: path.to_path_buf(),
+            field: "laco_vla".into(),
+            reason: "missing: this is a plain language model, not a LACO driving model".into(),
+        });
+    };
+    let vc: VlaConfig = serde_path_to_error::deserialize(raw.clone()).map_err(|e| ModelError::Json {
+        path: path.to_path_buf(),
+        field: format!("laco_vla.{}", e.path()),
+        message: e.inner().to_string(),
+    })?;
+    vc.check(path, &lm)?;
+    Ok((lm, vc))
+}
+
+fn all_specs(lm: &ModelConfig, vc: &VlaConfig) -> Vec<TensorSpec> {
+    let d = lm.hidden_size;
+    tensor_specs(lm)
+        .chain(vla_specs(vc, d).into_iter().map(|(name, shape, init, _)| TensorSpec { name, shape, init }))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn motion_targets_and_raw_agree() {
+        let m = Motion { v_des: 7.0, stop_m: Some(12.0), lead_mps: 2.0, shift_m: -1.0, acc: -2.0 };
+        let t = m.targets();
+        let mut raw = t;
+        raw[1] = 3.0; // a confident "stop" logit
+        let back = Motion::from_raw(&raw);
+        assert!((back.v_des - 7.0).abs() < 1e-5 && (back.stop_m.unwrap() - 12.0).abs() < 1e-4);
+        assert!((back.shift_m + 1.0).abs() < 1e-5 && (back.acc + 2.0).abs() < 1e-5);
+        let free = Motion { stop_m: Some(55.0), ..m }.targets();
+        assert_eq!(free[1], 0.0, "a stop beyond the horizon is no stop");
+    }
+}

@@ -1,0 +1,169 @@
+//! The driving VLA: gradients reach every parameter in every task, batched training
+//! equals single decisions, files round-trip, training resumes exactly, and bad frames
+//! are refused with a message.
+
+use laco_model::candle_core::Tensor;
+use laco_model::vla::{Batch, Frame, Motion, Prompt, Sample, Task, TrainConfig, Trainer, Vla, VlaConfig};
+use laco_model::{ModelConfig, ModelError};
+
+const OBS: usize = 5;
+const STATE: usize = 4;
+const ROUTE: usize = 3;
+
+fn config() -> (ModelConfig, VlaConfig) {
+    let lm = ModelConfig::llama(0, 32, 48, 2, 4, 2);
+    let words = ["vehicle", "pedestrian", "ahead", "left", "right", "stop", "go", "slow", "1", "2"];
+    let vc = VlaConfig { format: VlaConfig::FORMAT, features: "test-v1".into(), obs_dim: OBS, state_dim: STATE, route_dim: ROUTE, vocab: words.iter().map(|s| s.to_string()).collect() };
+    (lm, vc)
+}
+
+/// A sample whose labels depend on its features (so there is something to learn).
+fn sample(k: usize, n_obs: usize) -> Sample {
+    let x = |i: usize| ((i * 7919 + k * 104_729) % 1000) as f32 / 500.0 - 1.0;
+    let obs: Vec<f32> = (0..n_obs * OBS).map(x).collect();
+    let near = obs[0] > 0.0;
+    Sample {
+        frame: Frame { obs, n_obs, state: (0..STATE).map(|i| x(i + 100)).collect(), route: (0..4 * ROUTE).map(|i| x(i + 200)).collect(), n_route: 4 },
+        instruction: vec![13 + (k % 3) as u32],
+        context: if k % 2 == 0 { vec![9, 21, 14] } else { vec![] },
+        description: if near { vec![13, 15, 18] } else { vec![14, 16] },
+        motion: Motion { v_des: if near { 2.0 } else { 8.0 }, stop_m: near.then_some(6.0), lead_mps: 0.0, shift_m: 0.2, acc: if near { -2.0 } else { 0.5 } },
+    }
+}
+
+fn prompt(s: &Sample, with_context: bool) -> Prompt<'_> {
+    Prompt { frame: &s.frame, instruction: &s.instruction, context: if with_context { &s.context } else { &[] }, visual: &[] }
+}
+
+#[test]
+fn every_parameter_gets_a_gradient_from_the_tasks() {
+    let (lm, vc) = config();
+    let (vla, varmap) = Vla::new_trainable(lm, vc, 3).unwrap();
+    let data: Vec<Sample> = (0..4).map(|k| sample(k, 3 + k % 2)).collect();
+    let mut total: Option<Tensor> = None;
+    for task in Task::ALL {
+        let (loss, parts) = vla.batch_loss(&Batch { samples: data.iter().collect(), task }).unwrap();
+        assert!(parts.total.is_finite() && parts.total > 0.0, "{task:?}: {parts:?}");
+        total = Some(match total { Some(t) => (t + loss).unwrap(), None => loss });
+    }
+    let grads = total.unwrap().backward().unwrap();
+    let vars = varmap.data().lock().unwrap();
+    assert_eq!(vars.len(), vla.named_parameters().len());
+    for (name, var) in vars.iter() {
+        let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("no gradient for {name}"));
+        let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(norm > 0.0 && norm.is_finite(), "gradient of {name} is {norm}");
+    }
+}
+
+#[test]
+fn the_batched_path_decides_like_a_single_prefill() {
+    let (lm, vc) = config();
+    let (vla, _) = Vla::new_trainable(lm, vc, 4).unwrap();
+    let s = sample(1, 3);
+    // A batch of one: the motion head's raw output at <act> vs a decision.
+    let single = vla.decide(&prompt(&s, false), None).unwrap();
+    let (e, layout) = vla.embed_prompt(&prompt(&s, false), laco_model::vla::special::ACT).unwrap();
+    let h = vla.lm.forward_batch(&e.unsqueeze(0).unwrap(), laco_model::Exec::Differentiable).unwrap().squeeze(0).unwrap();
+    let batched = vla.motion_at(&h, layout.tail).unwrap();
+    assert!((single.v_des - batched.v_des).abs() < 1e-4 && (single.acc - batched.acc).abs() < 1e-4, "{single:?} vs {batched:?}");
+    // <bos> <obs> o×3 <state> s <route> r×4 <inst> w <act>
+    assert_eq!(layout.len, 2 + 3 + 2 + 1 + 4 + 1 + 1 + 1);
+    assert_eq!(layout.obs, 2..5);
+}
+
+#[test]
+fn training_lowers_the_loss_and_resumes_exactly() {
+    let (lm, vc) = config();
+    let data: Vec<Sample> = (0..64).map(|k| sample(k, 3)).collect();
+    let cfg = TrainConfig { steps: 80, batch: 8, lr: 3e-3, warmup_steps: 5, seed: 1, ..TrainConfig::default() };
+    let (vla, varmap) = Vla::new_trainable(lm.clone(), vc.clone(), 5).unwrap();
+    let mut a = Trainer::new(vla, varmap, cfg.clone()).unwrap();
+    for _ in 0..80 {
+        a.train_step(&data).unwrap();
+    }
+    let mean = |t: &Trainer, task: Task, r: std::ops::Range<usize>| {
+        let v: Vec<f32> = t.history[r].iter().filter(|h| h.task == task).map(|h| h.loss.total).collect();
+        v.iter().sum::<f32>() / v.len().max(1) as f32
+    };
+    for task in [Task::Drive, Task::Describe] {
+        let (first, last) = (mean(&a, task, 0..20), mean(&a, task, 60..80));
+        println!("{task:?}: {first} -> {last}");
+        assert!(last < 0.7 * first, "{task:?}: loss {first} -> {last}");
+    }
+
+    // Resume: 6 steps, checkpoint, 6 more == resume from the checkpoint, 6 more.
+    let dir = tempfile::tempdir().unwrap();
+    let ck = dir.path().join("ck");
+    let (vla, varmap) = Vla::new_trainable(lm, vc, 6).unwrap();
+    let mut b = Trainer::new(vla, varmap, cfg).unwrap();
+    for _ in 0..6 {
+        b.train_step(&data).unwrap();
+    }
+    b.save_checkpoint(&ck).unwrap();
+    for _ in 0..6 {
+        b.train_step(&data).unwrap();
+    }
+    let mut c = Trainer::resume(&ck, None).unwrap();
+    assert_eq!(c.step, 6);
+    for _ in 0..6 {
+        c.train_step(&data).unwrap();
+    }
+    for ((n1, t1), (n2, t2)) in b.vla.named_parameters().iter().zip(c.vla.named_parameters()) {
+        assert_eq!(n1, &n2);
+        let d = (t1 - &t2).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert_eq!(d, 0.0, "{n1} differs after resuming");
+    }
+    assert_eq!(b.history, c.history);
+}
+
+#[test]
+fn save_load_and_bytes_give_the_same_decisions() {
+    let (lm, vc) = config();
+    let (vla, _) = Vla::new_trainable(lm, vc, 7).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    vla.save(dir.path()).unwrap();
+    let loaded = Vla::load(dir.path()).unwrap();
+    let cfg = std::fs::read_to_string(dir.path().join("config.json")).unwrap();
+    let bytes = std::fs::read(dir.path().join("model.safetensors")).unwrap();
+    let from_bytes = Vla::from_bytes(&cfg, &bytes, "<test>").unwrap();
+    let s = sample(2, 4);
+    let want = vla.decide(&prompt(&s, true), None).unwrap();
+    assert_eq!(loaded.decide(&prompt(&s, true), None).unwrap(), want);
+    assert_eq!(from_bytes.decide(&prompt(&s, true), None).unwrap(), want);
+    assert_eq!(loaded.describe_ids(&prompt(&s, false), 5).unwrap(), vla.describe_ids(&prompt(&s, false), 5).unwrap());
+    // The same folder reads as a plain language model too.
+    let plain = laco_model::Model::load(dir.path()).unwrap();
+    assert_eq!(plain.config().vocab_size, loaded.vocab().len());
+}
+
+#[test]
+fn bad_frames_and_configs_are_named() {
+    let (lm, vc) = config();
+    let (vla, _) = Vla::new_trainable(lm, vc, 8).unwrap();
+    let mut s = sample(0, 3);
+    s.frame.state.pop();
+    let e = vla.decide(&prompt(&s, false), None).unwrap_err();
+    assert!(matches!(e, ModelError::Input(_)) && e.to_string().contains("state has 3 floats, expected 4"), "{e}");
+    let mut s = sample(0, 3);
+    s.frame.obs[4] = f32::NAN;
+    assert!(vla.decide(&prompt(&s, false), None).unwrap_err().to_string().contains("not finite"));
+
+    let dir = tempfile::tempdir().unwrap();
+    vla.save(dir.path()).unwrap();
+    let path = dir.path().join("config.json");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let mut doc: serde_json::Value = serde_json::from_str(&text).unwrap();
+    doc["laco_vla"]["obs_dim"] = serde_json::json!("wide");
+    std::fs::write(&path, doc.to_string()).unwrap();
+    let e = Vla::load(dir.path()).unwrap_err().to_string();
+    assert!(e.contains("laco_vla.obs_dim"), "{e}");
+    doc["laco_vla"]["obs_dim"] = serde_json::json!(6);
+    std::fs::write(&path, doc.to_string()).unwrap();
+    let e = Vla::load(dir.path()).unwrap_err().to_string();
+    assert!(e.contains("vla.obs_proj.fc1.weight") && e.contains("shape"), "{e}");
+    doc.as_object_mut().unwrap().remove("laco_vla");
+    std::fs::write(&path, doc.to_string()).unwrap();
+    let e = Vla::load(dir.path()).unwrap_err().to_string();
+    assert!(e.contains("laco_vla") && e.contains("plain language model"), "{e}");
+}

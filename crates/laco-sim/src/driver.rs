@@ -1,0 +1,42 @@
+//! What drives a connected vehicle: anything that turns an observation into a control
+//! each tick. The experts ([`crate::expert`]) are drivers; so is the trained driving model
+//! (in `laco-agent`, which knows the model).
+
+use crate::actors::{Control, ObjectState};
+use crate::expert::{DriverKind, Expert};
+use crate::map::Map;
+use crate::observation::Observation;
+use crate::route::Route;
+
+/// What the driver is given each tick besides its observation.
+pub struct DriverInput<'a> {
+    pub obs: &'a Observation,
+    pub map: &'a Map,
+    pub route: &'a Route,
+    /// Ground truth (privileged driver only).
+    pub truth: Option<&'a [ObjectState]>,
+    /// Objects delivered by other vehicles (perception sharing), in addition to its own detections.
+    pub shared: &'a [ObjectState],
+}
+
+/// A driver of one connected vehicle, called once per tick.
+pub trait Driver: Send {
+    fn drive(&mut self, input: &DriverInput) -> Control;
+
+    /// Why it chose what it did last (for logs and renders), if it can say.
+    fn reason(&self) -> &str {
+        ""
+    }
+}
+
+/// Makes the driver of connected vehicle `i` of an episode.
+pub type DriverFactory<'a> = dyn Fn(usize) -> Result<Box<dyn Driver>, String> + Sync + 'a;
+
+/// The expert of `kind` for every vehicle. `DriverKind::Model` is not an expert: its
+/// factory comes from the crate that holds the model.
+pub fn experts(kind: DriverKind) -> impl Fn(usize) -> Result<Box<dyn Driver>, String> + Sync {
+    move |_| match kind {
+        DriverKind::Privileged | DriverKind::Sensor => Ok(Box::new(Expert::new(kind)) as Box<dyn Driver>),
+        DriverKind::Model => Err("the model driver needs a model: build it with laco-agent's driver factory".into()),
+    }
+}
