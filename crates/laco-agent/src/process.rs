@@ -14,7 +14,8 @@ use laco_bus::payload::{CommMode, PayloadHeader};
 use laco_bus::wire::{ControlMsg, MAX_FLIPS, MAX_PERMITS, ObsHeader, PermitHeader, PermitKind, READY_TICK, service};
 use laco_bus::{Run, RunId, SliceChannel, SliceSample, WaitOutcome, Waiter, monotonic_ns};
 use laco_sim::actors::ObjectState;
-use laco_sim::expert::{DriverInput, DriverKind, Expert};
+use laco_sim::driver::{Driver, DriverInput};
+use laco_sim::expert::{DriverKind, Expert};
 use laco_sim::observation::Observation;
 use laco_sim::session::Session;
 
@@ -42,6 +43,23 @@ pub struct ReceiveCounts {
 
 /// How long an agent waits for its simulator before giving up.
 const SIM_SILENCE: Duration = Duration::from_secs(120);
+
+/// The driver the session asks for: the sensor expert or the driving model (from the
+/// session's model folder, or the built-in one).
+fn make_driver(session: &Session) -> Result<Box<dyn Driver>, AgentError> {
+    match session.episode.driver {
+        DriverKind::Sensor => Ok(Box::new(Expert::new(DriverKind::Sensor))),
+        DriverKind::Model => {
+            let vla = match &session.model {
+                Some(dir) => laco_model::vla::Vla::load(dir).map_err(|e| AgentError::Setup(format!("model {}: {e}", dir.display())))?,
+                None => laco_model::vla::builtin().map_err(|e| AgentError::Setup(e.to_string()))?,
+            };
+            crate::drive::check_model(&vla).map_err(AgentError::Setup)?;
+            Ok(Box::new(crate::drive::ModelDriver::new(std::sync::Arc::new(vla), session.episode.rig.clone())))
+        }
+        DriverKind::Privileged => Err(AgentError::Setup("an agent cannot drive privileged: it sees only its own sensor".into())),
+    }
+}
 
 /// Runs vehicle `vehicle` of session `session_path` in run `run_id` until its route ends.
 pub fn run_agent(session_path: &Path, run_id: &str, vehicle: u32) -> Result<ReceiveCounts, AgentError> {
@@ -73,7 +91,7 @@ pub fn run_agent(session_path: &Path, run_id: &str, vehicle: u32) -> Result<Rece
     // Every port exists: say so (the simulator starts once everyone has).
     ctrl_pub.publish(ControlMsg { tick: READY_TICK, vehicle, ..ControlMsg::default() }, &[])?;
 
-    let mut expert = Expert::new(DriverKind::Sensor);
+    let mut driver = make_driver(&session)?;
     let mut counts = ReceiveCounts::default();
     let mut held: BTreeMap<(u32, u64), SliceSample<PayloadHeader>> = BTreeMap::new();
     let mut seq = 0u64;
@@ -171,7 +189,7 @@ pub fn run_agent(session_path: &Path, run_id: &str, vehicle: u32) -> Result<Rece
         held.retain(|_, s| s.header().tick + session.max_held_payloads as u64 >= o.tick);
 
         let input = DriverInput { obs: &o, map: &map, route: &route, truth: None, shared: &shared };
-        let control = expert.drive(&input);
+        let control = driver.drive(&input);
         let decide_ns = t0.elapsed().as_nanos() as u64;
 
         // Our own payload, written straight into shared memory.

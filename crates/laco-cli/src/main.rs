@@ -1,6 +1,7 @@
 //! `laco`: one binary for every process and tool of the LACO runtime.
 
 mod cmd;
+mod plot;
 
 use clap::{Parser, Subcommand};
 
@@ -22,6 +23,8 @@ enum Command {
     Agent(cmd::run::AgentArgs),
     /// Score episode summaries with the paper's protocol (or a CARLA preset).
     Score(cmd::score::ScoreArgs),
+    /// Collect expert demonstrations and train the driving model.
+    Train(cmd::train::TrainArgs),
     /// Inspect a model checkpoint (logits).
     #[command(subcommand)]
     Model(cmd::model::ModelCommand),
@@ -38,6 +41,7 @@ fn main() -> std::process::ExitCode {
         Command::Sim(args) => cmd::sim::run(args),
         Command::Agent(args) => cmd::run::agent(args),
         Command::Score(args) => cmd::score::run(args),
+        Command::Train(args) => cmd::train::run(args),
         Command::Model(cmd) => cmd::model::run(cmd),
         Command::Bench(cmd) => cmd::bench::run(cmd),
     };

@@ -34,6 +34,8 @@ pub struct RunOptions {
     pub channel: ChannelConfig,
     pub faults: Faults,
     pub map: Option<PathBuf>,
+    /// The driving model's folder for `DriverKind::Model` (`None`: the built-in model).
+    pub model: Option<PathBuf>,
     pub comm_timeout_s: f64,
     pub max_payload_bytes: usize,
     /// Where run directories (sessions, logs, results) go.
@@ -242,6 +244,7 @@ pub fn run_route(opts: &RunOptions, entry: &RouteEntry) -> Result<RouteRun, RunE
         max_payload_bytes: opts.max_payload_bytes,
         max_held_payloads: held,
         results: dir.join("sim_results.json"),
+        model: opts.model.clone(),
     };
     let session_path = dir.join("session.json");
     session.save(&session_path).map_err(RunError::Setup)?;

@@ -29,6 +29,10 @@ pub struct Session {
     pub max_held_payloads: usize,
     /// Where the simulator writes its results.
     pub results: PathBuf,
+    /// The driving model's folder when the agents drive with the model (`None`: the
+    /// built-in model).
+    #[serde(default)]
+    pub model: Option<PathBuf>,
 }
 
 impl Session {

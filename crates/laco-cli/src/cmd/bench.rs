@@ -11,6 +11,8 @@ pub enum BenchCommand {
     Sim(SimBenchArgs),
     /// Payload delivery between two processes: iceoryx2 zero-copy against a Unix socket and TCP loopback.
     Throughput(ThroughputArgs),
+    /// The driving model per call: features, prefill, one decision, one decoding step (p50/p90).
+    Model(ModelBenchArgs),
     /// The peer process of `bench throughput` (started by it, not by hand).
     #[command(hide = true)]
     ThroughputPeer(ThroughputPeerArgs),
@@ -69,8 +71,48 @@ pub struct SimBenchArgs {
     pub json: bool,
 }
 
+#[derive(clap::Args, Debug)]
+pub struct ModelBenchArgs {
+    /// The driving model's folder (default: the built-in model).
+    #[arg(long, value_name = "DIR")]
+    pub model: Option<std::path::PathBuf>,
+    /// Calls timed (over observations of the quick suite's first route, seed 0).
+    #[arg(long, default_value_t = 200)]
+    pub iters: usize,
+    /// Print the numbers as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
 pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
     match cmd {
+        BenchCommand::Model(a) => {
+            if a.iters == 0 {
+                bail!("--iters must be at least 1");
+            }
+            let vla = super::sim::load_vla(a.model.as_deref())?;
+            let map = super::sim::load_map(None)?;
+            let suite = laco_sim::suite::Suite::load("quick", &map)?;
+            let cfg = laco_agent::dataset::CollectConfig { every: 5, ..Default::default() };
+            let scenes = laco_agent::eval::scenes(map, &suite.routes[0], 0, &cfg)?;
+            let r = laco_agent::bench::bench_model(&vla, &scenes, &cfg.rig, a.iters)?;
+            let text = if a.json {
+                serde_json::to_string_pretty(&r)? + "\n"
+            } else {
+                let row = |name: &str, t: &laco_agent::bench::Timing| format!("{name:<12} p50 {:>7.2} ms   p90 {:>7.2} ms\n", t.p50_ms, t.p90_ms);
+                format!(
+                    "driving model: {} parameters, {:.0}-token decision prompt, {} calls\n{}{}{}{}",
+                    r.parameters,
+                    r.prompt_tokens,
+                    r.calls,
+                    row("features", &r.features),
+                    row("prefill", &r.prefill),
+                    row("decision", &r.decision),
+                    row("decode step", &r.decode_step)
+                )
+            };
+            super::sim::emit(&text)
+        }
         BenchCommand::Throughput(a) => {
             use laco_bus::bench::{BenchOptions, PeerCommand, run_bench};
             if a.iters == Some(0) {

@@ -11,6 +11,41 @@ use anyhow::{Context, Result, bail};
 pub enum ModelCommand {
     /// Print the logits at every position of a token sequence (from an empty cache).
     Logits(LogitsArgs),
+    /// Drive a route with the expert and print, every few seconds, the template's and the
+    /// driving model's description of what each vehicle's sensor shows.
+    Describe(DescribeArgs),
+    /// Print a driving model's configuration and size.
+    Info(InfoArgs),
+}
+
+/// Arguments of `laco model describe`.
+#[derive(clap::Args, Debug)]
+pub struct DescribeArgs {
+    /// The driving model's folder (default: the built-in model).
+    #[arg(long, value_name = "DIR")]
+    pub model: Option<PathBuf>,
+    /// Route suite (full, quick, smoke or a file).
+    #[arg(long, default_value = "quick")]
+    pub suite: String,
+    /// Routes (comma-separated; default: all of the suite).
+    #[arg(long, value_delimiter = ',', value_name = "NAMES")]
+    pub route: Vec<String>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Seconds between described moments.
+    #[arg(long, default_value_t = 5.0)]
+    pub every_s: f64,
+    /// Print {"scenes": [...], "recall": [...]} as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Arguments of `laco model info`.
+#[derive(clap::Args, Debug)]
+pub struct InfoArgs {
+    /// The driving model's folder (default: the built-in model).
+    #[arg(long, value_name = "DIR")]
+    pub model: Option<PathBuf>,
 }
 
 /// Arguments of `laco model logits`.
@@ -48,6 +83,8 @@ fn parse_tokens(text: &str) -> Result<TokenList, String> {
 pub fn run(cmd: ModelCommand) -> Result<ExitCode> {
     match cmd {
         ModelCommand::Logits(args) => logits(args),
+        ModelCommand::Describe(args) => describe(args),
+        ModelCommand::Info(args) => info(args),
     }
 }
 
@@ -74,5 +111,68 @@ fn logits(args: LogitsArgs) -> Result<ExitCode> {
             writeln!(out, "position {pos} (token {tok}): {}", vals.join(" "))?;
         }
     }
+    Ok(ExitCode::SUCCESS)
+}
+
+#[derive(serde::Serialize)]
+struct DescribedScene {
+    route: String,
+    vehicle: usize,
+    time_s: f64,
+    template: String,
+    generated: String,
+}
+
+fn describe(args: DescribeArgs) -> Result<ExitCode> {
+    use laco_agent::dataset::CollectConfig;
+    use laco_agent::eval;
+    if !(args.every_s >= 0.1 && args.every_s.is_finite()) {
+        bail!("--every-s must be at least 0.1, got {}", args.every_s);
+    }
+    let vla = super::sim::load_vla(args.model.as_deref())?;
+    let map = super::sim::load_map(None)?;
+    let mut suite = laco_sim::suite::Suite::load(&args.suite, &map)?;
+    for name in &args.route {
+        if !suite.routes.iter().any(|r| &r.name == name) {
+            bail!("--route: suite `{}` has no route `{name}`", suite.name);
+        }
+    }
+    if !args.route.is_empty() {
+        suite.routes.retain(|r| args.route.contains(&r.name));
+    }
+    let cfg = CollectConfig { every: (args.every_s / 0.1).round().max(1.0) as u64, ..CollectConfig::default() };
+    let mut acc = vec![eval::ClassRecall::default(); laco_agent::text::CLASS_WORDS.len()];
+    let mut out = Vec::new();
+    let mut stdout = std::io::stdout().lock();
+    for r in &suite.routes {
+        for scene in eval::scenes(map.clone(), r, args.seed, &cfg)? {
+            let generated = eval::generate(&vla, &scene, &cfg.rig)?;
+            eval::count(&mut acc, &scene, &generated);
+            if !args.json {
+                writeln!(stdout, "{} V{} t={:.1}s\n  template:  {}\n  generated: {}", r.name, scene.vehicle, scene.obs.time_s, scene.template, generated)?;
+            }
+            out.push(DescribedScene { route: r.name.clone(), vehicle: scene.vehicle, time_s: scene.obs.time_s, template: scene.template, generated });
+        }
+    }
+    if args.json {
+        serde_json::to_writer_pretty(&mut stdout, &serde_json::json!({"scenes": out, "recall": acc}))?;
+        writeln!(stdout)?;
+    } else {
+        for c in &acc {
+            writeln!(stdout, "{:<11} named {:>4} of {:>4} mentioned: recall {:.1} %", c.class, c.named, c.mentioned, 100.0 * c.recall())?;
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn info(args: InfoArgs) -> Result<ExitCode> {
+    let vla = super::sim::load_vla(args.model.as_deref())?;
+    let c = vla.lm.config();
+    let v = vla.config();
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "architecture  {:?}, {} layers, hidden {}, {} heads ({} KV heads, head dim {}), MLP {}", c.architecture, c.num_hidden_layers, c.hidden_size, c.num_attention_heads, c.num_key_value_heads, c.head_dim, c.intermediate_size)?;
+    writeln!(out, "vocabulary    {} tokens ({} words), untied LM head: {}", c.vocab_size, v.vocab.len(), !c.tie_word_embeddings)?;
+    writeln!(out, "features      {} (observation {} floats, state {}, route {})", v.features, v.obs_dim, v.state_dim, v.route_dim)?;
+    writeln!(out, "parameters    {}", vla.parameter_count())?;
     Ok(ExitCode::SUCCESS)
 }

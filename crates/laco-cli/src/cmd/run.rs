@@ -31,6 +31,14 @@ pub struct RunArgs {
     /// Communication mode: noncollab, perception (the modes of the model come with it).
     #[arg(long, default_value = "perception")]
     pub comm: CommMode,
+    /// Who drives each vehicle: model (the driving model) or sensor (the rule-based expert
+    /// on its own sensor). Default: sensor for --comm perception (late fusion feeds the
+    /// expert's object list), model otherwise.
+    #[arg(long)]
+    pub driver: Option<DriverKind>,
+    /// The driving model's folder (default: the model built into the binary).
+    #[arg(long, value_name = "DIR")]
+    pub model: Option<PathBuf>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Channel profile: default, urban, or a profile file.
@@ -81,7 +89,20 @@ fn options(args: &RunArgs) -> Result<(RunOptions, Suite)> {
         bail!("--vehicles must be 1 to {}, got {}", laco_bus::wire::MAX_VEHICLES, args.vehicles);
     }
     if !matches!(args.comm, CommMode::Noncollab | CommMode::Perception) {
-        bail!("--comm {}: this mode needs the driving model, which is not built yet (available: noncollab, perception)", args.comm);
+        bail!("--comm {}: this mode is not implemented yet (available: noncollab, perception)", args.comm);
+    }
+    let driver = match (args.driver, args.comm) {
+        (None, CommMode::Perception) => DriverKind::Sensor,
+        (None, _) => DriverKind::Model,
+        (Some(DriverKind::Privileged), _) => bail!("--driver privileged: agents see only their own sensor (use sensor or model)"),
+        (Some(DriverKind::Model), CommMode::Perception) => {
+            bail!("--driver model with --comm perception: shared detections feed the rule-based expert; use --driver sensor")
+        }
+        (Some(d), _) => d,
+    };
+    if driver == DriverKind::Model {
+        // Fail here, not in every agent, if the model cannot be used.
+        super::sim::load_vla(args.model.as_deref())?;
     }
     if !(args.comm_timeout_s.is_finite() && args.comm_timeout_s > 0.0) {
         bail!("--comm-timeout-s must be positive");
@@ -127,7 +148,7 @@ fn options(args: &RunArgs) -> Result<(RunOptions, Suite)> {
     };
     let opts = RunOptions {
         episode: EpisodeConfig {
-            driver: DriverKind::Sensor,
+            driver,
             rig: RigSpec::front(),
             vehicles: args.vehicles,
             seed: args.seed,
@@ -138,6 +159,7 @@ fn options(args: &RunArgs) -> Result<(RunOptions, Suite)> {
         channel,
         faults,
         map: args.map.clone(),
+        model: args.model.clone(),
         comm_timeout_s: args.comm_timeout_s,
         max_payload_bytes: args.max_payload_bytes.max(1024),
         work_dir,

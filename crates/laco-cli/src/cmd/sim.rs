@@ -23,9 +23,14 @@ pub struct SimArgs {
     /// A scenario file (a suite file, usually with one route).
     #[arg(long, value_name = "FILE")]
     pub scenario: Option<PathBuf>,
-    /// Expert driver: privileged (ground truth) or sensor (its own sensor rig only).
+    /// Driver: privileged (expert on ground truth), sensor (expert on its own sensor rig)
+    /// or model (the driving model on its own sensor rig).
     #[arg(long, default_value = "privileged")]
     pub driver: DriverKind,
+    /// The driving model's folder (config.json + model.safetensors) for --driver model
+    /// (default: the model built into the binary).
+    #[arg(long, value_name = "DIR")]
+    pub model: Option<PathBuf>,
     /// Connected vehicles per route.
     #[arg(long, default_value_t = 2)]
     pub vehicles: usize,
@@ -81,6 +86,18 @@ pub struct SimArgs {
     pub share_perception: bool,
 }
 
+/// The driving model in `dir`, checked against this build's features.
+pub fn load_vla(dir: Option<&std::path::Path>) -> Result<laco_model::vla::Vla> {
+    let Some(dir) = dir else {
+        let vla = laco_model::vla::builtin()?;
+        laco_agent::drive::check_model(&vla).map_err(|e| anyhow::anyhow!("built-in model: {e}"))?;
+        return Ok(vla);
+    };
+    let vla = laco_model::vla::Vla::load(dir).with_context(|| format!("--model {}", dir.display()))?;
+    laco_agent::drive::check_model(&vla).map_err(|e| anyhow::anyhow!("--model {}: {e}", dir.display()))?;
+    Ok(vla)
+}
+
 pub fn load_map(path: Option<&PathBuf>) -> Result<Arc<Map>> {
     let map = match path {
         Some(p) => Map::load(&laco_sim::config::ConfigDoc::read(p)?)?,
@@ -132,14 +149,23 @@ pub fn run(args: SimArgs) -> Result<ExitCode> {
         },
         ..EpisodeConfig::default()
     };
-    let drivers = laco_sim::driver::experts(args.driver);
+    let model = match args.driver {
+        DriverKind::Model => Some(std::sync::Arc::new(load_vla(args.model.as_deref())?)),
+        _ => None,
+    };
+    let experts = laco_sim::driver::experts(args.driver);
+    let model_drivers = model.map(|m| laco_agent::drive::model_drivers(m, cfg.rig.clone()));
+    let drivers: &laco_sim::driver::DriverFactory = match &model_drivers {
+        Some(f) => f,
+        None => &experts,
+    };
     let result = match &args.render {
         Some(dir) => {
             std::fs::create_dir_all(dir).with_context(|| format!("--render: cannot create {}", dir.display()))?;
             let mut routes = Vec::new();
             for r in &suite.routes {
                 let mut obs = Renderer { dir: dir.clone(), route: r.name.clone(), every: args.render_every.max(1), rig: cfg.rig.clone(), events: 0, error: None };
-                routes.push(run_route(map.clone(), r, &cfg, &drivers, &mut obs)?);
+                routes.push(run_route(map.clone(), r, &cfg, drivers, &mut obs)?);
                 if let Some(e) = obs.error {
                     bail!("--render: {e}");
                 }
@@ -149,7 +175,7 @@ pub fn run(args: SimArgs) -> Result<ExitCode> {
         None => {
             let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
             let progress = Progress::new(suite.routes.len() as u64, "routes");
-            let r = run_suite(map.clone(), &suite, &cfg, &drivers, jobs, &|done, total| progress.set(done as u64, total as u64))?;
+            let r = run_suite(map.clone(), &suite, &cfg, drivers, jobs, &|done, total| progress.set(done as u64, total as u64))?;
             progress.finish();
             r
         }
@@ -191,6 +217,13 @@ impl Progress {
         match &self.bar {
             Some(b) => b.set_position(done),
             None => tracing::info!("{done}/{total} {} done", self.what),
+        }
+    }
+
+    /// Replaces the message after the counts (e.g. the current loss).
+    pub fn message(&self, msg: String) {
+        if let Some(b) = &self.bar {
+            b.set_message(msg);
         }
     }
 

@@ -517,6 +517,29 @@ impl Vla {
     }
 }
 
+/// The shipped driving model, compiled into the binary (`crates/laco-model/weights/`,
+/// trained by `laco train`; see the README for the command).
+pub fn builtin() -> Result<Vla> {
+    #[cfg(laco_builtin_model)]
+    {
+        static MODEL: std::sync::OnceLock<std::result::Result<Vla, String>> = std::sync::OnceLock::new();
+        MODEL
+            .get_or_init(|| {
+                Vla::from_bytes(include_str!("../../weights/config.json"), include_bytes!("../../weights/model.safetensors"), "<built-in model>")
+                    .map_err(|e| e.to_string())
+            })
+            .clone()
+            .map_err(ModelError::Input)
+    }
+    #[cfg(not(laco_builtin_model))]
+    {
+        Err(ModelError::Input("this build has no built-in driving model (crates/laco-model/weights/ was empty when it was compiled); give --model DIR".into()))
+    }
+}
+
+/// Whether this build carries the shipped model.
+pub const HAS_BUILTIN: bool = cfg!(laco_builtin_model);
+
 fn argmax(v: &[f32]) -> u32 {
     let mut best = (0usize, f32::NEG_INFINITY);
     for (i, &x) in v.iter().enumerate() {

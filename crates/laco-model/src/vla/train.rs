@@ -383,10 +383,18 @@ impl Trainer {
         let path = tmp.join(STATE);
         let text = serde_json::to_string(&state).map_err(|e| ModelError::Json { path: path.clone(), field: ".".into(), message: e.to_string() })?;
         std::fs::write(&path, text).map_err(io(&path))?;
+        // Swap in the new checkpoint; the old one is removed only once the new one is in place.
+        let old = dir.with_extension("old");
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(io(&old))?;
+        }
         if dir.exists() {
-            std::fs::remove_dir_all(dir).map_err(io(dir))?;
+            std::fs::rename(dir, &old).map_err(io(dir))?;
         }
         std::fs::rename(&tmp, dir).map_err(io(dir))?;
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(io(&old))?;
+        }
         Ok(())
     }
 

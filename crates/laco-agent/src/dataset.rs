@@ -1,0 +1,291 @@
+//! Training data for the driving model: rollouts of the privileged expert, recorded from
+//! each connected vehicle's own point of view.
+//!
+//! The model sees only what the vehicle's own sensor shows ([`features::frame`]); the
+//! labels are the privileged expert's decision ([`PlanTrace`]) and, for language, the
+//! templated description of what that sensor shows ([`text::describe`]). The executed
+//! controls are perturbed now and then (steering and speed excursions of 0.5–1.5 s, as in
+//! DART), while the labels stay the expert's unperturbed decision, so the data shows how
+//! to recover from states the expert alone would never reach. For the "driving with a text
+//! context" task each sample also carries the other vehicle's description of the same tick.
+//!
+//! Routes: procedurally generated ones ([`random_routes`]) plus suite routes (the training
+//! command keeps the quick suite's routes out).
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use laco_model::vla::{Motion, Sample, Vocab, special};
+use laco_sim::actors::Control;
+use laco_sim::driver::DriverInput;
+use laco_sim::episode::{EpisodeConfig, EpisodeError, build_world, route_seed};
+use laco_sim::expert::{DriverKind, Expert, PlanTrace};
+use laco_sim::map::Map;
+use laco_sim::sensors::RigSpec;
+use laco_sim::suite::RouteEntry;
+use laco_sim::world::Density;
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::features::{self, EgoMemory};
+use crate::text;
+
+/// How to collect.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CollectConfig {
+    /// Seeds each route is driven with.
+    pub seeds: Vec<u64>,
+    /// Record every n-th tick of each vehicle.
+    pub every: u64,
+    /// Share of the time the executed control is perturbed.
+    pub noise_share: f64,
+    pub rig: RigSpec,
+    pub vehicles: usize,
+    pub density: Density,
+    /// At most this many ticks per episode (0: the route's own timeout).
+    pub max_ticks: u64,
+}
+
+impl Default for CollectConfig {
+    fn default() -> Self {
+        Self { seeds: vec![1000], every: 2, noise_share: 0.25, rig: RigSpec::front(), vehicles: 2, density: Density::default(), max_ticks: 0 }
+    }
+}
+
+/// The motion label of an expert decision.
+pub fn motion_label(t: &PlanTrace) -> Motion {
+    Motion {
+        v_des: t.v_des as f32,
+        stop_m: t.stop_m.map(|m| m.max(0.0) as f32),
+        lead_mps: t.lead_mps as f32,
+        shift_m: t.shift_m as f32,
+        acc: t.acc.clamp(-8.0, 4.0) as f32,
+    }
+}
+
+/// A perturbation of the executed control (DART-style), per vehicle.
+#[derive(Clone, Copy, Debug, Default)]
+struct Perturbation {
+    until: f64,
+    steer: f64,
+    /// Positive: extra throttle; negative: brake.
+    pedal: f64,
+}
+
+impl Perturbation {
+    fn apply(&mut self, rng: &mut ChaCha8Rng, t: f64, share: f64, trace: &PlanTrace, c: Control) -> Control {
+        if t >= self.until && share > 0.0 {
+            // Start one with a rate that gives `share` of the time perturbed (mean length 1 s).
+            if rng.random::<f64>() < 0.1 * share / (1.0 - share).max(0.05) {
+                let len = rng.random_range(0.5..1.5);
+                self.until = t + len;
+                self.steer = if rng.random::<bool>() { rng.random_range(-0.25..0.25) } else { 0.0 };
+                self.pedal = match rng.random_range(0..3) {
+                    0 => rng.random_range(0.2..0.6),
+                    1 => -rng.random_range(0.2..0.6),
+                    _ => 0.0,
+                };
+            } else {
+                self.steer = 0.0;
+                self.pedal = 0.0;
+            }
+        }
+        if t >= self.until {
+            return c;
+        }
+        let mut c = c;
+        c.steer = (c.steer + self.steer).clamp(-1.0, 1.0);
+        // Never push on towards something close.
+        let close = trace.stop_m.is_some_and(|m| m < 15.0);
+        if self.pedal > 0.0 && !close {
+            c.throttle = (c.throttle + self.pedal).min(1.0);
+            c.brake = 0.0;
+        } else if self.pedal < 0.0 {
+            c.throttle = 0.0;
+            c.brake = c.brake.max(-self.pedal);
+        }
+        c
+    }
+}
+
+/// The context text of vehicle `j` as vehicle `i`'s prompt sees it: `<agent> j : words…`.
+pub fn context_ids(vocab: &Vocab, sender: u32, description: &str) -> Vec<u32> {
+    let mut ids = vec![special::AGENT, vocab.id(&sender.to_string()).unwrap_or(special::UNK), vocab.id(":").unwrap_or(special::UNK)];
+    ids.extend(vocab.encode(description));
+    ids
+}
+
+/// What a rollout shows its recorder for one vehicle at one recorded tick.
+pub struct TickView<'a> {
+    pub vehicle: usize,
+    pub obs: &'a laco_sim::observation::Observation,
+    pub memory: &'a EgoMemory,
+    pub trace: PlanTrace,
+    /// The expert's reason for its decision.
+    pub reason: &'static str,
+}
+
+/// Drives one route with the privileged expert (executed controls perturbed by
+/// `cfg.noise_share`) and shows `record` every active vehicle every `cfg.every` ticks; all
+/// vehicles of a tick are shown before the world steps.
+pub fn rollout(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &CollectConfig, record: &mut dyn FnMut(&[TickView])) -> Result<(), EpisodeError> {
+    let ecfg = EpisodeConfig { driver: DriverKind::Privileged, rig: cfg.rig.clone(), vehicles: cfg.vehicles, seed, density: cfg.density, ..EpisodeConfig::default() };
+    let mut world = build_world(map, entry, &ecfg)?;
+    let map = world.map.clone();
+    let n = world.cavs.len();
+    let mut experts: Vec<Expert> = (0..n).map(|_| Expert::new(DriverKind::Privileged)).collect();
+    let mut memories = vec![EgoMemory::default(); n];
+    let mut noise = vec![Perturbation::default(); n];
+    let mut rng = ChaCha8Rng::seed_from_u64(route_seed(seed, &entry.name) ^ 0xDA7A);
+    let timeout = world.cavs.iter().map(|c| c.criteria.route_timeout_s()).fold(0.0, f64::max) / ecfg.timing.tick_s() + 10.0;
+    let max_ticks = if cfg.max_ticks > 0 { (cfg.max_ticks as f64).min(timeout) } else { timeout };
+    let mut controls = vec![Control::STOP; n];
+    while !world.done() && (world.tick as f64) < max_ticks {
+        let recording = world.tick % cfg.every.max(1) == 0;
+        let obs: Vec<_> = (0..n).map(|i| world.observe(i, &cfg.rig)).collect();
+        let mut shown: Vec<(usize, PlanTrace, &'static str)> = Vec::new();
+        for i in 0..n {
+            if !world.cavs[i].active() {
+                controls[i] = Control::STOP;
+                continue;
+            }
+            memories[i].update(&obs[i]);
+            let input = DriverInput { obs: &obs[i], map: &map, route: &world.cavs[i].route, truth: Some(world.objects()), shared: &[] };
+            let c = experts[i].drive(&input);
+            let trace = experts[i].trace;
+            if recording {
+                shown.push((i, trace, experts[i].reason));
+            }
+            controls[i] = noise[i].apply(&mut rng, world.time, cfg.noise_share, &trace, c);
+        }
+        if !shown.is_empty() {
+            let views: Vec<TickView> = shown.iter().map(|&(i, trace, reason)| TickView { vehicle: i, obs: &obs[i], memory: &memories[i], trace, reason }).collect();
+            record(&views);
+        }
+        world.step(&controls);
+    }
+    Ok(())
+}
+
+/// Drives one route with the privileged expert and records every vehicle's samples.
+pub fn collect_episode(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &CollectConfig, vocab: &Vocab) -> Result<Vec<Sample>, EpisodeError> {
+    let mut out = Vec::new();
+    rollout(map, entry, seed, cfg, &mut |views| {
+        let descs: Vec<String> = views.iter().map(|v| text::describe(v.obs, v.memory, text::action_for(v.reason))).collect();
+        for (k, v) in views.iter().enumerate() {
+            if v.obs.sensor.rays.is_empty() {
+                continue;
+            }
+            // The context: another vehicle's description of the same tick.
+            let context = views
+                .iter()
+                .zip(&descs)
+                .find(|(o, _)| o.vehicle != v.vehicle)
+                .map(|(o, d)| context_ids(vocab, o.vehicle as u32, d))
+                .unwrap_or_default();
+            out.push(Sample {
+                frame: features::frame(v.obs, &cfg.rig, v.memory),
+                instruction: vocab.encode(text::instruction(v.obs.command)),
+                context,
+                description: vocab.encode(&descs[k]),
+                motion: motion_label(&v.trace),
+            });
+        }
+    })?;
+    Ok(out)
+}
+
+/// Collects every (route, seed) pair on up to `jobs` threads, in a fixed order (the result
+/// does not depend on `jobs`). Routes that cannot be built are skipped and named in the
+/// returned list of problems.
+pub fn collect(
+    map: Arc<Map>,
+    routes: &[RouteEntry],
+    cfg: &CollectConfig,
+    vocab: &Vocab,
+    jobs: usize,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> (Vec<Sample>, Vec<String>) {
+    let work: Vec<(usize, u64)> = (0..routes.len()).flat_map(|r| cfg.seeds.iter().map(move |&s| (r, s))).collect();
+    let next = AtomicUsize::new(0);
+    let done = AtomicUsize::new(0);
+    let slots: Vec<std::sync::Mutex<Option<Result<Vec<Sample>, EpisodeError>>>> = work.iter().map(|_| std::sync::Mutex::new(None)).collect();
+    std::thread::scope(|scope| {
+        for _ in 0..jobs.clamp(1, work.len().max(1)) {
+            scope.spawn(|| {
+                loop {
+                    let k = next.fetch_add(1, Ordering::SeqCst);
+                    if k >= work.len() {
+                        break;
+                    }
+                    let (r, seed) = work[k];
+                    let res = collect_episode(map.clone(), &routes[r], seed, cfg, vocab);
+                    if let Ok(mut slot) = slots[k].lock() {
+                        *slot = Some(res);
+                    }
+                    progress(done.fetch_add(1, Ordering::SeqCst) + 1, work.len());
+                }
+            });
+        }
+    });
+    let mut samples = Vec::new();
+    let mut problems = Vec::new();
+    for (k, slot) in slots.into_iter().enumerate() {
+        match slot.into_inner().ok().flatten() {
+            Some(Ok(s)) => samples.extend(s),
+            Some(Err(e)) => problems.push(format!("seed {}: {e}", work[k].1)),
+            None => problems.push(format!("route {} seed {}: not run", routes[work[k].0].name, work[k].1)),
+        }
+    }
+    (samples, problems)
+}
+
+/// `n` procedurally generated training routes (start, turns, layout and scenarios drawn
+/// from `seed`); only routes the map accepts are returned, named `gen<k>`.
+pub fn random_routes(map: &Map, n: usize, seed: u64) -> Vec<RouteEntry> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut out = Vec::with_capacity(n);
+    let mut tries = 0;
+    while out.len() < n && tries < 50 * n.max(1) {
+        tries += 1;
+        let name = format!("gen{}", out.len());
+        let turns: Vec<&str> = (0..rng.random_range(1..=2)).map(|_| ["straight", "straight", "left", "right"][rng.random_range(0..4)]).collect();
+        let distance = rng.random_range(40.0..75.0f64).round();
+        let layout = ["same_lane_ahead", "oncoming", "cross_street", "cross_street_right"][rng.random_range(0..4)];
+        let mut scenarios = Vec::new();
+        let kinds = rng.random_range(0..=2);
+        for _ in 0..kinds {
+            let vehicle = if rng.random::<f64>() < 0.3 { 1 } else { 0 };
+            let side = if rng.random::<bool>() { "left" } else { "right" };
+            let s = match rng.random_range(0..6) {
+                0 => serde_json::json!({"kind": "pedestrian_emerge", "vehicle": vehicle, "at_m": (distance + rng.random_range(30.0..55.0f64)).round(), "side": side}),
+                1 => serde_json::json!({"kind": "cyclist_emerge", "vehicle": vehicle, "at_m": (distance + rng.random_range(30.0..55.0f64)).round(), "side": side}),
+                2 => serde_json::json!({"kind": "occluded_junction", "vehicle": vehicle, "from": side}),
+                3 => serde_json::json!({"kind": "turning_vehicle", "vehicle": vehicle}),
+                4 => serde_json::json!({"kind": "lead_brake", "vehicle": vehicle, "at_m": rng.random_range(15.0..35.0f64).round()}),
+                _ => serde_json::json!({"kind": "obstacle_in_lane", "vehicle": vehicle, "at_m": rng.random_range(18.0..(distance - 15.0).max(19.0)).round()}),
+            };
+            scenarios.push(s);
+        }
+        let arm = ["north", "east", "south", "west"][rng.random_range(0..4)];
+        let junction = [rng.random_range(0..4), rng.random_range(0..4)];
+        let lane = rng.random_range(0..2);
+        let entry = serde_json::json!({
+            "name": name,
+            "start": {"junction": junction, "arm": arm, "lane": lane, "distance_m": distance},
+            "turns": turns,
+            "end_m": rng.random_range(30.0..60.0f64).round(),
+            "layout": layout,
+            "scenario": scenarios,
+        });
+        let Ok(entry) = serde_json::from_value::<RouteEntry>(entry) else { continue };
+        // Accept only routes whose world builds (route fits the map, scenarios fit the route).
+        let cfg = EpisodeConfig { driver: DriverKind::Privileged, vehicles: 2, seed, density: Density { vehicles: 0, pedestrians: 0, cyclists: 0, rule_breaker_share: 0.0 }, ..EpisodeConfig::default() };
+        if build_world(Arc::new(map.clone()), &entry, &cfg).is_ok() {
+            out.push(entry);
+        }
+    }
+    out
+}

@@ -1,0 +1,90 @@
+//! Evaluating the driving model's language: does a generated scene description name the
+//! objects the template would mention?
+//!
+//! For each scene the template mentions up to [`text::MAX_OBJECTS`] road users per
+//! [`text::mentioned`]; the model's description names a class `k` times. Per class the
+//! recall is Σ min(named, mentioned) / Σ mentioned over all scenes.
+
+use std::sync::Arc;
+
+use laco_model::vla::{Prompt, Vla};
+use laco_sim::map::Map;
+use laco_sim::observation::Observation;
+use laco_sim::suite::RouteEntry;
+use serde::Serialize;
+
+use crate::dataset::{self, CollectConfig};
+use crate::features::{self, EgoMemory};
+use crate::text;
+
+/// A moment seen by one vehicle, with what the template says of it.
+#[derive(Clone, Debug)]
+pub struct Scene {
+    pub route: String,
+    pub vehicle: usize,
+    pub obs: Observation,
+    pub memory: EgoMemory,
+    pub template: String,
+}
+
+/// Scenes of the privileged expert's drive (no perturbation) every `cfg.every` ticks.
+pub fn scenes(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &CollectConfig) -> Result<Vec<Scene>, laco_sim::episode::EpisodeError> {
+    let mut out = Vec::new();
+    let cfg = CollectConfig { noise_share: 0.0, ..cfg.clone() };
+    dataset::rollout(map, entry, seed, &cfg, &mut |views| {
+        for v in views {
+            out.push(Scene {
+                route: entry.name.clone(),
+                vehicle: v.vehicle,
+                obs: v.obs.clone(),
+                memory: v.memory.clone(),
+                template: text::describe(v.obs, v.memory, text::action_for(v.reason)),
+            });
+        }
+    })?;
+    Ok(out)
+}
+
+/// Recall of one class.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct ClassRecall {
+    pub class: String,
+    /// Objects of the class the templates mention.
+    pub mentioned: usize,
+    /// Of those, how many the generated descriptions name.
+    pub named: usize,
+}
+
+impl ClassRecall {
+    pub fn recall(&self) -> f64 {
+        if self.mentioned == 0 { 1.0 } else { self.named as f64 / self.mentioned as f64 }
+    }
+}
+
+/// The model's description of a scene.
+pub fn generate(vla: &Vla, scene: &Scene, rig: &laco_sim::sensors::RigSpec) -> Result<String, laco_model::ModelError> {
+    let frame = features::frame(&scene.obs, rig, &scene.memory);
+    let inst = vla.vocab().encode(text::instruction(scene.obs.command));
+    vla.describe(&Prompt { frame: &frame, instruction: &inst, context: &[], visual: &[] }, 96)
+}
+
+/// Counts one scene into `acc` (one entry per class of [`text::CLASS_WORDS`]).
+pub fn count(acc: &mut [ClassRecall], scene: &Scene, generated: &str) {
+    for (k, class) in text::CLASS_WORDS.iter().enumerate() {
+        let mentioned = text::mentioned(&scene.obs).iter().filter(|o| text::class_word(o.class) == Some(class)).count();
+        let named = generated.split_whitespace().filter(|w| w == class).count();
+        acc[k].class = class.to_string();
+        acc[k].mentioned += mentioned;
+        acc[k].named += named.min(mentioned);
+    }
+}
+
+/// Per-class recall of the model's descriptions over `scenes`.
+pub fn description_recall(vla: &Vla, scenes: &[Scene], rig: &laco_sim::sensors::RigSpec) -> Result<Vec<ClassRecall>, laco_model::ModelError> {
+    let mut acc = vec![ClassRecall::default(); text::CLASS_WORDS.len()];
+    for s in scenes {
+        let g = generate(vla, s, rig)?;
+        count(&mut acc, s, &g);
+    }
+    Ok(acc)
+}

@@ -1,0 +1,348 @@
+//! The driving model's input features, computed from a vehicle's observation.
+//!
+//! # The spatial frame: the shared world frame
+//! Every position and direction a token carries is expressed in the **world (map) frame**
+//! that all vehicles share through GNSS/IMU, never relative to the vehicle that observed
+//! it. A pedestrian seen by two vehicles from two sides therefore produces (nearly) the
+//! same token features, and so the same layer-0 keys and values: a token or shallow K/V
+//! received from another vehicle means to the receiver what it meant to the sender
+//! (`tests::two_viewpoints_give_the_same_object_features`). The ego's own pose enters
+//! once, in the state token, and the route ahead is given as world-frame route tokens, so
+//! "is this object on my path" is a comparison of two world positions (which the
+//! Fourier features below make a dot product), not a change of frame.
+//!
+//! Positions are encoded as raw coordinates / 200 m plus Fourier features
+//! `cos, sin(2π x / λ), cos, sin(2π y / λ)` for λ = 4 … 512 m ([`WAVELENGTHS_M`]).
+//!
+//! # Observation tokens ([`OBS_DIM`] floats, one per [`RAYS_PER_TOKEN`] adjacent rays)
+//! | floats | feature |
+//! |---|---|
+//! | 0..34 | nearest hit point of the patch (or the centre ray's end when nothing is hit): raw (2) + Fourier (32) |
+//! | 34..66 | Fourier of that point moved on by its velocity for 1.5 s |
+//! | 66..71 | class of the nearest hit, one-hot: none, static, vehicle, pedestrian, cyclist |
+//! | 71..73 | its velocity, world frame, / 10 m/s |
+//! | 73 | share of the patch's rays that hit something |
+//! | 74..130 | per ray: class one-hot (5), hit point − nearest hit point, world axes, / 10 m (2) |
+//!
+//! # State token ([`STATE_DIM`])
+//! ego position raw + Fourier (34), cos/sin yaw (2), speed / 10, steer, traffic light seen
+//! (now or within 1.5 s) one-hot none/red/yellow/green (4) and its stop line / 50 m,
+//! stop sign ahead, its line / 40 m, "stood at it ≥ 1 s", time stood still / 3 s,
+//! navigation command one-hot (4), route left / 100 m.
+//!
+//! # Route tokens ([`ROUTE_DIM`], one per waypoint, 4 m apart)
+//! position raw + Fourier (34), direction of the route there, world frame (2), distance
+//! along the route / 40 m.
+
+use laco_model::vla::Frame;
+use laco_sim::geom::{Vec2, dir};
+use laco_sim::map::LightState;
+use laco_sim::observation::{Command, Observation, WAYPOINT_SPACING_M};
+use laco_sim::sensors::{HitClass, RigSpec};
+
+/// Name of this feature layout (recorded in the model's config).
+pub const FEATURES: &str = "laco-world-v1";
+pub const RAYS_PER_TOKEN: usize = 8;
+pub const WAVELENGTHS_M: [f64; 8] = [4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0];
+const FOURIER: usize = 4 * WAVELENGTHS_M.len();
+const POS: usize = 2 + FOURIER;
+pub const OBS_DIM: usize = POS + FOURIER + 5 + 2 + 1 + RAYS_PER_TOKEN * 7;
+pub const STATE_DIM: usize = POS + 2 + 2 + 5 + 4 + 4 + 1;
+pub const ROUTE_DIM: usize = POS + 2 + 1;
+
+/// Raw / 200 m and Fourier features of a world point.
+fn push_pos(out: &mut Vec<f32>, p: Vec2) {
+    out.push((p.x / 200.0) as f32);
+    out.push((p.y / 200.0) as f32);
+    push_fourier(out, p);
+}
+
+fn push_fourier(out: &mut Vec<f32>, p: Vec2) {
+    for l in WAVELENGTHS_M {
+        let w = std::f64::consts::TAU / l;
+        out.push((w * p.x).cos() as f32);
+        out.push((w * p.x).sin() as f32);
+        out.push((w * p.y).cos() as f32);
+        out.push((w * p.y).sin() as f32);
+    }
+}
+
+fn class_slot(c: HitClass) -> usize {
+    match c {
+        HitClass::None => 0,
+        HitClass::Static => 1,
+        HitClass::Vehicle => 2,
+        HitClass::Pedestrian => 3,
+        HitClass::Cyclist => 4,
+    }
+}
+
+/// What a vehicle remembers of its own recent driving (kept by its driver across ticks).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct EgoMemory {
+    /// Since when the ego has stood still.
+    still_since: Option<f64>,
+    /// The stop-sign line (route arc length) the ego has stood at for a second.
+    served_stop: Option<f64>,
+    /// The last traffic light seen: state, when, stop line's route arc length.
+    light: Option<(LightState, f64, f64)>,
+}
+
+/// Speed below which the ego counts as standing.
+const STILL_MPS: f64 = 0.3;
+
+impl EgoMemory {
+    /// Takes this tick's observation into account (call once per tick, before [`frame`]).
+    pub fn update(&mut self, obs: &Observation) {
+        let t = obs.time_s;
+        if obs.speed < STILL_MPS {
+            self.still_since.get_or_insert(t);
+        } else {
+            self.still_since = None;
+        }
+        if let Some(d) = obs.stop_sign_m {
+            let line = obs.route_s + d;
+            if self.served_stop.is_some_and(|s| (s - line).abs() > 1.0) {
+                self.served_stop = None;
+            }
+            if d < 4.0 && self.stood_for(t) >= 1.0 {
+                self.served_stop = Some(line);
+            }
+        } else {
+            self.served_stop = None;
+        }
+        if let Some(l) = obs.sensor.light {
+            self.light = Some((l.state, t, obs.route_s + l.distance_m));
+        }
+    }
+
+    /// How long the ego has stood still, s.
+    pub fn stood_for(&self, t: f64) -> f64 {
+        self.still_since.map_or(0.0, |t0| t - t0)
+    }
+
+    /// The light seen now or within 1.5 s, with the distance to its line.
+    pub fn light(&self, obs: &Observation) -> Option<(LightState, f64)> {
+        self.light.filter(|&(_, at, _)| obs.time_s - at < 1.5).map(|(s, _, line)| (s, line - obs.route_s))
+    }
+
+    /// Whether the stop sign ahead has been served (stood at for a second).
+    pub fn stop_served(&self, obs: &Observation) -> bool {
+        match (self.served_stop, obs.stop_sign_m) {
+            (Some(line), Some(d)) => (line - (obs.route_s + d)).abs() <= 1.0,
+            _ => false,
+        }
+    }
+}
+
+/// The route waypoints of `obs` in the world frame.
+pub fn route_world(obs: &Observation) -> Vec<Vec2> {
+    obs.waypoints.iter().map(|w| obs.pose.to_world(Vec2::new(w[0], w[1]))).collect()
+}
+
+/// The model's input frame for `obs` (taken with `rig`) and the ego's memory.
+pub fn frame(obs: &Observation, rig: &RigSpec, mem: &EgoMemory) -> Frame {
+    let pose = obs.pose;
+    let origin = pose.pos() + pose.forward() * rig.mount_forward_m;
+    let rays = &obs.sensor.rays;
+    let mut obs_f = Vec::with_capacity(rays.len().div_ceil(RAYS_PER_TOKEN) * OBS_DIM);
+    let mut n_obs = 0;
+    let mut start = 0;
+    for cam in &rig.cameras {
+        let cam_rays = &rays[start.min(rays.len())..(start + cam.rays).min(rays.len())];
+        start += cam.rays;
+        for patch in cam_rays.chunks(RAYS_PER_TOKEN) {
+            let hit_point = |r: &laco_sim::sensors::RayHit| origin + dir(pose.yaw + r.bearing as f64) * r.range as f64;
+            let world_vel = |r: &laco_sim::sensors::RayHit| pose.to_world(Vec2::new(r.velocity[0] as f64, r.velocity[1] as f64)) - pose.pos();
+            let nearest = patch.iter().filter(|r| r.class != HitClass::None).min_by(|a, b| a.range.total_cmp(&b.range));
+            let (p, vel, class) = match nearest {
+                Some(r) => (hit_point(r), world_vel(r), r.class),
+                None => (hit_point(&patch[patch.len() / 2]), Vec2::zeros(), HitClass::None),
+            };
+            let before = obs_f.len();
+            push_pos(&mut obs_f, p);
+            push_fourier(&mut obs_f, p + vel * 1.5);
+            let mut one_hot = [0.0f32; 5];
+            one_hot[class_slot(class)] = 1.0;
+            obs_f.extend_from_slice(&one_hot);
+            obs_f.push((vel.x / 10.0) as f32);
+            obs_f.push((vel.y / 10.0) as f32);
+            obs_f.push(patch.iter().filter(|r| r.class != HitClass::None).count() as f32 / RAYS_PER_TOKEN as f32);
+            for k in 0..RAYS_PER_TOKEN {
+                let mut ray = [0.0f32; 7];
+                if let Some(r) = patch.get(k) {
+                    ray[class_slot(r.class)] = 1.0;
+                    if r.class != HitClass::None {
+                        let d = hit_point(r) - p;
+                        ray[5] = (d.x / 10.0).clamp(-3.0, 3.0) as f32;
+                        ray[6] = (d.y / 10.0).clamp(-3.0, 3.0) as f32;
+                    }
+                }
+                obs_f.extend_from_slice(&ray);
+            }
+            debug_assert_eq!(obs_f.len() - before, OBS_DIM);
+            n_obs += 1;
+        }
+    }
+
+    let mut state = Vec::with_capacity(STATE_DIM);
+    push_pos(&mut state, pose.pos());
+    state.push(pose.yaw.cos() as f32);
+    state.push(pose.yaw.sin() as f32);
+    state.push((obs.speed / 10.0) as f32);
+    state.push(obs.steer as f32);
+    let mut light = [0.0f32; 5];
+    match mem.light(obs) {
+        Some((s, d)) => {
+            light[match s {
+                LightState::Red => 1,
+                LightState::Yellow => 2,
+                LightState::Green => 3,
+            }] = 1.0;
+            light[4] = (d / 50.0).clamp(-0.2, 1.5) as f32;
+        }
+        None => light[0] = 1.0,
+    }
+    state.extend_from_slice(&light);
+    match obs.stop_sign_m {
+        Some(d) => state.extend_from_slice(&[1.0, (d / 40.0) as f32, if mem.stop_served(obs) { 1.0 } else { 0.0 }]),
+        None => state.extend_from_slice(&[0.0, 0.0, 0.0]),
+    }
+    state.push((mem.stood_for(obs.time_s) / 3.0).min(1.0) as f32);
+    let mut cmd = [0.0f32; 4];
+    cmd[match obs.command {
+        Command::Follow => 0,
+        Command::Left => 1,
+        Command::Straight => 2,
+        Command::Right => 3,
+    }] = 1.0;
+    state.extend_from_slice(&cmd);
+    state.push(((obs.route_length - obs.route_s) / 100.0).clamp(0.0, 1.0) as f32);
+    debug_assert_eq!(state.len(), STATE_DIM);
+
+    let wps = route_world(obs);
+    let mut route = Vec::with_capacity(wps.len().max(1) * ROUTE_DIM);
+    for (k, &w) in wps.iter().enumerate() {
+        push_pos(&mut route, w);
+        let next = wps.get(k + 1).copied();
+        let prev = if k == 0 { pose.pos() } else { wps[k - 1] };
+        let d = match next {
+            Some(n) => n - prev,
+            None => w - prev,
+        };
+        let d = if d.norm() > 1e-6 { d / d.norm() } else { pose.forward() };
+        route.push(d.x as f32);
+        route.push(d.y as f32);
+        route.push((((k + 1) as f64 * WAYPOINT_SPACING_M) / 40.0) as f32);
+    }
+    let n_route = wps.len();
+    Frame { obs: obs_f, n_obs, state, route, n_route }
+}
+
+#[cfg(test)]
+pub(crate) mod tests_support {
+    use laco_sim::geom::Pose2;
+    use laco_sim::observation::{Command, Observation};
+
+    /// An observation at `pose` driving at 5 m/s along a straight route ahead, no sensor data.
+    pub fn observation(pose: Pose2) -> Observation {
+        Observation {
+            vehicle: 0,
+            tick: 0,
+            time_s: 0.0,
+            pose,
+            speed: 5.0,
+            steer: 0.0,
+            route_s: 0.0,
+            route_length: 100.0,
+            waypoints: (1..=10).map(|k| [4.0 * k as f64, 0.0]).collect(),
+            command: Command::Follow,
+            target: [30.0, 0.0],
+            goal: [100.0, 0.0],
+            stop_sign_m: None,
+            sensor: Default::default(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use laco_sim::geom::Pose2;
+    use laco_sim::sensors::RayHit;
+
+    fn obs_with(pose: Pose2, rays: Vec<RayHit>) -> Observation {
+        let mut o = super::tests_support::observation(pose);
+        o.sensor.rays = rays;
+        o
+    }
+
+    /// A single-camera rig of `n` rays, mounted at the centre.
+    fn rig(n: usize) -> RigSpec {
+        RigSpec { name: "t".into(), cameras: vec![laco_sim::sensors::CameraSpec { yaw_deg: 0.0, fov_deg: 360.0, rays: n, range_m: 50.0 }], rays_per_token: 4, mount_forward_m: 0.0 }
+    }
+
+    /// Rays of which one hits a pedestrian at world point `target` moving at `vel` (world).
+    fn rays_seeing(pose: Pose2, target: Vec2, vel: Vec2) -> Vec<RayHit> {
+        let local = pose.to_local(target);
+        let lv = pose.dir_to_local(vel);
+        (0..RAYS_PER_TOKEN)
+            .map(|k| {
+                let mut r = RayHit { camera: 0, bearing: local.y.atan2(local.x) as f32 + 0.3 * (k as f32 - 3.0), class: HitClass::None, range: 50.0, velocity: [0.0; 2], actor: None };
+                if k == 3 {
+                    r.class = HitClass::Pedestrian;
+                    r.range = local.norm() as f32;
+                    r.velocity = [lv.x as f32, lv.y as f32];
+                }
+                r
+            })
+            .collect()
+    }
+
+    #[test]
+    fn two_viewpoints_give_the_same_object_features() {
+        // The same walker seen by a vehicle driving east from the west and by one driving
+        // north from the south: the object part of the token (position, prediction, class,
+        // velocity) is the same in both frames.
+        let walker = Vec2::new(20.0, 30.0);
+        let vel = Vec2::new(1.5, -0.5);
+        let a = Pose2::new(0.0, 30.0, 0.0);
+        let b = Pose2::new(20.0, 10.0, std::f64::consts::FRAC_PI_2);
+        let fa = frame(&obs_with(a, rays_seeing(a, walker, vel)), &rig(RAYS_PER_TOKEN), &EgoMemory::default());
+        let fb = frame(&obs_with(b, rays_seeing(b, walker, vel)), &rig(RAYS_PER_TOKEN), &EgoMemory::default());
+        assert_eq!((fa.n_obs, fb.n_obs), (1, 1));
+        assert_eq!(fa.obs.len(), OBS_DIM);
+        let object = 0..74;
+        let err = object.clone().map(|i| (fa.obs[i] - fb.obs[i]).abs()).fold(0.0f32, f32::max);
+        assert!(err < 1e-4, "object features differ by {err}");
+        assert_eq!(fa.obs[66 + 3], 1.0, "pedestrian one-hot");
+        // (In the ego frames the walker is 20 m straight ahead of A but 20 m ahead of B
+        // moving the other way across: an ego-relative token would differ.) The ego states do.
+        assert!((fa.state[0] - fb.state[0]).abs() > 0.05, "the ego states are different");
+    }
+
+    #[test]
+    fn state_and_route_layout() {
+        let pose = Pose2::new(10.0, -5.0, 0.3);
+        let mut o = obs_with(pose, Vec::new());
+        o.stop_sign_m = Some(2.0);
+        o.speed = 0.0;
+        let mut mem = EgoMemory::default();
+        for k in 0..12 {
+            o.time_s = 0.1 * k as f64;
+            mem.update(&o);
+        }
+        let f = frame(&o, &rig(0), &mem);
+        assert_eq!(f.state.len(), STATE_DIM);
+        assert_eq!(f.n_route, 10);
+        assert_eq!(f.route.len(), 10 * ROUTE_DIM);
+        assert_eq!(f.n_obs, 0);
+        // Stop sign seen, served after standing 1.1 s within 4 m of it.
+        let base = POS + 2 + 2 + 5;
+        assert_eq!(&f.state[base..base + 3], &[1.0, 0.05, 1.0]);
+        // Route token 0: 4 m ahead along heading 0.3, in world coordinates.
+        let w0 = pose.to_world(Vec2::new(4.0, 0.0));
+        assert!((f.route[0] - (w0.x / 200.0) as f32).abs() < 1e-6);
+        assert!((f.route[POS] - 0.3f32.cos()).abs() < 1e-5, "route direction in the world frame");
+    }
+}

@@ -1,0 +1,278 @@
+//! `laco train`: collect expert demonstrations in the simulator and train the driving VLA.
+//!
+//! Writes into `--out`: `checkpoint/` (model, optimiser moments, trainer state; `--resume`
+//! continues from it), `model/` (the trained model: config.json + model.safetensors),
+//! `loss.png`, and `train.json` (the command's settings, dataset counts, losses, timings).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use laco_agent::dataset::{self, CollectConfig};
+use laco_agent::{features, text};
+use laco_model::ModelConfig;
+use laco_model::vla::{Batch, Sample, Task, TrainConfig, Trainer, Vla, VlaConfig, Vocab};
+use laco_sim::sensors::RigSpec;
+use laco_sim::suite::Suite;
+use serde::Serialize;
+
+use super::sim::{Progress, load_map};
+use crate::plot;
+
+/// Arguments of `laco train`.
+#[derive(clap::Args, Debug, Clone, Serialize)]
+pub struct TrainArgs {
+    /// Output folder (created).
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Continue the run in --out from its checkpoint (same data settings).
+    #[arg(long)]
+    pub resume: bool,
+    /// Procedurally generated training routes.
+    #[arg(long, default_value_t = 160)]
+    pub routes: usize,
+    /// Also train on the full suite's routes that are not in the quick suite.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub suite_routes: bool,
+    /// Seeds per route (1000, 1001, ...; the evaluation seeds 0-99 are not used).
+    #[arg(long, default_value_t = 2)]
+    pub seeds: u64,
+    /// Record every n-th tick.
+    #[arg(long, default_value_t = 2)]
+    pub every: u64,
+    /// Share of the time the executed control is perturbed.
+    #[arg(long, default_value_t = 0.25)]
+    pub noise: f64,
+    /// Optimiser steps.
+    #[arg(long, default_value_t = 3000)]
+    pub steps: usize,
+    #[arg(long, default_value_t = 24)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    /// Seed of initialisation, route generation and batch order.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Backbone: hidden size, layers, attention heads, KV heads, MLP width.
+    #[arg(long, default_value_t = 128)]
+    pub hidden: usize,
+    #[arg(long, default_value_t = 6)]
+    pub layers: usize,
+    #[arg(long, default_value_t = 4)]
+    pub heads: usize,
+    #[arg(long, default_value_t = 2)]
+    pub kv_heads: usize,
+    #[arg(long, default_value_t = 384)]
+    pub mlp: usize,
+    /// Save a checkpoint every N steps.
+    #[arg(long, default_value_t = 250)]
+    pub checkpoint_every: usize,
+    /// Threads for data collection (default: the number of cores).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// Ticks per episode at most (0: until the route ends).
+    #[arg(long, default_value_t = 0)]
+    pub max_ticks: u64,
+    /// Background traffic per class (vehicles, pedestrians, cyclists each).
+    #[arg(long, default_value_t = 60)]
+    pub traffic: usize,
+}
+
+#[derive(Serialize)]
+struct TrainReport<'a> {
+    command: &'a TrainArgs,
+    samples_train: usize,
+    samples_validation: usize,
+    routes_train: usize,
+    routes_validation: usize,
+    skipped: &'a [String],
+    collect_s: f64,
+    train_s: f64,
+    parameters: usize,
+    final_validation: Validation,
+}
+
+/// Losses on held-out routes.
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+struct Validation {
+    step: usize,
+    drive: f32,
+    describe: f32,
+    drive_with_context: f32,
+}
+
+fn validate(vla: &Vla, data: &[Sample], step: usize) -> Result<Validation> {
+    let n = data.len().min(96);
+    if n == 0 {
+        return Ok(Validation { step, ..Validation::default() });
+    }
+    // An even spread over the held-out samples.
+    let pick: Vec<&Sample> = (0..n).map(|k| &data[k * data.len() / n]).collect();
+    let mut v = Validation { step, ..Validation::default() };
+    for task in Task::ALL {
+        let mut sum = 0.0;
+        let mut count = 0;
+        for chunk in pick.chunks(32) {
+            let samples: Vec<&Sample> = chunk.iter().copied().filter(|s| task != Task::DriveWithContext || !s.context.is_empty()).collect();
+            if samples.is_empty() {
+                continue;
+            }
+            let (_, parts) = vla.batch_loss(&Batch { samples, task })?;
+            sum += parts.total;
+            count += 1;
+        }
+        let mean = if count > 0 { sum / count as f32 } else { 0.0 };
+        match task {
+            Task::Drive => v.drive = mean,
+            Task::Describe => v.describe = mean,
+            Task::DriveWithContext => v.drive_with_context = mean,
+        }
+    }
+    Ok(v)
+}
+
+pub fn run(args: TrainArgs) -> Result<ExitCode> {
+    if args.steps == 0 || args.batch == 0 {
+        bail!("--steps and --batch must be at least 1");
+    }
+    if !(0.0..0.9).contains(&args.noise) {
+        bail!("--noise must be a share in [0, 0.9), got {}", args.noise);
+    }
+    if args.seeds == 0 {
+        bail!("--seeds must be at least 1");
+    }
+    std::fs::create_dir_all(&args.out).with_context(|| format!("--out: cannot create {}", args.out.display()))?;
+    let map = load_map(None)?;
+    let vocab = Vocab::new(&text::vocabulary()).map_err(anyhow::Error::msg)?;
+
+    // Routes: generated ones (the last 8 % held out for validation) and suite routes.
+    let mut routes = dataset::random_routes(&map, args.routes, args.seed);
+    let n_val = (routes.len() / 12).max(usize::from(routes.len() >= 2));
+    let val_routes = routes.split_off(routes.len() - n_val);
+    if args.suite_routes {
+        let full = Suite::load("full", &map)?;
+        let quick = Suite::load("quick", &map)?;
+        routes.extend(full.routes.into_iter().filter(|r| !quick.routes.iter().any(|q| q.name == r.name)));
+    }
+    if routes.is_empty() {
+        bail!("no training routes (--routes {} gave none the map accepts)", args.routes);
+    }
+    let cfg = CollectConfig {
+        seeds: (1000..1000 + args.seeds).collect(),
+        every: args.every.max(1),
+        noise_share: args.noise,
+        rig: RigSpec::front(),
+        vehicles: 2,
+        density: laco_sim::world::Density { vehicles: args.traffic, pedestrians: args.traffic, cyclists: args.traffic, ..Default::default() },
+        max_ticks: args.max_ticks,
+    };
+    let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let t0 = Instant::now();
+    let episodes = (routes.len() + val_routes.len()) as u64 * args.seeds;
+    let progress = Progress::new(episodes, "episodes recorded");
+    let (train, mut skipped) = dataset::collect(map.clone(), &routes, &cfg, &vocab, jobs, &|d, _| progress.set(d as u64, episodes));
+    let offset = routes.len() as u64 * args.seeds;
+    let (val, skipped_val) = dataset::collect(map.clone(), &val_routes, &CollectConfig { noise_share: 0.0, ..cfg.clone() }, &vocab, jobs, &|d, _| progress.set(offset + d as u64, episodes));
+    progress.finish();
+    skipped.extend(skipped_val);
+    let collect_s = t0.elapsed().as_secs_f64();
+    for s in &skipped {
+        tracing::warn!("skipped {s}");
+    }
+    eprintln!("collected {} training samples ({} routes) and {} validation samples ({} routes) in {collect_s:.0} s", train.len(), routes.len(), val.len(), val_routes.len());
+    if train.is_empty() {
+        bail!("the expert rollouts gave no samples");
+    }
+
+    let ck = args.out.join("checkpoint");
+    let tcfg = TrainConfig { steps: args.steps, batch: args.batch, lr: args.lr, warmup_steps: (args.steps / 20).clamp(1, 200), seed: args.seed, ..TrainConfig::default() };
+    let mut trainer = if args.resume && ck.join("trainer.json").exists() {
+        let t = Trainer::resume(&ck, Some(args.steps)).with_context(|| format!("--resume: {}", ck.display()))?;
+        eprintln!("resuming at step {} of {}", t.step, t.config.steps);
+        t
+    } else {
+        if args.resume {
+            bail!("--resume: no checkpoint in {}", ck.display());
+        }
+        let mut lm = ModelConfig::llama(0, args.hidden, args.mlp, args.layers, args.heads, args.kv_heads);
+        lm.max_position_embeddings = 512;
+        let vc = VlaConfig {
+            format: VlaConfig::FORMAT,
+            features: features::FEATURES.into(),
+            obs_dim: features::OBS_DIM,
+            state_dim: features::STATE_DIM,
+            route_dim: features::ROUTE_DIM,
+            vocab: vocab.words().to_vec(),
+        };
+        let (vla, varmap) = Vla::new_trainable(lm, vc, args.seed).context("model configuration")?;
+        Trainer::new(vla, varmap, tcfg)?
+    };
+    let parameters = trainer.vla.parameter_count();
+    eprintln!("training {parameters} parameters for {} steps of {} samples", trainer.config.steps, trainer.config.batch);
+
+    let t1 = Instant::now();
+    let mut vals: Vec<Validation> = Vec::new();
+    let bar = Progress::new(trainer.config.steps as u64, "steps");
+    while trainer.step < trainer.config.steps {
+        let rec = trainer.train_step(&train)?;
+        bar.set(trainer.step as u64, trainer.config.steps as u64);
+        if trainer.step % 10 == 0 {
+            let recent = &trainer.history[trainer.history.len().saturating_sub(30)..];
+            let mean = |t: Task| {
+                let v: Vec<f32> = recent.iter().filter(|h| h.task == t).map(|h| h.loss.total).collect();
+                v.iter().sum::<f32>() / v.len().max(1) as f32
+            };
+            bar.message(format!("drive {:.3} text {:.3} lr {:.1e}", mean(Task::Drive), mean(Task::Describe), rec.lr));
+        }
+        let last = trainer.step == trainer.config.steps;
+        if trainer.step % args.checkpoint_every.max(1) == 0 || last {
+            let v = validate(&trainer.vla, &val, trainer.step)?;
+            tracing::info!(?v, "validation");
+            vals.push(v);
+            trainer.save_checkpoint(&ck)?;
+            write_plot(&args.out, &trainer, &vals)?;
+        }
+    }
+    bar.finish();
+    let train_s = t1.elapsed().as_secs_f64();
+    let model_dir = args.out.join("model");
+    trainer.vla.save(&model_dir)?;
+    let final_validation = validate(&trainer.vla, &val, trainer.step)?;
+    let report = TrainReport {
+        command: &args,
+        samples_train: train.len(),
+        samples_validation: val.len(),
+        routes_train: routes.len(),
+        routes_validation: val_routes.len(),
+        skipped: &skipped,
+        collect_s,
+        train_s,
+        parameters,
+        final_validation,
+    };
+    std::fs::write(args.out.join("train.json"), serde_json::to_string_pretty(&report)? + "\n")?;
+    eprintln!(
+        "trained in {train_s:.0} s; validation drive {:.4} describe {:.4} drive-with-context {:.4}; model in {}",
+        final_validation.drive,
+        final_validation.describe,
+        final_validation.drive_with_context,
+        model_dir.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+fn write_plot(out: &std::path::Path, t: &Trainer, vals: &[Validation]) -> Result<()> {
+    let curve = |task: Task| -> Vec<(f64, f64)> {
+        let pts: Vec<(f64, f64)> = t.history.iter().filter(|h| h.task == task).map(|h| (h.step as f64, h.loss.total as f64)).collect();
+        plot::smooth(&pts, (pts.len() / 150).max(1))
+    };
+    let series = [
+        plot::Series { label: "drive (train)", rgb: (31, 119, 180), points: curve(Task::Drive), dots: false },
+        plot::Series { label: "describe (train)", rgb: (214, 39, 40), points: curve(Task::Describe), dots: false },
+        plot::Series { label: "context drive (train)", rgb: (44, 160, 44), points: curve(Task::DriveWithContext), dots: false },
+        plot::Series { label: "drive (val)", rgb: (23, 60, 120), points: vals.iter().map(|v| (v.step as f64, v.drive as f64)).collect(), dots: true },
+        plot::Series { label: "describe (val)", rgb: (140, 20, 20), points: vals.iter().map(|v| (v.step as f64, v.describe as f64)).collect(), dots: true },
+    ];
+    plot::loss_png(&out.join("loss.png"), "laco train: loss", "step", &series).map_err(anyhow::Error::msg)
+}

@@ -1,0 +1,82 @@
+//! `laco train` end to end on a tiny model: expert rollouts are collected, the loss falls,
+//! the outputs are written, a run resumes from its checkpoint, and the trained folder drives.
+
+use std::path::Path;
+use std::process::Command;
+
+fn laco(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_laco")).args(args).output().expect("run laco")
+}
+
+fn history(dir: &Path) -> Vec<serde_json::Value> {
+    let text = std::fs::read_to_string(dir.join("checkpoint/trainer.json")).expect("trainer state");
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    v["history"].as_array().unwrap().clone()
+}
+
+fn mean_loss(h: &[serde_json::Value], task: &str, first: bool, n: usize) -> f64 {
+    let v: Vec<f64> = h.iter().filter(|r| r["task"] == task).map(|r| r["loss"]["total"].as_f64().unwrap()).collect();
+    assert!(v.len() >= 2 * n, "{task}: only {} steps", v.len());
+    let part = if first { &v[..n] } else { &v[v.len() - n..] };
+    part.iter().sum::<f64>() / n as f64
+}
+
+const TINY: [&str; 20] = [
+    "--routes", "3", "--suite-routes", "false", "--seeds", "1", "--batch", "6", "--lr", "5e-3", "--hidden", "32", "--layers", "2", "--heads", "2", "--kv-heads", "1", "--mlp", "64",
+];
+
+#[test]
+fn a_tiny_model_trains_resumes_and_drives() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    let o = out.to_str().unwrap();
+    let mut args = vec!["train", "--out", o, "--steps", "150", "--checkpoint-every", "75", "--max-ticks", "200", "--traffic", "10"];
+    args.extend(TINY);
+    let r = laco(&args);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    for f in ["model/config.json", "model/model.safetensors", "loss.png", "train.json", "checkpoint/trainer.json"] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    let h = history(&out);
+    assert_eq!(h.len(), 150);
+    let (first, last) = (mean_loss(&h, "describe", true, 8), mean_loss(&h, "describe", false, 8));
+    assert!(last < 0.8 * first, "description loss {first:.3} -> {last:.3}");
+    let (first, last) = (mean_loss(&h, "drive", true, 15), mean_loss(&h, "drive", false, 15));
+    assert!(last < first, "driving loss {first:.3} -> {last:.3}");
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("train.json")).unwrap()).unwrap();
+    assert!(report["samples_train"].as_u64().unwrap() > 100);
+
+    // Resume to 170 steps: the history continues.
+    let mut args = vec!["train", "--out", o, "--steps", "170", "--resume", "--max-ticks", "200", "--traffic", "10"];
+    args.extend(TINY);
+    let r = laco(&args);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    assert!(String::from_utf8_lossy(&r.stderr).contains("resuming at step 150"));
+    let h2 = history(&out);
+    assert_eq!(h2.len(), 170);
+    assert_eq!(&h2[..150], &h[..], "resuming keeps the history");
+
+    // The trained folder loads and drives a route (badly: it trained for seconds).
+    let model = out.join("model");
+    let r = laco(&["sim", "--suite", "smoke", "--driver", "model", "--model", model.to_str().unwrap(), "--json"]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
+    assert_eq!(v["driver"], "model");
+}
+
+#[test]
+fn bad_training_arguments_are_named() {
+    let tmp = tempfile::tempdir().unwrap();
+    let o = tmp.path().join("x");
+    let o = o.to_str().unwrap();
+    for (args, needle) in [
+        (vec!["train", "--out", o, "--steps", "0"], "--steps"),
+        (vec!["train", "--out", o, "--noise", "2"], "--noise"),
+        (vec!["train", "--out", o, "--resume", "--routes", "1", "--seeds", "1", "--max-ticks", "20", "--suite-routes", "false"], "no checkpoint"),
+    ] {
+        let r = laco(&args);
+        assert!(!r.status.success());
+        let err = String::from_utf8_lossy(&r.stderr);
+        assert!(err.contains(needle) && !err.contains("panicked"), "{err}");
+    }
+}
