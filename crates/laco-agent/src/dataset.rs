@@ -15,7 +15,7 @@
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use laco_model::vla::{Motion, Sample, Vocab, special};
+use laco_model::vla::{Motion, Sample, Vla, Vocab, special};
 use laco_sim::actors::Control;
 use laco_sim::driver::DriverInput;
 use laco_sim::episode::{EpisodeConfig, EpisodeError, build_world, route_seed};
@@ -28,6 +28,7 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::drive::{ModelDriver, control_for};
 use crate::features::{self, EgoMemory};
 use crate::text;
 
@@ -127,10 +128,19 @@ pub struct TickView<'a> {
     pub reason: &'static str,
 }
 
-/// Drives one route with the privileged expert (executed controls perturbed by
-/// `cfg.noise_share`) and shows `record` every active vehicle every `cfg.every` ticks; all
-/// vehicles of a tick are shown before the world steps.
-pub fn rollout(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &CollectConfig, record: &mut dyn FnMut(&[TickView])) -> Result<(), EpisodeError> {
+/// Drives one route and shows `record` every active vehicle every `cfg.every` ticks (all
+/// vehicles of a tick before the world steps). The privileged expert decides every tick
+/// (its decision is the label); what is executed is its control perturbed by
+/// `cfg.noise_share`, or, with `policy`, the driving model's control (DAgger: the states
+/// the model itself reaches, labelled by the expert).
+pub fn rollout(
+    map: Arc<Map>,
+    entry: &RouteEntry,
+    seed: u64,
+    cfg: &CollectConfig,
+    policy: Option<&Arc<Vla>>,
+    record: &mut dyn FnMut(&[TickView]),
+) -> Result<(), EpisodeError> {
     let ecfg = EpisodeConfig { driver: DriverKind::Privileged, rig: cfg.rig.clone(), vehicles: cfg.vehicles, seed, density: cfg.density, ..EpisodeConfig::default() };
     let mut world = build_world(map, entry, &ecfg)?;
     let map = world.map.clone();
@@ -142,6 +152,7 @@ pub fn rollout(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &CollectConfig
     let timeout = world.cavs.iter().map(|c| c.criteria.route_timeout_s()).fold(0.0, f64::max) / ecfg.timing.tick_s() + 10.0;
     let max_ticks = if cfg.max_ticks > 0 { (cfg.max_ticks as f64).min(timeout) } else { timeout };
     let mut controls = vec![Control::STOP; n];
+    let mut models: Vec<ModelDriver> = policy.map(|vla| (0..n).map(|_| ModelDriver::new(vla.clone(), cfg.rig.clone())).collect()).unwrap_or_default();
     while !world.done() && (world.tick as f64) < max_ticks {
         let recording = world.tick % cfg.every.max(1) == 0;
         let obs: Vec<_> = (0..n).map(|i| world.observe(i, &cfg.rig)).collect();
@@ -158,7 +169,11 @@ pub fn rollout(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &CollectConfig
             if recording {
                 shown.push((i, trace, experts[i].reason));
             }
-            controls[i] = noise[i].apply(&mut rng, world.time, cfg.noise_share, &trace, c);
+            let executed = match models.get_mut(i) {
+                Some(m) => m.decide(&obs[i]).map(|motion| control_for(&obs[i], &motion)).unwrap_or(c),
+                None => c,
+            };
+            controls[i] = noise[i].apply(&mut rng, world.time, cfg.noise_share, &trace, executed);
         }
         if !shown.is_empty() {
             let views: Vec<TickView> = shown.iter().map(|&(i, trace, reason)| TickView { vehicle: i, obs: &obs[i], memory: &memories[i], trace, reason }).collect();
@@ -170,9 +185,9 @@ pub fn rollout(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &CollectConfig
 }
 
 /// Drives one route with the privileged expert and records every vehicle's samples.
-pub fn collect_episode(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &CollectConfig, vocab: &Vocab) -> Result<Vec<Sample>, EpisodeError> {
+pub fn collect_episode(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &CollectConfig, vocab: &Vocab, policy: Option<&Arc<Vla>>) -> Result<Vec<Sample>, EpisodeError> {
     let mut out = Vec::new();
-    rollout(map, entry, seed, cfg, &mut |views| {
+    rollout(map, entry, seed, cfg, policy, &mut |views| {
         let descs: Vec<String> = views.iter().map(|v| text::describe(v.obs, v.memory, text::action_for(v.reason))).collect();
         for (k, v) in views.iter().enumerate() {
             if v.obs.sensor.rays.is_empty() {
@@ -205,6 +220,7 @@ pub fn collect(
     routes: &[RouteEntry],
     cfg: &CollectConfig,
     vocab: &Vocab,
+    policy: Option<&Arc<Vla>>,
     jobs: usize,
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> (Vec<Sample>, Vec<String>) {
@@ -221,7 +237,7 @@ pub fn collect(
                         break;
                     }
                     let (r, seed) = work[k];
-                    let res = collect_episode(map.clone(), &routes[r], seed, cfg, vocab);
+                    let res = collect_episode(map.clone(), &routes[r], seed, cfg, vocab, policy);
                     if let Ok(mut slot) = slots[k].lock() {
                         *slot = Some(res);
                     }

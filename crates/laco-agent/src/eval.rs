@@ -31,7 +31,7 @@ pub struct Scene {
 pub fn scenes(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &CollectConfig) -> Result<Vec<Scene>, laco_sim::episode::EpisodeError> {
     let mut out = Vec::new();
     let cfg = CollectConfig { noise_share: 0.0, ..cfg.clone() };
-    dataset::rollout(map, entry, seed, &cfg, &mut |views| {
+    dataset::rollout(map, entry, seed, &cfg, None, &mut |views| {
         for v in views {
             out.push(Scene {
                 route: entry.name.clone(),

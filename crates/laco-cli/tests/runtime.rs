@@ -159,7 +159,7 @@ fn the_same_seed_gives_identical_json_in_deterministic_mode() {
 
 #[test]
 fn in_process_and_multi_process_agree_without_communication() {
-    let run = run_json(&["--scenario", "r03", "--comm", "noncollab"]);
+    let run = run_json(&["--scenario", "r03", "--comm", "noncollab", "--driver", "sensor"]);
     let out = laco().args(["sim", "--suite", "full", "--route", "r03", "--driver", "sensor", "--json"]).output().unwrap();
     let sim: Value = serde_json::from_slice(&out.stdout).unwrap();
     for (a, b) in vehicles(&run).iter().zip(vehicles(&sim)) {
@@ -175,7 +175,7 @@ fn perception_sharing_raises_the_sensor_experts_score_on_hidden_hazards() {
         let vs = vehicles(v);
         vs.iter().map(|x| x["ds"].as_f64().unwrap()).sum::<f64>() / vs.len() as f64
     };
-    let alone = run_json(&["--suite", "full", "--route", routes, "--comm", "noncollab"]);
+    let alone = run_json(&["--suite", "full", "--route", routes, "--comm", "noncollab", "--driver", "sensor"]);
     let shared = run_json(&["--suite", "full", "--route", routes, "--comm", "perception"]);
     assert!(mean(&shared) >= mean(&alone) + 10.0, "noncollab {:.1}, perception {:.1}", mean(&alone), mean(&shared));
 }

@@ -65,6 +65,11 @@ pub struct TrainArgs {
     pub kv_heads: usize,
     #[arg(long, default_value_t = 384)]
     pub mlp: usize,
+    /// DAgger: at these steps the model so far drives the training routes (one new seed) while
+    /// the expert labels what it sees, and those samples join the training set. A resumed
+    /// run re-collects the rounds it has passed with the model it resumes from.
+    #[arg(long, value_delimiter = ',', value_name = "STEPS")]
+    pub dagger_at: Vec<usize>,
     /// Save a checkpoint every N steps.
     #[arg(long, default_value_t = 250)]
     pub checkpoint_every: usize,
@@ -90,6 +95,8 @@ struct TrainReport<'a> {
     collect_s: f64,
     train_s: f64,
     parameters: usize,
+    /// (step, samples added) per DAgger round.
+    dagger_rounds: Vec<(usize, usize)>,
     final_validation: Validation,
 }
 
@@ -171,9 +178,9 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     let t0 = Instant::now();
     let episodes = (routes.len() + val_routes.len()) as u64 * args.seeds;
     let progress = Progress::new(episodes, "episodes recorded");
-    let (train, mut skipped) = dataset::collect(map.clone(), &routes, &cfg, &vocab, jobs, &|d, _| progress.set(d as u64, episodes));
+    let (mut train, mut skipped) = dataset::collect(map.clone(), &routes, &cfg, &vocab, None, jobs, &|d, _| progress.set(d as u64, episodes));
     let offset = routes.len() as u64 * args.seeds;
-    let (val, skipped_val) = dataset::collect(map.clone(), &val_routes, &CollectConfig { noise_share: 0.0, ..cfg.clone() }, &vocab, jobs, &|d, _| progress.set(offset + d as u64, episodes));
+    let (val, skipped_val) = dataset::collect(map.clone(), &val_routes, &CollectConfig { noise_share: 0.0, ..cfg.clone() }, &vocab, None, jobs, &|d, _| progress.set(offset + d as u64, episodes));
     progress.finish();
     skipped.extend(skipped_val);
     let collect_s = t0.elapsed().as_secs_f64();
@@ -212,9 +219,24 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     eprintln!("training {parameters} parameters for {} steps of {} samples", trainer.config.steps, trainer.config.batch);
 
     let t1 = Instant::now();
+    let mut dagger_done = 0usize;
+    let mut dagger_rounds: Vec<(usize, usize)> = Vec::new();
     let mut vals: Vec<Validation> = Vec::new();
     let bar = Progress::new(trainer.config.steps as u64, "steps");
     while trainer.step < trainer.config.steps {
+        if let Some(&at) = args.dagger_at.iter().filter(|&&a| a <= trainer.step).nth(dagger_done) {
+            dagger_done += 1;
+            let policy = std::sync::Arc::new(trainer.vla.clone());
+            let dcfg = CollectConfig { seeds: vec![2000 + dagger_done as u64], noise_share: 0.0, ..cfg.clone() };
+            let n_ep = routes.len() as u64;
+            let p = Progress::new(n_ep, "DAgger episodes");
+            let (more, problems) = dataset::collect(map.clone(), &routes, &dcfg, &vocab, Some(&policy), jobs, &|d, _| p.set(d as u64, n_ep));
+            p.finish();
+            skipped.extend(problems);
+            eprintln!("DAgger round {dagger_done} (step {at}): {} samples from the model's own drives", more.len());
+            dagger_rounds.push((trainer.step, more.len()));
+            train.extend(more);
+        }
         let rec = trainer.train_step(&train)?;
         bar.set(trainer.step as u64, trainer.config.steps as u64);
         if trainer.step % 10 == 0 {
@@ -249,6 +271,7 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         collect_s,
         train_s,
         parameters,
+        dagger_rounds,
         final_validation,
     };
     std::fs::write(args.out.join("train.json"), serde_json::to_string_pretty(&report)? + "\n")?;
