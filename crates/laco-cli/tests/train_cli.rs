@@ -30,7 +30,7 @@ fn a_tiny_model_trains_resumes_and_drives() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("run");
     let o = out.to_str().unwrap();
-    let mut args = vec!["train", "--out", o, "--steps", "150", "--checkpoint-every", "75", "--max-ticks", "200", "--traffic", "10"];
+    let mut args = vec!["train", "--out", o, "--steps", "150", "--checkpoint-every", "75", "--max-ticks", "200", "--traffic", "10", "--dagger-at", "100"];
     args.extend(TINY);
     let r = laco(&args);
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
@@ -45,9 +45,13 @@ fn a_tiny_model_trains_resumes_and_drives() {
     assert!(last < first, "driving loss {first:.3} -> {last:.3}");
     let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("train.json")).unwrap()).unwrap();
     assert!(report["samples_train"].as_u64().unwrap() > 100);
+    let rounds = report["dagger_rounds"].as_array().expect("dagger_rounds");
+    assert_eq!(rounds.len(), 1, "one DAgger round: {rounds:?}");
+    assert_eq!(rounds[0][0], 100);
+    assert!(rounds[0][1].as_u64().unwrap() > 50, "the model's own drives were recorded: {rounds:?}");
 
     // Resume to 170 steps: the history continues.
-    let mut args = vec!["train", "--out", o, "--steps", "170", "--resume", "--max-ticks", "200", "--traffic", "10"];
+    let mut args = vec!["train", "--out", o, "--steps", "170", "--resume", "--max-ticks", "200", "--traffic", "10", "--dagger-at", "100"];
     args.extend(TINY);
     let r = laco(&args);
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
@@ -72,6 +76,8 @@ fn bad_training_arguments_are_named() {
     for (args, needle) in [
         (vec!["train", "--out", o, "--steps", "0"], "--steps"),
         (vec!["train", "--out", o, "--noise", "2"], "--noise"),
+        (vec!["train", "--out", o, "--dagger-at", "0"], "--dagger-at"),
+        (vec!["train", "--out", o, "--dagger-at", "x"], "--dagger-at"),
         (vec!["train", "--out", o, "--resume", "--routes", "1", "--seeds", "1", "--max-ticks", "20", "--suite-routes", "false"], "no checkpoint"),
     ] {
         let r = laco(&args);

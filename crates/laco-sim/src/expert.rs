@@ -158,10 +158,14 @@ pub struct Expert {
     pub trace: PlanTrace,
 }
 
-/// The parts of one expert decision, in the form a learned driver can reproduce:
-/// `acc = min(idm.free(v, v_des), idm.follow(v, v_des, stop_m + 0.5, lead_mps, 0.5))`
-/// (the follow term only when `stop_m` is some), steering by pure pursuit towards the
-/// route point one lookahead ahead, shifted left by `shift_m`.
+/// The parts of one expert decision, in the form a learned driver can reproduce. The
+/// expert's binding IDM term is `idm.follow(v, v_des, gap, lead_mps, s0)` with an `s0`
+/// that depends on what it follows (2 m behind a leader, 0.2–0.5 m at lines and waits);
+/// `stop_m = gap - s0` removes that dependence, so a follower can use one standstill
+/// distance: `acc = min(idm.free(v, v_des), idm.follow(v, v_des, stop_m + 0.4, lead_mps, 0.5))`
+/// (the follow term only when `stop_m` is some; at rest 0.1 m short of the point), as
+/// laco-agent's `control_for` does, steering by pure pursuit towards the route point one
+/// lookahead ahead, shifted left by `shift_m`.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct PlanTrace {
     /// The acceleration decided, m/s².

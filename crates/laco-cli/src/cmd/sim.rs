@@ -222,8 +222,9 @@ impl Progress {
 
     /// Replaces the message after the counts (e.g. the current loss).
     pub fn message(&self, msg: String) {
-        if let Some(b) = &self.bar {
-            b.set_message(msg);
+        match &self.bar {
+            Some(b) => b.set_message(msg),
+            None => tracing::info!("{}: {msg}", self.what),
         }
     }
 

@@ -68,8 +68,11 @@ pub struct TrainArgs {
     /// DAgger: at these steps the model so far drives the training routes (one new seed) while
     /// the expert labels what it sees, and those samples join the training set. A resumed
     /// run re-collects the rounds it has passed with the model it resumes from.
-    #[arg(long, value_delimiter = ',', value_name = "STEPS")]
+    #[arg(long, value_delimiter = ',', value_name = "STEPS", default_values_t = [1000, 2000])]
     pub dagger_at: Vec<usize>,
+    /// No DAgger rounds (only the noise-injected expert rollouts).
+    #[arg(long, conflicts_with = "dagger_at")]
+    pub no_dagger: bool,
     /// Save a checkpoint every N steps.
     #[arg(long, default_value_t = 250)]
     pub checkpoint_every: usize,
@@ -149,6 +152,16 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     if args.seeds == 0 {
         bail!("--seeds must be at least 1");
     }
+    let mut dagger_at: Vec<usize> = if args.no_dagger { Vec::new() } else { args.dagger_at.clone() };
+    if dagger_at.contains(&0) {
+        bail!("--dagger-at: a round needs a model that has trained, so step 0 is not allowed");
+    }
+    dagger_at.sort_unstable();
+    dagger_at.dedup();
+    if dagger_at.iter().any(|&a| a >= args.steps) {
+        eprintln!("DAgger rounds at step {} or later do not happen (--steps {})", args.steps, args.steps);
+        dagger_at.retain(|&a| a < args.steps);
+    }
     std::fs::create_dir_all(&args.out).with_context(|| format!("--out: cannot create {}", args.out.display()))?;
     let map = load_map(None)?;
     let vocab = Vocab::new(&text::vocabulary()).map_err(anyhow::Error::msg)?;
@@ -224,7 +237,7 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     let mut vals: Vec<Validation> = Vec::new();
     let bar = Progress::new(trainer.config.steps as u64, "steps");
     while trainer.step < trainer.config.steps {
-        if let Some(&at) = args.dagger_at.iter().filter(|&&a| a <= trainer.step).nth(dagger_done) {
+        if let Some(&at) = dagger_at.iter().filter(|&&a| a <= trainer.step).nth(dagger_done) {
             dagger_done += 1;
             let policy = std::sync::Arc::new(trainer.vla.clone());
             let dcfg = CollectConfig { seeds: vec![2000 + dagger_done as u64], noise_share: 0.0, ..cfg.clone() };

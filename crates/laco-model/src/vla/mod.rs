@@ -67,7 +67,8 @@ pub struct VlaConfig {
 }
 
 impl VlaConfig {
-    pub const FORMAT: u32 = 1;
+    /// 2: the stop distance is regressed as sqrt(stop_m / 40 m) (1 regressed it linearly).
+    pub const FORMAT: u32 = 2;
 
     fn check(&self, path: &Path, lm: &ModelConfig) -> Result<()> {
         let bad = |field: &str, reason: String| ModelError::Config {
@@ -130,22 +131,26 @@ impl Motion {
     pub fn from_raw(raw: &[f32]) -> Motion {
         let g = |i: usize| raw.get(i).copied().unwrap_or(0.0) * SCALE[i];
         let stop = raw.get(1).copied().unwrap_or(-10.0) > 0.0;
+        // The stop distance is regressed as sqrt(stop_m / 40 m), so a metre matters more
+        // near the line than far from it.
+        let stop_root = raw.get(2).copied().unwrap_or(0.0).clamp(0.0, 1.0);
         Motion {
             v_des: g(0).max(0.0),
-            stop_m: stop.then(|| g(2).clamp(0.0, STOP_HORIZON_M)),
+            stop_m: stop.then(|| (stop_root * stop_root * SCALE[2]).clamp(0.0, STOP_HORIZON_M)),
             lead_mps: g(3).max(0.0),
             shift_m: g(4),
             acc: g(5),
         }
     }
 
-    /// Regression targets `[v_des, stop flag (0/1), stop_m, lead, shift, acc]`, normalised.
+    /// Regression targets `[v_des, stop flag (0/1), sqrt(stop_m / 40), lead, shift, acc]`,
+    /// normalised.
     pub fn targets(&self) -> [f32; MOTION_OUT] {
         let stop = self.stop_m.filter(|&m| m < STOP_HORIZON_M);
         [
             self.v_des / SCALE[0],
             if stop.is_some() { 1.0 } else { 0.0 },
-            stop.unwrap_or(STOP_HORIZON_M) / SCALE[2],
+            (stop.unwrap_or(STOP_HORIZON_M).max(0.0) / SCALE[2]).sqrt(),
             if stop.is_some() { self.lead_mps / SCALE[3] } else { 0.0 },
             self.shift_m / SCALE[4],
             self.acc / SCALE[5],
