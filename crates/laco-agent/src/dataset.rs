@@ -184,6 +184,9 @@ pub fn rollout(
     Ok(())
 }
 
+/// One episode's samples, or why it could not be driven.
+type EpisodeSamples = Result<Vec<Sample>, EpisodeError>;
+
 /// Drives one route with the privileged expert and records every vehicle's samples.
 pub fn collect_episode(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &CollectConfig, vocab: &Vocab, policy: Option<&Arc<Vla>>) -> Result<Vec<Sample>, EpisodeError> {
     let mut out = Vec::new();
@@ -227,7 +230,7 @@ pub fn collect(
     let work: Vec<(usize, u64)> = (0..routes.len()).flat_map(|r| cfg.seeds.iter().map(move |&s| (r, s))).collect();
     let next = AtomicUsize::new(0);
     let done = AtomicUsize::new(0);
-    let slots: Vec<std::sync::Mutex<Option<Result<Vec<Sample>, EpisodeError>>>> = work.iter().map(|_| std::sync::Mutex::new(None)).collect();
+    let slots: Vec<std::sync::Mutex<Option<EpisodeSamples>>> = work.iter().map(|_| std::sync::Mutex::new(None)).collect();
     std::thread::scope(|scope| {
         for _ in 0..jobs.clamp(1, work.len().max(1)) {
             scope.spawn(|| {

@@ -6,6 +6,7 @@ pub mod dataset;
 pub mod drive;
 pub mod eval;
 pub mod features;
+pub mod laco;
 pub mod late_fusion;
 pub mod process;
 pub mod text;

@@ -230,7 +230,7 @@ mod tests {
             waiting_since: None,
             threat: None,
         };
-        let car = ObjectState { id: ActorRef::Vehicle(1), class: ActorClass::Vehicle, pose: Pose2::new(30.3, 3.5, 3.14), velocity: [-6.0, 0.0], size: [4.5, 1.9], ..walker };
+        let car = ObjectState { id: ActorRef::Vehicle(1), class: ActorClass::Vehicle, pose: Pose2::new(30.3, 3.5, std::f64::consts::PI), velocity: [-6.0, 0.0], size: [4.5, 1.9], ..walker };
         obs.sensor.detections = vec![car, walker];
         obs.stop_sign_m = Some(17.0);
         let text = describe(&obs, &EgoMemory::default(), action_for("crossing"));

@@ -92,8 +92,6 @@ fn text(pix: &mut Pixmap, x: f32, y: f32, scale: f32, rgb: (u8, u8, u8), s: &str
 fn fmt_tick(v: f64) -> String {
     if v == 0.0 {
         "0".into()
-    } else if v.abs() >= 1000.0 {
-        format!("{:.0}", v)
     } else if v.abs() >= 10.0 {
         format!("{:.0}", v)
     } else if v.abs() >= 1.0 {
