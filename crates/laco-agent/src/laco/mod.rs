@@ -1,4 +1,5 @@
-//! LACO, the paper's method (Sec. 4), inside the agent: ILD latent decoding (this step);
-//! CHSA token selection, SSKD depth and asymmetric fusion come with issue 5.
+//! LACO, the paper's method (Sec. 4), inside the agent: ILD latent decoding ([`ild`]) and
+//! CHSA token selection ([`chsa`]); SSKD depth and asymmetric fusion come with issue 5.
 
+pub mod chsa;
 pub mod ild;

@@ -1,4 +1,4 @@
-//! ILD's realignment matrix W_a and latent steps, on the shipped driving model (untied
+//! LACO in the agent: ILD (realignment W_a, latent steps) and CHSA, on the shipped model (untied
 //! embeddings) and on the tied tiny Llama fixture of laco-model.
 
 use laco_agent::laco::ild::{DEFAULT_RIDGE, Realignment, latent_steps};
@@ -115,4 +115,44 @@ fn latent_steps_extend_the_cache_without_decoding() {
     let first = t.hidden.unwrap().narrow(0, 0, 1).unwrap();
     let diff = step.hidden.sub(&first).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
     assert!(diff < 1e-5, "{diff}");
+}
+
+#[test]
+fn chsa_keeps_the_most_attended_prefill_tokens_in_order() {
+    use laco_agent::laco::chsa::{compress, saliency, select};
+    let m = shipped();
+    let r = Realignment::compute(&m, DEFAULT_RIDGE).unwrap();
+    let mut cache = m.new_cache();
+    let prompt: Vec<u32> = (1..=20).collect();
+    let out = m.forward_tokens(&prompt, &mut cache, &ForwardOptions::default()).unwrap();
+    let last = out.hidden.narrow(0, 19, 1).unwrap();
+    let trace = latent_steps(&m, &r, &mut cache, &last, 5, true).unwrap();
+    let s = saliency(&trace.attention, 20).unwrap();
+    assert_eq!(s.len(), 20);
+    // S_j by its definition, from the raw maps: mean over steps of the max over layers and heads.
+    let mut want = [0f32; 20];
+    for step in &trace.attention {
+        for (j, w) in want.iter_mut().enumerate() {
+            let best = step.iter().map(|a| rows(&a.squeeze(1).unwrap()).iter().map(|h| h[j]).fold(f32::MIN, f32::max)).fold(f32::MIN, f32::max);
+            *w += best / trace.attention.len() as f32;
+        }
+    }
+    for (a, b) in s.iter().zip(want) {
+        assert!((a - b).abs() < 1e-6);
+    }
+    let kept = select(&s, 0.3).unwrap();
+    assert_eq!(kept.len(), 6, "⌈0.3 · 20⌉");
+    assert!(kept.windows(2).all(|w| w[0] < w[1]), "original order");
+    let min_kept = kept.iter().map(|&j| s[j]).fold(f32::MAX, f32::min);
+    for j in (0..20).filter(|j| !kept.contains(j)) {
+        assert!(s[j] <= min_kept, "token {j} dropped but more salient");
+    }
+    let c = compress(&cache, 20, &kept).unwrap();
+    assert_eq!(c.len(), 6 + 5);
+    let mut pos: Vec<u32> = kept.iter().map(|&j| j as u32).collect();
+    pos.extend(20..25);
+    assert_eq!(c.positions(), pos.as_slice(), "salient prefill then the latent trace, positions kept");
+    assert_eq!(select(&s, 1.0).unwrap(), (0..20).collect::<Vec<_>>());
+    assert!(select(&s, 0.0).is_err() && select(&[f32::NAN], 0.5).is_err());
+    assert!(compress(&cache, 20, &[21]).is_err() && saliency(&[], 3).is_err());
 }
