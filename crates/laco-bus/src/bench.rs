@@ -669,14 +669,23 @@ fn io_err(t: Transport, what: impl Into<String>) -> impl FnOnce(io::Error) -> Be
     }
 }
 
-/// Reads exactly `buf.len()` bytes, waking every [`POLL_SOCKET`] to check for Ctrl-C and
-/// the idle timeout (partial reads are kept, unlike `read_exact` with a timeout).
-fn read_full(s: &mut impl Read, buf: &mut [u8], t: Transport, node: &RunNode, what: &str) -> Result<(), BenchError> {
+/// Moves exactly `len` bytes with `step(offset)` (one read or write from `offset` on),
+/// waking every [`POLL_SOCKET`] to check for Ctrl-C and the idle timeout (partial
+/// transfers are kept, unlike `read_exact` with a timeout). `verb` is "reading" or
+/// "writing", for errors.
+fn transfer_full(
+    len: usize,
+    mut step: impl FnMut(usize) -> io::Result<usize>,
+    t: Transport,
+    node: &RunNode,
+    verb: &str,
+    what: &str,
+) -> Result<(), BenchError> {
     let mut off = 0;
     let mut idle = Instant::now();
-    while off < buf.len() {
-        match s.read(&mut buf[off..]) {
-            Ok(0) => return Err(BenchError::Protocol { transport: t, what: format!("connection closed while reading {what}") }),
+    while off < len {
+        match step(off) {
+            Ok(0) => return Err(BenchError::Protocol { transport: t, what: format!("connection closed while {verb} {what}") }),
             Ok(n) => {
                 off += n;
                 idle = Instant::now();
@@ -689,34 +698,21 @@ fn read_full(s: &mut impl Read, buf: &mut [u8], t: Transport, node: &RunNode, wh
                     return Err(BenchError::Timeout { transport: t, what: what.to_string(), secs: IDLE_TIMEOUT.as_secs() });
                 }
             }
-            Err(e) => return Err(io_err(t, format!("reading {what}"))(e)),
+            Err(e) => return Err(io_err(t, format!("{verb} {what}"))(e)),
         }
     }
     Ok(())
 }
 
+/// Reads exactly `buf.len()` bytes (see [`transfer_full`]).
+fn read_full(s: &mut impl Read, buf: &mut [u8], t: Transport, node: &RunNode, what: &str) -> Result<(), BenchError> {
+    let len = buf.len();
+    transfer_full(len, |off| s.read(&mut buf[off..]), t, node, "reading", what)
+}
+
+/// Writes all of `buf` (see [`transfer_full`]).
 fn write_full(s: &mut impl Write, buf: &[u8], t: Transport, node: &RunNode, what: &str) -> Result<(), BenchError> {
-    let mut off = 0;
-    let mut idle = Instant::now();
-    while off < buf.len() {
-        match s.write(&buf[off..]) {
-            Ok(0) => return Err(BenchError::Protocol { transport: t, what: format!("connection closed while writing {what}") }),
-            Ok(n) => {
-                off += n;
-                idle = Instant::now();
-            }
-            Err(e) if matches!(e.kind(), io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut | io::ErrorKind::Interrupted) => {
-                if node.termination_requested() {
-                    return Err(BenchError::Interrupted);
-                }
-                if idle.elapsed() > IDLE_TIMEOUT {
-                    return Err(BenchError::Timeout { transport: t, what: what.to_string(), secs: IDLE_TIMEOUT.as_secs() });
-                }
-            }
-            Err(e) => return Err(io_err(t, format!("writing {what}"))(e)),
-        }
-    }
-    Ok(())
+    transfer_full(buf.len(), |off| s.write(&buf[off..]), t, node, "writing", what)
 }
 
 fn put_u64(buf: &mut [u8], at: usize, v: u64) {
