@@ -8,7 +8,8 @@
 
 use std::sync::Arc;
 
-use laco_model::vla::{Motion, Prompt, Vla};
+use laco_bus::payload::CommMode;
+use laco_model::vla::{Motion, Vla};
 use laco_sim::actors::vehicle::{lookahead, pedals_for, pure_pursuit};
 use laco_sim::actors::{Control, VehicleParams, VehicleState};
 use laco_sim::driver::{Driver, DriverInput};
@@ -17,8 +18,8 @@ use laco_sim::observation::Observation;
 use laco_sim::rules::Idm;
 use laco_sim::sensors::RigSpec;
 
-use crate::features::{self, EgoMemory};
-use crate::text;
+use crate::comm::{CommAgent, CommOptions};
+use crate::features;
 
 /// Checks that `vla` was trained on this crate's features.
 pub fn check_model(vla: &Vla) -> Result<(), String> {
@@ -78,11 +79,10 @@ pub fn pursuit_point(obs: &Observation, ahead: f64, shift: f64) -> Vec2 {
     p + normal * shift
 }
 
-/// A connected vehicle driven by the VLA.
+/// A connected vehicle driven by the VLA, ego only (the `noncollab` path of
+/// [`CommAgent`]: the ego prefix, then the `<act>` step).
 pub struct ModelDriver {
-    vla: Arc<Vla>,
-    rig: RigSpec,
-    memory: EgoMemory,
+    agent: CommAgent,
     /// The last decision (for logs and renders).
     pub last: Motion,
     reason: String,
@@ -90,15 +90,22 @@ pub struct ModelDriver {
 
 impl ModelDriver {
     pub fn new(vla: Arc<Vla>, rig: RigSpec) -> Self {
-        Self { vla, rig, memory: EgoMemory::default(), last: Motion::default(), reason: String::new() }
+        let agent = CommAgent::new(vla, rig, CommMode::Noncollab, CommOptions::default()).expect("noncollab with default options needs no set-up that can fail");
+        Self { agent, last: Motion::default(), reason: String::new() }
     }
 
     /// One decision from an observation (its own sensor frame only).
     pub fn decide(&mut self, obs: &Observation) -> Result<Motion, laco_model::ModelError> {
-        self.memory.update(obs);
-        let frame = features::frame(obs, &self.rig, &self.memory);
-        let inst = self.vla.vocab().encode(text::instruction(obs.command));
-        self.vla.decide(&Prompt { frame: &frame, instruction: &inst, context: &[], visual: &[] }, None)
+        let mut tick = self.agent.prefill(obs)?;
+        self.agent.decide(&mut tick, &[])
+    }
+}
+
+/// The reason string of a decision, as the expert's are shown.
+pub fn reason_of(m: &Motion) -> String {
+    match m.stop_m {
+        Some(d) => format!("stop in {d:.1} m"),
+        None => format!("free at {:.1} m/s", m.v_des),
     }
 }
 
@@ -107,10 +114,7 @@ impl Driver for ModelDriver {
         match self.decide(input.obs) {
             Ok(m) => {
                 self.last = m;
-                self.reason = match m.stop_m {
-                    Some(d) => format!("stop in {d:.1} m"),
-                    None => format!("free at {:.1} m/s", m.v_des),
-                };
+                self.reason = reason_of(&m);
                 control_for(input.obs, &m)
             }
             Err(e) => {

@@ -2,6 +2,7 @@
 //! V2V payloads, fuses what arrived, decides, and publishes its control and its own payload.
 
 pub mod bench;
+pub mod comm;
 pub mod dataset;
 pub mod drive;
 pub mod eval;

@@ -14,12 +14,20 @@ use laco_bus::payload::{CommMode, PayloadHeader};
 use laco_bus::wire::{ControlMsg, MAX_FLIPS, MAX_PERMITS, ObsHeader, PermitHeader, PermitKind, READY_TICK, service};
 use laco_bus::{Run, RunId, SliceChannel, SliceSample, WaitOutcome, Waiter, monotonic_ns};
 use laco_sim::actors::ObjectState;
+use laco_sim::actors::Control;
 use laco_sim::driver::{Driver, DriverInput};
 use laco_sim::expert::{DriverKind, Expert};
 use laco_sim::observation::Observation;
 use laco_sim::session::Session;
 
+use crate::comm::{CommAgent, CommOptions, Received, codec};
 use crate::late_fusion;
+
+/// A checked payload, ready to fuse.
+enum Fused {
+    Objects(Vec<ObjectState>),
+    Model(u32, Received),
+}
 
 /// Errors that stop an agent.
 #[derive(Debug, thiserror::Error)]
@@ -44,19 +52,35 @@ pub struct ReceiveCounts {
 /// How long an agent waits for its simulator before giving up.
 const SIM_SILENCE: Duration = Duration::from_secs(120);
 
-/// The driver the session asks for: the sensor expert or the driving model (from the
-/// session's model folder, or the built-in one).
-fn make_driver(session: &Session) -> Result<Box<dyn Driver>, AgentError> {
+/// Who decides in this agent: a [`Driver`] (the sensor expert, or the model ego only
+/// through [`crate::drive::ModelDriver`]) or, in the model's communication modes, a
+/// [`CommAgent`] that fuses received payloads and produces its own.
+enum Brain {
+    Driver(Box<dyn Driver>),
+    Model(Box<CommAgent>),
+}
+
+fn load_vla(session: &Session) -> Result<std::sync::Arc<laco_model::vla::Vla>, AgentError> {
+    let vla = match &session.model {
+        Some(dir) => laco_model::vla::Vla::load(dir).map_err(|e| AgentError::Setup(format!("model {}: {e}", dir.display())))?,
+        None => laco_model::vla::builtin().map_err(|e| AgentError::Setup(e.to_string()))?,
+    };
+    crate::drive::check_model(&vla).map_err(AgentError::Setup)?;
+    Ok(std::sync::Arc::new(vla))
+}
+
+/// The brain the session asks for.
+fn make_brain(session: &Session, mode: CommMode) -> Result<Brain, AgentError> {
+    let model_mode = matches!(mode, CommMode::Language | CommMode::Visual | CommMode::NaiveKv | CommMode::Laco);
     match session.episode.driver {
-        DriverKind::Sensor => Ok(Box::new(Expert::new(DriverKind::Sensor))),
-        DriverKind::Model => {
-            let vla = match &session.model {
-                Some(dir) => laco_model::vla::Vla::load(dir).map_err(|e| AgentError::Setup(format!("model {}: {e}", dir.display())))?,
-                None => laco_model::vla::builtin().map_err(|e| AgentError::Setup(e.to_string()))?,
-            };
-            crate::drive::check_model(&vla).map_err(AgentError::Setup)?;
-            Ok(Box::new(crate::drive::ModelDriver::new(std::sync::Arc::new(vla), session.episode.rig.clone())))
+        DriverKind::Sensor if model_mode => Err(AgentError::Setup(format!("--comm {mode} exchanges the driving model's payloads; the sensor expert cannot use them"))),
+        DriverKind::Sensor => Ok(Brain::Driver(Box::new(Expert::new(DriverKind::Sensor)))),
+        DriverKind::Model if model_mode => {
+            let opts = CommOptions::from_json(&session.comm_options).map_err(AgentError::Setup)?;
+            let agent = CommAgent::new(load_vla(session)?, session.episode.rig.clone(), mode, opts).map_err(|e| AgentError::Setup(e.to_string()))?;
+            Ok(Brain::Model(Box::new(agent)))
         }
+        DriverKind::Model => Ok(Brain::Driver(Box::new(crate::drive::ModelDriver::new(load_vla(session)?, session.episode.rig.clone())))),
         DriverKind::Privileged => Err(AgentError::Setup("an agent cannot drive privileged: it sees only its own sensor".into())),
     }
 }
@@ -91,7 +115,7 @@ pub fn run_agent(session_path: &Path, run_id: &str, vehicle: u32) -> Result<Rece
     // Every port exists: say so (the simulator starts once everyone has).
     ctrl_pub.publish(ControlMsg { tick: READY_TICK, vehicle, ..ControlMsg::default() }, &[])?;
 
-    let mut driver = make_driver(&session)?;
+    let mut brain = make_brain(&session, mode)?;
     let mut counts = ReceiveCounts::default();
     let mut held: BTreeMap<(u32, u64), SliceSample<PayloadHeader>> = BTreeMap::new();
     let mut seq = 0u64;
@@ -147,6 +171,7 @@ pub fn run_agent(session_path: &Path, run_id: &str, vehicle: u32) -> Result<Rece
 
         // Fuse what the permit delivers.
         let mut shared: Vec<ObjectState> = Vec::new();
+        let mut received: Vec<(u32, Received)> = Vec::new();
         for e in p.entries.iter().take((p.count as usize).min(MAX_PERMITS)) {
             let Some(sample) = held.remove(&(e.sender, e.seq)) else {
                 if e.kind != PermitKind::Discard as u32 {
@@ -172,12 +197,19 @@ pub fn run_agent(session_path: &Path, run_id: &str, vehicle: u32) -> Result<Rece
                 Some(PermitKind::Discard) | None => continue,
             };
             let header = *sample.header();
-            match header.verify(body).map_err(|e| e.to_string()).and_then(|m| {
-                if m == CommMode::Perception { late_fusion::decode(&header, body, map.lanes.len()).map_err(|e| e.to_string()) } else { Err(format!("mode {m} payload in a {mode} run")) }
-            }) {
-                Ok(objects) => {
+            let checked = header.verify(body).map_err(|e| e.to_string()).and_then(|m| match (&brain, m) {
+                (_, m) if m != mode => Err(format!("mode {m} payload in a {mode} run")),
+                (Brain::Driver(_), CommMode::Perception) => late_fusion::decode(&header, body, map.lanes.len()).map(Fused::Objects).map_err(|e| e.to_string()),
+                (Brain::Model(agent), _) => agent.decode(&header, body).map(|r| Fused::Model(e.sender, r)).map_err(|e| e.to_string()),
+                (Brain::Driver(_), m) => Err(format!("mode {m} payloads have no use here")),
+            });
+            match checked {
+                Ok(f) => {
                     counts.accepted += 1;
-                    shared.extend(objects);
+                    match f {
+                        Fused::Objects(objects) => shared.extend(objects),
+                        Fused::Model(s, r) => received.push((s, r)),
+                    }
                 }
                 Err(why) => {
                     counts.rejected_corrupt += 1;
@@ -188,27 +220,75 @@ pub fn run_agent(session_path: &Path, run_id: &str, vehicle: u32) -> Result<Rece
         // Anything held past the channel's expiry will never be permitted.
         held.retain(|_, s| s.header().tick + session.max_held_payloads as u64 >= o.tick);
 
-        let input = DriverInput { obs: &o, map: &map, route: &route, truth: None, shared: &shared };
-        let control = driver.drive(&input);
+        let mut tick = None;
+        let control = match &mut brain {
+            Brain::Driver(driver) => driver.drive(&DriverInput { obs: &o, map: &map, route: &route, truth: None, shared: &shared }),
+            Brain::Model(agent) => match agent.prefill(&o).and_then(|mut t| {
+                let m = agent.decide(&mut t, &received)?;
+                tick = Some(t);
+                Ok(m)
+            }) {
+                Ok(m) => crate::drive::control_for(&o, &m),
+                Err(e) => {
+                    tracing::error!(vehicle, tick = o.tick, "driving model failed, braking: {e}");
+                    Control::STOP
+                }
+            },
+        };
         let decide_ns = t0.elapsed().as_nanos() as u64;
 
         // Our own payload, written straight into shared memory.
         let mut sent = false;
         if let Some(publisher) = &v2v_pub {
             let gen_start = monotonic_ns();
-            let dets = &o.sensor.detections;
-            let len = late_fusion::body_len(dets.len()).min(publisher.max_slice_len());
-            let keep = len / late_fusion::RECORD_BYTES;
-            let mut loan = publisher.loan(late_fusion::body_len(keep))?;
-            late_fusion::encode(&dets[..keep], loan.payload_mut());
-            let mut h = late_fusion::header(vehicle, o.tick, seq, &o.pose, keep);
-            h.generation_ns = monotonic_ns().saturating_sub(gen_start) + decide_ns;
-            h.seal(loan.payload_mut());
-            h.sent_ns = monotonic_ns();
-            *loan.header_mut() = h;
-            loan.send()?;
-            seq += 1;
-            sent = true;
+            match (&brain, tick.as_mut()) {
+                (Brain::Driver(_), _) => {
+                    let dets = &o.sensor.detections;
+                    let len = late_fusion::body_len(dets.len()).min(publisher.max_slice_len());
+                    let keep = len / late_fusion::RECORD_BYTES;
+                    let mut loan = publisher.loan(late_fusion::body_len(keep))?;
+                    late_fusion::encode(&dets[..keep], loan.payload_mut());
+                    let mut h = late_fusion::header(vehicle, o.tick, seq, &o.pose, keep);
+                    h.generation_ns = monotonic_ns().saturating_sub(gen_start) + decide_ns;
+                    h.seal(loan.payload_mut());
+                    h.sent_ns = monotonic_ns();
+                    *loan.header_mut() = h;
+                    loan.send()?;
+                    sent = true;
+                }
+                (Brain::Model(agent), Some(t)) => {
+                    let pose = [o.pose.x, o.pose.y, o.pose.yaw];
+                    let made = agent.outgoing(t).map_err(|e| e.to_string()).and_then(|out| match out {
+                        Some(out) => codec::header_for(&out, mode, agent.options().kv_dtype, vehicle, o.tick, seq, pose).map(|(h, len)| Some((out, h, len))).map_err(|e| e.to_string()),
+                        None => Ok(None),
+                    });
+                    match made {
+                        Ok(Some((_, _, len))) if len > publisher.max_slice_len() => {
+                            tracing::warn!(vehicle, tick = o.tick, "payload of {len} bytes exceeds --max-payload-bytes {}; not sent", publisher.max_slice_len());
+                        }
+                        Ok(Some((out, mut h, len))) => {
+                            let mut loan = publisher.loan(len)?;
+                            match codec::encode(&out, &h, loan.payload_mut()) {
+                                Ok(()) => {
+                                    h.generation_ns = monotonic_ns().saturating_sub(gen_start);
+                                    h.seal(loan.payload_mut());
+                                    h.sent_ns = monotonic_ns();
+                                    *loan.header_mut() = h;
+                                    loan.send()?;
+                                    sent = true;
+                                }
+                                Err(e) => tracing::error!(vehicle, tick = o.tick, "payload not encoded: {e}"),
+                            }
+                        }
+                        Ok(None) => {}
+                        Err(e) => tracing::error!(vehicle, tick = o.tick, "payload not generated: {e}"),
+                    }
+                }
+                (Brain::Model(_), None) => {}
+            }
+            if sent {
+                seq += 1;
+            }
         }
         let msg = ControlMsg {
             tick: o.tick,

@@ -31,6 +31,8 @@ use crate::profile::{Faults, ProcessFaultKind};
 pub struct RunOptions {
     pub episode: EpisodeConfig,
     pub comm: CommMode,
+    /// The mode's options as the agents read them (null: their defaults).
+    pub comm_options: serde_json::Value,
     pub channel: ChannelConfig,
     pub faults: Faults,
     pub map: Option<PathBuf>,
@@ -73,6 +75,8 @@ pub struct RunReport {
     pub run_id: String,
     pub seed: u64,
     pub comm: CommMode,
+    /// The mode's options (null: not a model mode).
+    pub comm_options: serde_json::Value,
     /// Same seed and configuration give byte-identical results (false with a measured latency).
     pub deterministic: bool,
     pub routes: Vec<RouteRun>,
@@ -104,6 +108,7 @@ impl RunReport {
             run_id,
             seed: opts.episode.seed,
             comm: opts.comm,
+            comm_options: opts.comm_options.clone(),
             deterministic: opts.deterministic && opts.channel.is_deterministic(),
             mean: mean_scores(&all),
             per_vehicle,
@@ -240,6 +245,7 @@ pub fn run_route(opts: &RunOptions, entry: &RouteEntry) -> Result<RouteRun, RunE
         route: entry.clone(),
         episode: opts.episode.clone(),
         comm: opts.comm.name().to_string(),
+        comm_options: opts.comm_options.clone(),
         comm_timeout_s: opts.comm_timeout_s,
         max_payload_bytes: opts.max_payload_bytes,
         max_held_payloads: held,

@@ -20,6 +20,10 @@ pub struct Session {
     pub episode: EpisodeConfig,
     /// Communication mode name (the agents interpret it).
     pub comm: String,
+    /// The mode's options (LACO's knobs and ablation switches; the agents interpret them;
+    /// null: the defaults).
+    #[serde(default)]
+    pub comm_options: serde_json::Value,
     /// A vehicle whose agent sends no control for this long (wall clock) ends with a
     /// communication timeout.
     pub comm_timeout_s: f64,

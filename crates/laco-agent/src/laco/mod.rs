@@ -1,5 +1,8 @@
-//! LACO, the paper's method (Sec. 4), inside the agent: ILD latent decoding ([`ild`]) and
-//! CHSA token selection ([`chsa`]); SSKD depth and asymmetric fusion come with issue 5.
+//! LACO, the paper's method (Sec. 4), inside the agent: ILD latent decoding ([`ild`]),
+//! CHSA token selection ([`chsa`]), SSKD depth ([`sskd`]) and the receiver's asymmetric
+//! fusion ([`fusion`]). [`crate::comm`] runs them per tick and puts them on the wire.
 
 pub mod chsa;
+pub mod fusion;
 pub mod ild;
+pub mod sskd;

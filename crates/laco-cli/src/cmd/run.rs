@@ -28,9 +28,13 @@ pub struct RunArgs {
     /// Connected vehicles per route.
     #[arg(long, default_value_t = 2)]
     pub vehicles: usize,
-    /// Communication mode: noncollab, perception (the modes of the model come with it).
+    /// Communication mode: noncollab (ego only), perception (late fusion of detections,
+    /// rule-based expert), language (reasoning text), visual (projected observation
+    /// tokens), naive-kv (full KV cache, every layer), laco (ILD + CHSA + SSKD).
     #[arg(long, default_value = "perception")]
     pub comm: CommMode,
+    #[command(flatten)]
+    pub laco: LacoArgs,
     /// Who drives each vehicle: model (the driving model) or sensor (the rule-based expert
     /// on its own sensor). Default: sensor for --comm perception (late fusion feeds the
     /// expert's object list), model otherwise.
@@ -84,19 +88,69 @@ pub struct RunArgs {
     pub deterministic: bool,
 }
 
+/// LACO's options and the paper's ablation switches (`--comm laco`; `naive-kv` uses
+/// `--latent-steps` and `--kv-dtype`).
+#[derive(clap::Args, Debug, Clone)]
+pub struct LacoArgs {
+    /// ILD latent steps m.
+    #[arg(long, value_name = "M", default_value_t = 10)]
+    pub latent_steps: usize,
+    /// CHSA retention ratio ρ in (0, 1]: the share of prefill tokens sent.
+    #[arg(long, value_name = "R", default_value_t = 0.3)]
+    pub chsa_ratio: f64,
+    /// SSKD depth L_comm: a share of the layers (0.1 or 10%) or a layer count (2).
+    #[arg(long, value_name = "FRACTION|LAYERS", default_value = "10%")]
+    pub sskd_depth: laco_agent::laco::sskd::Depth,
+    /// No latent steps (CHSA then scores the decision query's attention).
+    #[arg(long)]
+    pub no_ild: bool,
+    /// Send every prefill token.
+    #[arg(long)]
+    pub no_chsa: bool,
+    /// Send every layer (and fuse at every layer).
+    #[arg(long)]
+    pub no_sskd: bool,
+    /// Element type of KV and visual payloads: f32 or f16.
+    #[arg(long, value_name = "DTYPE", default_value = "f32")]
+    pub kv_dtype: laco_agent::comm::WireDType,
+}
+
+impl LacoArgs {
+    pub fn options(&self) -> Result<laco_agent::comm::CommOptions> {
+        let o = laco_agent::comm::CommOptions {
+            latent_steps: self.latent_steps,
+            chsa_ratio: self.chsa_ratio,
+            sskd_depth: self.sskd_depth,
+            ild: !self.no_ild,
+            chsa: !self.no_chsa,
+            sskd: !self.no_sskd,
+            kv_dtype: self.kv_dtype,
+            ..laco_agent::comm::CommOptions::default()
+        };
+        o.check().map_err(anyhow::Error::msg)?;
+        Ok(o)
+    }
+}
+
+/// Whether `mode` is one of the driving model's communication modes.
+pub fn is_model_mode(mode: CommMode) -> bool {
+    matches!(mode, CommMode::Language | CommMode::Visual | CommMode::NaiveKv | CommMode::Laco)
+}
+
 fn options(args: &RunArgs) -> Result<(RunOptions, Suite)> {
     if args.vehicles == 0 || args.vehicles > laco_bus::wire::MAX_VEHICLES {
         bail!("--vehicles must be 1 to {}, got {}", laco_bus::wire::MAX_VEHICLES, args.vehicles);
     }
-    if !matches!(args.comm, CommMode::Noncollab | CommMode::Perception) {
-        bail!("--comm {}: this mode is not implemented yet (available: noncollab, perception)", args.comm);
-    }
+    let comm_options = args.laco.options()?;
     let driver = match (args.driver, args.comm) {
         (None, CommMode::Perception) => DriverKind::Sensor,
         (None, _) => DriverKind::Model,
         (Some(DriverKind::Privileged), _) => bail!("--driver privileged: agents see only their own sensor (use sensor or model)"),
         (Some(DriverKind::Model), CommMode::Perception) => {
             bail!("--driver model with --comm perception: shared detections feed the rule-based expert; use --driver sensor")
+        }
+        (Some(DriverKind::Sensor), m) if is_model_mode(m) => {
+            bail!("--driver sensor with --comm {m}: this mode exchanges the driving model's payloads; use --driver model")
         }
         (Some(d), _) => d,
     };
@@ -156,6 +210,7 @@ fn options(args: &RunArgs) -> Result<(RunOptions, Suite)> {
             ..EpisodeConfig::default()
         },
         comm: args.comm,
+        comm_options: if is_model_mode(args.comm) { serde_json::to_value(&comm_options)? } else { serde_json::Value::Null },
         channel,
         faults,
         map: args.map.clone(),

@@ -3,10 +3,15 @@
 //!
 //! # Input sequence
 //! ```text
-//! <bos> <obs> o_1 … o_N <state> s <route> r_1 … r_M [<vis> <agent> k v_1 … v_n]* <inst> words…
-//!       [<ctx> words…] <act>            (driving: the motion head reads <act>'s final hidden state)
-//!                      <desc> words… <eos>   (description: decoded by the LM head)
+//! <bos> <obs> o_1 … o_N <state> s <route> r_1 … r_M <inst> words…      (the ego prefix)
+//!       [<vis> <agent> k v_1 … v_n]* [<ctx> words…] <act>   (driving: the motion head reads <act>'s final hidden state)
+//!                                                    <desc> words… <eos>   (description: decoded by the LM head)
 //! ```
+//! The **ego prefix** depends only on the ego's own observation and instruction; what
+//! collaboration adds (visual blocks, text context) and the tail come after it, so an
+//! agent prefills the prefix once per tick ([`Vla::prefill_prefix`]) and runs only the
+//! suffix per decision or description ("latent prefilling": the observation tokens are
+//! never recomputed after fusion).
 //! `o_i`, `s`, `r_j` are projections of float features ([`Frame`]) by small MLPs (the
 //! "projector" of a VLM); `<vis>` blocks are another vehicle's already projected
 //! observation tokens (visual baseline); `<ctx>` carries text from other vehicles
@@ -186,6 +191,8 @@ pub struct PromptLayout {
     /// Each received visual block's tokens.
     pub visual: Vec<Range<usize>>,
     pub instruction: Range<usize>,
+    /// Length of the ego prefix (everything up to and including the instruction).
+    pub prefix: usize,
     pub context: Range<usize>,
     /// `<act>` or `<desc>`: the last position.
     pub tail: usize,
@@ -424,19 +431,30 @@ impl Vla {
 
     /// The embedded prompt `[T, d]` ending in `tail` (`<act>` or `<desc>`), and its layout.
     pub fn embed_prompt(&self, p: &Prompt, tail: u32) -> Result<(Tensor, PromptLayout)> {
-        self.check_frame(p.frame)?;
-        let f = p.frame;
+        let (obs, state, route) = self.project(p.frame)?;
+        self.assemble(&obs, &state, &route, p, tail)
+    }
+
+    /// The frame's projected observation, state and route tokens.
+    fn project(&self, f: &Frame) -> Result<(Tensor, Tensor, Tensor)> {
+        self.check_frame(f)?;
         let dev = self.lm.device();
         let obs = self.obs_proj.forward(&Tensor::from_vec(f.obs.clone(), (f.n_obs, self.cfg.obs_dim), dev)?)?;
         let state = self.state_proj.forward(&Tensor::from_vec(f.state.clone(), (1, self.cfg.state_dim), dev)?)?;
         let route = self.route_proj.forward(&Tensor::from_vec(f.route.clone(), (f.n_route, self.cfg.route_dim), dev)?)?;
-        self.assemble(&obs, &state, &route, p, tail)
+        Ok((obs, state, route))
     }
 
     /// Puts projected parts and prompt text in sequence order.
     pub(crate) fn assemble(&self, obs: &Tensor, state: &Tensor, route: &Tensor, p: &Prompt, tail: u32) -> Result<(Tensor, PromptLayout)> {
-        let d = self.hidden_size();
         let mut seq = Seq::default();
+        let mut layout = self.assemble_prefix(&mut seq, obs, state, route, p.instruction)?;
+        self.assemble_suffix(&mut seq, &mut layout, p, tail)?;
+        Ok((Tensor::cat(&seq.parts, 0)?, layout))
+    }
+
+    /// The ego prefix: `<bos> <obs> obs… <state> s <route> route… <inst> instruction…`.
+    fn assemble_prefix(&self, seq: &mut Seq, obs: &Tensor, state: &Tensor, route: &Tensor, instruction: &[u32]) -> Result<PromptLayout> {
         let tok = |ids: &[u32]| self.lm.embed_tokens(ids);
         let mut layout = PromptLayout::default();
         seq.push(tok(&[special::BOS, special::OBS])?);
@@ -445,6 +463,16 @@ impl Vla {
         layout.state = seq.push(state.clone()).start;
         seq.push(tok(&[special::ROUTE])?);
         layout.route = seq.push(route.clone());
+        seq.push(tok(&[special::INST])?);
+        layout.instruction = if instruction.is_empty() { seq.len..seq.len } else { seq.push(tok(instruction)?) };
+        layout.prefix = seq.len;
+        Ok(layout)
+    }
+
+    /// What follows the prefix: `[<vis> <agent> k tokens…]* [<ctx> context…] tail`.
+    fn assemble_suffix(&self, seq: &mut Seq, layout: &mut PromptLayout, p: &Prompt, tail: u32) -> Result<()> {
+        let d = self.hidden_size();
+        let tok = |ids: &[u32]| self.lm.embed_tokens(ids);
         for v in p.visual {
             if v.tokens.rank() != 2 || v.tokens.dims()[1] != d || v.tokens.dims()[0] == 0 {
                 return Err(ModelError::Input(format!("visual tokens must be [n > 0, {d}]; got {:?}", v.tokens.dims())));
@@ -452,8 +480,6 @@ impl Vla {
             seq.push(tok(&[special::VIS, special::AGENT, v.agent_word])?);
             layout.visual.push(seq.push(v.tokens.to_dtype(DType::F32)?));
         }
-        seq.push(tok(&[special::INST])?);
-        layout.instruction = if p.instruction.is_empty() { seq.len..seq.len } else { seq.push(tok(p.instruction)?) };
         layout.context = if p.context.is_empty() {
             seq.len..seq.len
         } else {
@@ -462,7 +488,37 @@ impl Vla {
         };
         layout.tail = seq.push(tok(&[tail])?).start;
         layout.len = seq.len;
-        Ok((Tensor::cat(&seq.parts, 0)?, layout))
+        Ok(())
+    }
+
+    /// Prefills the ego prefix of `frame` and `instruction` into a fresh cache: the part of
+    /// every prompt of this tick that collaboration does not change. Returns the cache,
+    /// the projected observation tokens `[n_obs, d]` (the visual baseline's payload) and the
+    /// prefix layout (`layout.prefix` tokens; `tail`/`len` unset).
+    pub fn prefill_prefix(&self, frame: &Frame, instruction: &[u32]) -> Result<(KvCache, Tensor, PromptLayout)> {
+        let (obs, state, route) = self.project(frame)?;
+        let mut seq = Seq::default();
+        let layout = self.assemble_prefix(&mut seq, &obs, &state, &route, instruction)?;
+        let mut cache = self.lm.new_cache();
+        let opts = ForwardOptions { exec: Exec::Fused, ..Default::default() };
+        self.lm.forward_embeds(&Tensor::cat(&seq.parts, 0)?, &mut cache, &opts)?;
+        Ok((cache, obs, layout))
+    }
+
+    /// Runs the suffix of `p` (its visual blocks, context and `tail`) after a prefilled
+    /// prefix: `cache` (the prefix's, extended in place by the suffix) and `prefix` (its
+    /// layout). Returns the suffix's forward output and the full layout; the tail's hidden
+    /// state is the output's last row. `p.frame` and `p.instruction` are not read again.
+    pub fn run_suffix(&self, p: &Prompt, tail: u32, cache: &mut KvCache, prefix: &PromptLayout, opts: &ForwardOptions) -> Result<(ForwardOutput, PromptLayout)> {
+        if cache.len() != prefix.prefix {
+            return Err(ModelError::Input(format!("the cache holds {} tokens, the prefix {}", cache.len(), prefix.prefix)));
+        }
+        let mut seq = Seq { parts: Vec::new(), len: prefix.prefix };
+        let mut layout = prefix.clone();
+        layout.visual.clear();
+        self.assemble_suffix(&mut seq, &mut layout, p, tail)?;
+        let out = self.lm.forward_embeds(&Tensor::cat(&seq.parts, 0)?, cache, opts)?;
+        Ok((out, layout))
     }
 
     /// The motion head on hidden states `[n, d]` → raw outputs `[n, MOTION_OUT]`.
@@ -501,14 +557,30 @@ impl Vla {
         let mut cache = self.lm.new_cache();
         let opts = ForwardOptions { exec: Exec::Fused, ..Default::default() };
         let out = self.lm.forward_embeds(&e, &mut cache, &opts)?;
-        let logits = self.lm.logits(&out.hidden.narrow(0, layout.tail, 1)?)?.squeeze(0)?.to_vec1::<f32>()?;
+        self.decode_description(&out.hidden.narrow(0, layout.tail, 1)?, &mut cache, max_words)
+    }
+
+    /// [`Vla::describe_ids`] after a prefilled ego prefix (see [`Vla::prefill_prefix`]):
+    /// `cache` is extended by `<desc>` and the generated words.
+    pub fn describe_after_prefix(&self, cache: &mut KvCache, prefix: &PromptLayout, frame: &Frame, max_words: usize) -> Result<Vec<u32>> {
+        let opts = ForwardOptions { exec: Exec::Fused, ..Default::default() };
+        let p = Prompt { frame, instruction: &[], context: &[], visual: &[] };
+        let (out, _) = self.run_suffix(&p, special::DESC, cache, prefix, &opts)?;
+        let last = out.hidden.dims()[0] - 1;
+        self.decode_description(&out.hidden.narrow(0, last, 1)?, cache, max_words)
+    }
+
+    /// Greedy words from the `<desc>` hidden state `[1, d]` on, continuing `cache`.
+    fn decode_description(&self, desc_hidden: &Tensor, cache: &mut KvCache, max_words: usize) -> Result<Vec<u32>> {
+        let opts = ForwardOptions { exec: Exec::Fused, ..Default::default() };
+        let logits = self.lm.logits(desc_hidden)?.squeeze(0)?.to_vec1::<f32>()?;
         let first = argmax(&logits);
         if first == special::EOS || max_words == 0 {
             return Ok(Vec::new());
         }
         let mut ids = vec![first];
         if max_words > 1 {
-            ids.extend(self.lm.generate_greedy_cached(&mut cache, &[first], max_words - 1, Some(special::EOS), &opts)?);
+            ids.extend(self.lm.generate_greedy_cached(cache, &[first], max_words - 1, Some(special::EOS), &opts)?);
         }
         if ids.last() == Some(&special::EOS) {
             ids.pop();

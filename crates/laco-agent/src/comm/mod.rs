@@ -1,0 +1,233 @@
+//! The model's communication modes inside one agent, tick by tick (`laco run --comm`):
+//!
+//! 1. [`CommAgent::prefill`]: features of the ego's own observation → the **ego prefix**
+//!    prefilled once ([`Vla::prefill_prefix`]: its KV cache and projected observation
+//!    tokens). Nothing received changes it, so it is never recomputed ("latent prefilling").
+//! 2. [`CommAgent::decide`]: what arrived is fused and only the suffix runs on top of the
+//!    prefix: `<ctx>` text (language), `<vis>` blocks (visual) or foreign KV attended to by
+//!    the `<act>` query (naive KV at every layer, LACO at layers `< L_comm` only, see
+//!    [`crate::laco::fusion`]). With nothing received (or `noncollab`) the decision is the
+//!    ego-only `<act>` step.
+//! 3. [`CommAgent::outgoing`]: what this vehicle sends:
+//!    * `language`: the reasoning text decoded after `<desc>` (objects, scene, intent,
+//!      action), word ids;
+//!    * `visual`: the projected observation tokens of the prefix;
+//!    * `naive-kv`: the whole cache after the ego `<act>` step and m ILD latent steps, every layer;
+//!    * `laco`: ILD (m latent steps through W_a) → CHSA (the top ⌈ρT⌉ prefill tokens by
+//!      the latent queries' attention, `[KV_salient ‖ KV_latent]`) → SSKD (layers
+//!      `0 .. L_comm`). `--no-ild`: no latent steps, CHSA scores the `<act>` query's
+//!      attention instead; `--no-chsa`: every prefill token; `--no-sskd`: every layer.
+//!
+//! [`codec`] puts these on the wire and checks what comes off it.
+
+pub mod codec;
+pub mod options;
+
+use std::sync::Arc;
+
+use laco_bus::payload::CommMode;
+use laco_model::candle_core::Tensor;
+use laco_model::vla::{Frame, Motion, Prompt, PromptLayout, VisualTokens, Vla, special};
+use laco_model::{Exec, ForwardOptions, KvCache, ModelError};
+use laco_sim::observation::Observation;
+use laco_sim::sensors::RigSpec;
+
+use crate::features::{self, EgoMemory};
+use crate::laco::{chsa, fusion, ild, sskd};
+use crate::text;
+pub use codec::{ModelShape, Outgoing, Received};
+pub use options::{CommOptions, WireDType};
+
+type Result<T> = std::result::Result<T, ModelError>;
+
+/// The ego-only `<act>` step after the prefix.
+#[derive(Clone, Debug)]
+struct EgoStep {
+    /// Prefix + `<act>`: the prefill `KV_prefill` of the paper (T tokens).
+    cache: KvCache,
+    /// `<act>`'s final hidden state `[1, d]`.
+    hidden: Tensor,
+    /// `<act>`'s attention per layer `[heads, 1, T]` (when CHSA may need it).
+    attention: Option<Vec<Tensor>>,
+    motion: Motion,
+}
+
+/// One tick's prefilled ego state.
+#[derive(Clone, Debug)]
+pub struct Tick {
+    frame: Frame,
+    prefix_cache: KvCache,
+    prefix: PromptLayout,
+    obs_tokens: Tensor,
+    ego: Option<EgoStep>,
+}
+
+impl Tick {
+    /// Tokens of the ego prefix.
+    pub fn prefix_len(&self) -> usize {
+        self.prefix.prefix
+    }
+}
+
+/// The agent's model, mode and memory.
+pub struct CommAgent {
+    vla: Arc<Vla>,
+    rig: RigSpec,
+    mode: CommMode,
+    opts: CommOptions,
+    realign: Option<ild::Realignment>,
+    shape: ModelShape,
+    l_comm: usize,
+    memory: EgoMemory,
+}
+
+impl CommAgent {
+    /// An agent of `mode` (noncollab or a model mode). W_a is solved here, once.
+    pub fn new(vla: Arc<Vla>, rig: RigSpec, mode: CommMode, opts: CommOptions) -> Result<CommAgent> {
+        opts.check().map_err(ModelError::Input)?;
+        if mode == CommMode::Perception {
+            return Err(ModelError::Input("perception sharing feeds the rule-based expert, not the model".into()));
+        }
+        let realign = if matches!(mode, CommMode::Laco | CommMode::NaiveKv) && opts.steps() > 0 {
+            Some(ild::Realignment::compute(&vla.lm, ild::DEFAULT_RIDGE)?)
+        } else {
+            None
+        };
+        let shape = ModelShape::of(&vla);
+        let l_comm = opts.sskd_depth.layers_of(shape.layers);
+        Ok(CommAgent { vla, rig, mode, opts, realign, shape, l_comm, memory: EgoMemory::default() })
+    }
+
+    pub fn mode(&self) -> CommMode {
+        self.mode
+    }
+
+    pub fn options(&self) -> &CommOptions {
+        &self.opts
+    }
+
+    pub fn shape(&self) -> &ModelShape {
+        &self.shape
+    }
+
+    /// `L_comm`: the layers LACO sends and fuses.
+    pub fn l_comm(&self) -> usize {
+        self.l_comm
+    }
+
+    pub fn vla(&self) -> &Vla {
+        &self.vla
+    }
+
+    /// Step 1: the ego prefix of `obs` (updates the ego's memory; call once per tick).
+    pub fn prefill(&mut self, obs: &Observation) -> Result<Tick> {
+        self.memory.update(obs);
+        let frame = features::frame(obs, &self.rig, &self.memory);
+        let inst = self.vla.vocab().encode(text::instruction(obs.command));
+        let (prefix_cache, obs_tokens, prefix) = self.vla.prefill_prefix(&frame, &inst)?;
+        Ok(Tick { frame, prefix_cache, prefix, obs_tokens, ego: None })
+    }
+
+    fn ego_step(&self, tick: &mut Tick) -> Result<EgoStep> {
+        if let Some(e) = &tick.ego {
+            return Ok(e.clone());
+        }
+        let mut cache = tick.prefix_cache.clone();
+        let capture = self.mode == CommMode::Laco && self.opts.chsa && self.opts.steps() == 0;
+        let opts = ForwardOptions { exec: Exec::Fused, capture_attention: capture, ..Default::default() };
+        let p = Prompt { frame: &tick.frame, instruction: &[], context: &[], visual: &[] };
+        let (out, _) = self.vla.run_suffix(&p, special::ACT, &mut cache, &tick.prefix, &opts)?;
+        let hidden = out.hidden.narrow(0, out.hidden.dims()[0] - 1, 1)?;
+        let motion = self.vla.motion_at(&hidden, 0)?;
+        let step = EgoStep { cache, hidden, attention: out.attention.map(|a| a.per_layer), motion };
+        tick.ego = Some(step.clone());
+        Ok(step)
+    }
+
+    /// Step 2: the decision, fusing `received` (sender, payload) in that order.
+    pub fn decide(&self, tick: &mut Tick, received: &[(u32, Received)]) -> Result<Motion> {
+        if received.is_empty() || self.mode == CommMode::Noncollab {
+            return Ok(self.ego_step(tick)?.motion);
+        }
+        let vocab = self.vla.vocab();
+        let agent_word = |s: u32| vocab.id(&s.to_string()).unwrap_or(special::UNK);
+        let mut context = Vec::new();
+        let mut visual = Vec::new();
+        let mut caches = Vec::new();
+        for (s, r) in received {
+            match (self.mode, r) {
+                (CommMode::Language, Received::Text(ids)) => {
+                    context.extend([special::AGENT, agent_word(*s), vocab.id(":").unwrap_or(special::UNK)]);
+                    context.extend(ids);
+                }
+                (CommMode::Visual, Received::Visual(t)) => visual.push(VisualTokens { agent_word: agent_word(*s), tokens: t.clone() }),
+                (CommMode::NaiveKv | CommMode::Laco, Received::Kv(c)) => caches.push(c.clone()),
+                (m, _) => return Err(ModelError::Input(format!("vehicle {s}'s payload does not belong to a {m} run"))),
+            }
+        }
+        let foreign = match self.mode {
+            CommMode::Laco => Some(fusion::fuse(&self.vla.lm, &caches, self.opts.sskd.then_some(self.l_comm), tick.prefix.prefix as u32)?),
+            CommMode::NaiveKv => Some(fusion::fuse(&self.vla.lm, &caches, None, tick.prefix.prefix as u32)?),
+            _ => None,
+        };
+        let mut cache = tick.prefix_cache.clone();
+        let opts = ForwardOptions { exec: Exec::Fused, foreign: foreign.as_ref(), ..Default::default() };
+        let p = Prompt { frame: &tick.frame, instruction: &[], context: &context, visual: &visual };
+        let (out, _) = self.vla.run_suffix(&p, special::ACT, &mut cache, &tick.prefix, &opts)?;
+        self.vla.motion_at(&out.hidden, out.hidden.dims()[0] - 1)
+    }
+
+    /// The ego-only decision of this tick (what `noncollab` would do).
+    pub fn ego_decision(&self, tick: &mut Tick) -> Result<Motion> {
+        Ok(self.ego_step(tick)?.motion)
+    }
+
+    /// Step 3: what this vehicle sends this tick (`None` for noncollab).
+    pub fn outgoing(&self, tick: &mut Tick) -> Result<Option<Outgoing>> {
+        match self.mode {
+            CommMode::Noncollab | CommMode::Perception => Ok(None),
+            CommMode::Visual => Ok(Some(Outgoing::Visual(tick.obs_tokens.clone()))),
+            CommMode::Language => {
+                let mut cache = tick.prefix_cache.clone();
+                let ids = self.vla.describe_after_prefix(&mut cache, &tick.prefix, &tick.frame, self.opts.max_words)?;
+                Ok(Some(Outgoing::Text(ids)))
+            }
+            CommMode::NaiveKv => {
+                let ego = self.ego_step(tick)?;
+                let mut cache = ego.cache;
+                if let Some(r) = &self.realign {
+                    ild::latent_steps(&self.vla.lm, r, &mut cache, &ego.hidden, self.opts.steps(), false)?;
+                }
+                Ok(Some(Outgoing::Kv(cache)))
+            }
+            CommMode::Laco => {
+                let ego = self.ego_step(tick)?;
+                let t = ego.cache.len();
+                let mut cache = ego.cache;
+                let m = self.opts.steps();
+                let trace = match &self.realign {
+                    Some(r) if m > 0 => Some(ild::latent_steps(&self.vla.lm, r, &mut cache, &ego.hidden, m, self.opts.chsa)?),
+                    _ => None,
+                };
+                let kept: Vec<usize> = if self.opts.chsa {
+                    let saliency = match (&trace, &ego.attention) {
+                        (Some(tr), _) => chsa::saliency(&tr.attention, t)?,
+                        (None, Some(a)) => chsa::saliency(std::slice::from_ref(a), t)?,
+                        (None, None) => return Err(ModelError::Input("CHSA without latent steps needs the <act> step's attention".into())),
+                    };
+                    chsa::select(&saliency, self.opts.chsa_ratio)?
+                } else {
+                    (0..t).collect()
+                };
+                let p = chsa::compress(&cache, t, &kept)?;
+                let p = if self.opts.sskd { sskd::distill(&p, self.l_comm)? } else { p };
+                Ok(Some(Outgoing::Kv(p)))
+            }
+        }
+    }
+
+    /// Checks and decodes a received body against this agent's model (see [`codec`]).
+    pub fn decode(&self, header: &laco_bus::payload::PayloadHeader, body: &[u8]) -> std::result::Result<Received, laco_bus::payload::PayloadError> {
+        codec::decode(header, body, self.mode, &self.shape, self.vla.lm.device())
+    }
+}
