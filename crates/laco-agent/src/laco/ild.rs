@@ -50,6 +50,15 @@ fn matrix(t: &Tensor, what: &str) -> Result<DMatrix<f64>> {
     Ok(DMatrix::from_row_iterator(rows, cols, v.into_iter().map(f64::from)))
 }
 
+/// `argmin_W ‖W_out W − W_in‖² + λ‖W‖² = (W_outᵀW_out + λI)⁻¹ W_outᵀ W_in` (rows are
+/// vocabulary entries), by a Cholesky solve; `None` if the system is not positive definite.
+pub fn ridge_map(w_out: &DMatrix<f64>, w_in: &DMatrix<f64>, ridge: f64) -> Option<DMatrix<f64>> {
+    let d = w_out.ncols();
+    let gram = w_out.transpose() * w_out + DMatrix::<f64>::identity(d, d) * ridge;
+    let rhs = w_out.transpose() * w_in;
+    Some(gram.cholesky()?.solve(&rhs))
+}
+
 impl Realignment {
     /// Solves `W_a` for `model` with ridge term `ridge` (> 0; [`DEFAULT_RIDGE`] as in
     /// LatentMAS).
@@ -63,10 +72,7 @@ impl Realignment {
             return Err(ModelError::Input(format!("LM head {:?} and input embeddings {:?} differ in shape", w_out.shape(), w_in.shape())));
         }
         let d = w_in.ncols();
-        let gram = w_out.transpose() * &w_out + DMatrix::<f64>::identity(d, d) * ridge;
-        let rhs = w_out.transpose() * &w_in;
-        let chol = gram.cholesky().ok_or_else(|| ModelError::Input("W_outᵀ W_out + λI is not positive definite".into()))?;
-        let w_a = chol.solve(&rhs);
+        let w_a = ridge_map(&w_out, &w_in, ridge).ok_or_else(|| ModelError::Input("W_outᵀ W_out + λI is not positive definite".into()))?;
         let target_norm = (0..w_in.nrows()).map(|r| w_in.row(r).norm()).sum::<f64>() / w_in.nrows().max(1) as f64;
         let data: Vec<f32> = (0..d).flat_map(|r| (0..d).map(move |c| (r, c))).map(|(r, c)| w_a[(r, c)] as f32).collect();
         let w_a = Tensor::from_vec(data, (d, d), model.device())?;
