@@ -411,6 +411,19 @@ pub struct ChannelStats {
     pub max_payload_bytes: u64,
     pub mean_latency_ms: f64,
     pub p95_latency_ms: f64,
+    /// Every delivered message's latency and every sent payload's size (for pooling
+    /// over routes; not in the results).
+    #[serde(skip)]
+    pub latencies_ms: Vec<f64>,
+    #[serde(skip)]
+    pub payload_sizes: Vec<u64>,
+}
+
+/// The 95th percentile (nearest rank) of `v`; 0 when empty.
+pub fn p95(v: &[f64]) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    if s.is_empty() { 0.0 } else { s[((s.len() as f64 * 0.95).ceil() as usize).clamp(1, s.len()) - 1] }
 }
 
 /// Accumulates [`ChannelStats`].
@@ -450,9 +463,7 @@ impl StatsBuilder {
 
     pub fn finish(&self) -> ChannelStats {
         let mean = |v: &[f64]| if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 };
-        let mut lat = self.latencies_ms.clone();
-        lat.sort_by(f64::total_cmp);
-        let p95 = if lat.is_empty() { 0.0 } else { lat[((lat.len() as f64 * 0.95).ceil() as usize).clamp(1, lat.len()) - 1] };
+        let p95 = p95(&self.latencies_ms);
         ChannelStats {
             sent: self.sent,
             delivered: self.delivered,
@@ -471,6 +482,8 @@ impl StatsBuilder {
             max_payload_bytes: self.payload_bytes.iter().copied().max().unwrap_or(0),
             mean_latency_ms: mean(&self.latencies_ms),
             p95_latency_ms: p95,
+            latencies_ms: self.latencies_ms.clone(),
+            payload_sizes: self.payload_bytes.clone(),
         }
     }
 }

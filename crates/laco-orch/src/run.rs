@@ -81,7 +81,22 @@ pub struct RunReport {
     pub deterministic: bool,
     pub routes: Vec<RouteRun>,
     pub mean: MeanScore,
-    pub per_vehicle: Vec<VehicleMean>,
+    pub per_vehicle: Vec<VehicleSummary>,
+}
+
+/// One vehicle over the whole run: its mean scores and its V2V traffic.
+#[derive(Clone, Debug, Serialize)]
+pub struct VehicleSummary {
+    #[serde(flatten)]
+    pub score: VehicleMean,
+    /// Payloads it sent and their mean size, bytes.
+    pub sent: u64,
+    pub mean_payload_bytes: f64,
+    /// Payloads delivered to it, and their communication latency (generation at the
+    /// sender plus the channel's delay), mean and 95th percentile, ms.
+    pub delivered: u64,
+    pub mean_latency_ms: f64,
+    pub p95_latency_ms: f64,
 }
 
 impl RunReport {
@@ -101,7 +116,18 @@ impl RunReport {
             .map(|id| {
                 let s: Vec<RouteScore> = routes.iter().flat_map(|r| r.vehicles.iter().filter(|v| v.result.id == id).map(score)).collect();
                 let m = mean_scores(&s);
-                VehicleMean { id, ds: m.ds, rc: m.rc, is: m.is }
+                let runs: Vec<&VehicleRun> = routes.iter().flat_map(|r| r.vehicles.iter().filter(|v| v.result.id == id)).collect();
+                let lat: Vec<f64> = runs.iter().flat_map(|v| v.comm.latencies_ms.iter().copied()).collect();
+                let sizes: Vec<u64> = runs.iter().flat_map(|v| v.comm.payload_sizes.iter().copied()).collect();
+                let mean = |n: f64, d: usize| if d == 0 { 0.0 } else { n / d as f64 };
+                VehicleSummary {
+                    score: VehicleMean { id, ds: m.ds, rc: m.rc, is: m.is },
+                    sent: sizes.len() as u64,
+                    mean_payload_bytes: mean(sizes.iter().sum::<u64>() as f64, sizes.len()),
+                    delivered: lat.len() as u64,
+                    mean_latency_ms: mean(lat.iter().sum(), lat.len()),
+                    p95_latency_ms: crate::channel::p95(&lat),
+                }
             })
             .collect();
         Self {

@@ -275,7 +275,12 @@ fn table(r: &RunReport) -> String {
     }
     let _ = writeln!(o, "mean: DS {:.2}  RC {:.2}  IS {:.3}", r.mean.ds, r.mean.rc, r.mean.is);
     for v in &r.per_vehicle {
-        let _ = writeln!(o, "  V{}: DS {:.2}  RC {:.2}  IS {:.3}", v.id, v.ds, v.rc, v.is);
+        let s = &v.score;
+        let _ = write!(o, "  V{}: DS {:.2}  RC {:.2}  IS {:.3}", s.id, s.ds, s.rc, s.is);
+        if v.sent > 0 || v.delivered > 0 {
+            let _ = write!(o, "  sent {} × {:.1} KB  received {}, latency {:.2} ms (p95 {:.2})", v.sent, v.mean_payload_bytes / 1e3, v.delivered, v.mean_latency_ms, v.p95_latency_ms);
+        }
+        let _ = writeln!(o);
     }
     o
 }
