@@ -104,3 +104,25 @@ fn bad_communication_options_are_named_before_anything_starts() {
         assert!(err.contains(needle), "{args:?}: `{needle}` not in: {err}");
     }
 }
+
+#[test]
+fn bench_comm_times_every_mode() {
+    let out = laco().args(["bench", "comm", "--iters", "3", "--json"]).output().expect("laco runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let modes = v["modes"].as_array().unwrap();
+    let names: Vec<&str> = modes.iter().map(|m| m["mode"].as_str().unwrap()).collect();
+    assert_eq!(names, ["noncollab", "language", "visual", "naive-kv", "laco"]);
+    for m in modes {
+        for k in ["comm_ms", "decision_ms", "tick_ms", "payload_bytes"] {
+            let (p50, p95) = (m[k]["p50"].as_f64().unwrap(), m[k]["p95"].as_f64().unwrap());
+            assert!(p50.is_finite() && p50 >= 0.0 && p95 >= p50, "{}: {k} {p50} {p95}", m["mode"]);
+        }
+        let sends = m["mode"] != "noncollab";
+        assert_eq!(m["payload_bytes"]["p50"].as_f64().unwrap() > 0.0, sends, "{}", m["mode"]);
+        assert!(m["decision_ms"]["p50"].as_f64().unwrap() > 0.0);
+    }
+    assert!(v["language_over_laco"].as_f64().unwrap() > 0.0);
+    let out = laco().args(["bench", "comm", "--iters", "0"]).output().unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--iters"));
+}

@@ -18,7 +18,7 @@
 //! and kept as an f32 tensor by the caller (one [`Realignment`] per loaded model).
 
 use laco_model::candle_core::{DType, Tensor};
-use laco_model::{ForwardOptions, KvCache, Model, ModelError};
+use laco_model::{Exec, ForwardOptions, KvCache, Model, ModelError};
 use nalgebra::DMatrix;
 
 /// The ridge term λ of LatentMAS.
@@ -117,7 +117,7 @@ pub fn latent_steps(model: &Model, realign: &Realignment, cache: &mut KvCache, l
     let mut current = last.clone();
     let mut hidden = Vec::with_capacity(m);
     let mut attention = Vec::new();
-    let opts = ForwardOptions { capture_attention, ..ForwardOptions::default() };
+    let opts = ForwardOptions { capture_attention, exec: Exec::Fused, ..ForwardOptions::default() };
     for _ in 0..m {
         let e = realign.align(&current)?.to_dtype(model.dtype())?;
         let out = model.forward_embeds(&e, cache, &opts)?;

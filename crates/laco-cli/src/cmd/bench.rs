@@ -13,6 +13,9 @@ pub enum BenchCommand {
     Throughput(ThroughputArgs),
     /// The driving model per call: features, prefill, one decision, one decoding step (p50/p90).
     Model(ModelBenchArgs),
+    /// Every communication mode per decision: communication latency, the receiver's
+    /// decision with the payload fused, per-tick cost and payload size (p50/p95).
+    Comm(CommBenchArgs),
     /// The peer process of `bench throughput` (started by it, not by hand).
     #[command(hide = true)]
     ThroughputPeer(ThroughputPeerArgs),
@@ -84,8 +87,66 @@ pub struct ModelBenchArgs {
     pub json: bool,
 }
 
+#[derive(clap::Args, Debug)]
+pub struct CommBenchArgs {
+    /// The driving model's folder (default: the built-in model).
+    #[arg(long, value_name = "DIR")]
+    pub model: Option<std::path::PathBuf>,
+    /// Calls timed per mode (over both vehicles' observations of the quick suite's first
+    /// route, seed 0, every 5th tick).
+    #[arg(long, default_value_t = 100)]
+    pub iters: usize,
+    #[command(flatten)]
+    pub laco: super::run::LacoArgs,
+    /// Print the numbers as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
 pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
     match cmd {
+        BenchCommand::Comm(a) => {
+            if a.iters == 0 {
+                bail!("--iters must be at least 1");
+            }
+            let opts = a.laco.options()?;
+            let vla = std::sync::Arc::new(super::sim::load_vla(a.model.as_deref())?);
+            let map = super::sim::load_map(None)?;
+            let suite = laco_sim::suite::Suite::load("quick", &map)?;
+            let cfg = laco_agent::dataset::CollectConfig { every: 5, ..Default::default() };
+            let scenes = laco_agent::eval::scenes(map, &suite.routes[0], 0, &cfg)?;
+            let mut pairs = Vec::new();
+            for w in scenes.windows(2) {
+                if w[0].obs.tick == w[1].obs.tick && w[0].vehicle == 0 && w[1].vehicle == 1 {
+                    pairs.push((w[0].obs.clone(), w[1].obs.clone()));
+                }
+            }
+            let r = laco_agent::bench::bench_comm(&vla, &pairs, &cfg.rig, a.iters, &opts)?;
+            let text = if a.json {
+                serde_json::to_string_pretty(&r)? + "\n"
+            } else {
+                use std::fmt::Write;
+                let mut o = format!("communication modes, shipped model, {} calls each (p50 / p95)\n", r.calls);
+                let _ = writeln!(o, "{:<10} {:>19} {:>19} {:>19} {:>10}", "mode", "comm latency ms", "decision ms", "tick ms", "payload KB");
+                for m in &r.modes {
+                    let _ = writeln!(
+                        o,
+                        "{:<10} {:>8.2} / {:>8.2} {:>8.2} / {:>8.2} {:>8.2} / {:>8.2} {:>10.2}",
+                        m.mode.name(),
+                        m.comm_ms.p50,
+                        m.comm_ms.p95,
+                        m.decision_ms.p50,
+                        m.decision_ms.p95,
+                        m.tick_ms.p50,
+                        m.tick_ms.p95,
+                        m.payload_bytes.p50 / 1e3
+                    );
+                }
+                let _ = writeln!(o, "language / laco communication latency (p50): {:.1}x", r.language_over_laco);
+                o
+            };
+            super::sim::emit(&text)
+        }
         BenchCommand::Model(a) => {
             if a.iters == 0 {
                 bail!("--iters must be at least 1");
