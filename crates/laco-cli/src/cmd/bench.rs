@@ -16,6 +16,8 @@ pub enum BenchCommand {
     /// Every communication mode per decision: communication latency, the receiver's
     /// decision with the payload fused, per-tick cost and payload size (p50/p95).
     Comm(CommBenchArgs),
+    /// The paper's experiments as sweeps of `laco run` over seeds (JSON, Markdown, PNG).
+    Suite(super::suite::SuiteArgs),
     /// The peer process of `bench throughput` (started by it, not by hand).
     #[command(hide = true)]
     ThroughputPeer(ThroughputPeerArgs),
@@ -105,6 +107,7 @@ pub struct CommBenchArgs {
 
 pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
     match cmd {
+        BenchCommand::Suite(a) => super::suite::run(a),
         BenchCommand::Comm(a) => {
             if a.iters == 0 {
                 bail!("--iters must be at least 1");

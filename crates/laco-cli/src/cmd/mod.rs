@@ -5,4 +5,5 @@ pub mod model;
 pub mod run;
 pub mod score;
 pub mod sim;
+pub mod suite;
 pub mod train;

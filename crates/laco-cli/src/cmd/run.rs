@@ -137,7 +137,7 @@ pub fn is_model_mode(mode: CommMode) -> bool {
     matches!(mode, CommMode::Language | CommMode::Visual | CommMode::NaiveKv | CommMode::Laco)
 }
 
-fn options(args: &RunArgs) -> Result<(RunOptions, Suite)> {
+pub(crate) fn options(args: &RunArgs) -> Result<(RunOptions, Suite)> {
     if args.vehicles == 0 || args.vehicles > laco_bus::wire::MAX_VEHICLES {
         bail!("--vehicles must be 1 to {}, got {}", laco_bus::wire::MAX_VEHICLES, args.vehicles);
     }

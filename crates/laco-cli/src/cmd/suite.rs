@@ -1,0 +1,478 @@
+//! `laco bench suite --experiment NAME`: the paper's experiments as sweeps of `laco run`
+//! configurations over several seeds.
+//!
+//! Every configuration is a `laco run` command line (recorded with its results, so each row
+//! can be rerun by hand). Runs go in parallel up to `--jobs` (default: the core count); each
+//! finished run is saved under `OUT/runs/`, so an interrupted sweep resumes where it
+//! stopped. The experiment's output is `OUT/<experiment>.json` (every run and the means with
+//! standard deviations over seeds), `OUT/<experiment>.md` (a Markdown table) and, for the
+//! figure-like experiments, `OUT/<experiment>.png` (DS against the swept value).
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use anyhow::{Context, Result, bail};
+use clap::Parser;
+use laco_orch::run::{RunReport, run_route};
+use serde::{Deserialize, Serialize};
+
+use super::run::RunArgs;
+use super::sim::Progress;
+
+/// The experiments (the paper's tables and figures, and what it does not show).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Experiment {
+    /// Table 1: every paradigm (and late fusion as a non-VLA reference).
+    Main,
+    /// Table 2: ILD / CHSA / SSKD switched off and on.
+    Ablation,
+    /// Table 3: SSKD depth 5 / 10 / 30 / 50 / 100 %.
+    Depth,
+    /// Table 4: CHSA retention 10 / 20 / 30 / 50 / 100 %.
+    Ratio,
+    /// Fig. 6: latent steps m = 0, 1, 5, 10, 20, 40.
+    LatentSteps,
+    /// DS of each mode against drop rate, latency and bandwidth.
+    Channel,
+    /// 2, 4 and 8 vehicles (2 and 4 on the smoke suite).
+    Scale,
+}
+
+impl Experiment {
+    pub fn name(self) -> &'static str {
+        match self {
+            Experiment::Main => "main",
+            Experiment::Ablation => "ablation",
+            Experiment::Depth => "depth",
+            Experiment::Ratio => "ratio",
+            Experiment::LatentSteps => "latent-steps",
+            Experiment::Channel => "channel",
+            Experiment::Scale => "scale",
+        }
+    }
+}
+
+#[derive(clap::Args, Debug)]
+pub struct SuiteArgs {
+    #[arg(long, value_enum)]
+    pub experiment: Experiment,
+    /// Route suite: smoke (one route; the sweeps' end points only), quick or full.
+    #[arg(long, default_value = "quick")]
+    pub suite: String,
+    /// Seeds per configuration (0, 1, …).
+    #[arg(long, default_value_t = 3)]
+    pub seeds: u64,
+    /// Output folder (finished runs in it are not repeated).
+    #[arg(long, value_name = "DIR", default_value = "bench-suite")]
+    pub out: PathBuf,
+    /// Runs in parallel (default: the core count).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// Print the experiment's JSON instead of the table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// One configuration: a row of the table, or a point of a curve.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Config {
+    /// The row's name (for curves: the series).
+    pub label: String,
+    /// The swept value, for curves.
+    pub x: Option<f64>,
+    /// `laco run` arguments (suite and seed are added per run).
+    pub args: Vec<String>,
+}
+
+fn cfg(label: &str, x: Option<f64>, args: &[&str]) -> Config {
+    Config { label: label.to_string(), x, args: args.iter().map(|s| s.to_string()).collect() }
+}
+
+/// The configurations of `exp`; `smoke` keeps the sweeps' end points only.
+pub fn configs(exp: Experiment, smoke: bool) -> Vec<Config> {
+    let modes = ["noncollab", "language", "visual", "naive-kv", "laco"];
+    match exp {
+        Experiment::Main => {
+            let mut v: Vec<Config> = modes.iter().map(|m| cfg(m, None, &["--comm", m])).collect();
+            v.push(cfg("late fusion (sensor expert)", None, &["--comm", "perception"]));
+            v
+        }
+        Experiment::Ablation => vec![
+            cfg("none (ILD x, CHSA x, SSKD x)", None, &["--comm", "laco", "--no-ild", "--no-chsa", "--no-sskd"]),
+            cfg("SSKD only (ILD x, CHSA x)", None, &["--comm", "laco", "--no-ild", "--no-chsa"]),
+            cfg("ILD + CHSA (SSKD x)", None, &["--comm", "laco", "--no-sskd"]),
+            cfg("ILD + SSKD (CHSA x, full)", None, &["--comm", "laco", "--no-chsa"]),
+            cfg("LACO (ILD + CHSA + SSKD)", None, &["--comm", "laco"]),
+        ],
+        Experiment::Depth => {
+            let d: &[(&str, f64)] = if smoke { &[("5%", 5.0), ("100%", 100.0)] } else { &[("5%", 5.0), ("10%", 10.0), ("30%", 30.0), ("50%", 50.0), ("100%", 100.0)] };
+            d.iter().map(|(s, x)| cfg("laco", Some(*x), &["--comm", "laco", "--sskd-depth", s])).collect()
+        }
+        Experiment::Ratio => {
+            let r: &[(&str, f64)] = if smoke { &[("0.1", 10.0), ("1.0", 100.0)] } else { &[("0.1", 10.0), ("0.2", 20.0), ("0.3", 30.0), ("0.5", 50.0), ("1.0", 100.0)] };
+            r.iter().map(|(s, x)| cfg("laco", Some(*x), &["--comm", "laco", "--chsa-ratio", s])).collect()
+        }
+        Experiment::LatentSteps => {
+            let m: &[&str] = if smoke { &["0", "10"] } else { &["0", "1", "5", "10", "20", "40"] };
+            m.iter().map(|s| cfg("laco", s.parse().ok(), &["--comm", "laco", "--latent-steps", s])).collect()
+        }
+        Experiment::Channel => {
+            let drops: &[&str] = if smoke { &["0.9"] } else { &["0", "0.3", "0.6", "0.9"] };
+            let lats: &[&str] = if smoke { &["1000"] } else { &["100", "300", "1000"] };
+            let bws: &[&str] = if smoke { &["1"] } else { &["1", "10", "100"] };
+            let mut v = Vec::new();
+            for m in &modes[1..] {
+                for d in drops {
+                    v.push(cfg(&format!("{m} / drop"), d.parse().ok(), &["--comm", m, "--drop", d]));
+                }
+                for l in lats {
+                    v.push(cfg(&format!("{m} / latency ms"), l.parse().ok(), &["--comm", m, "--latency", &format!("fixed:{l}")]));
+                }
+                if !smoke {
+                    v.push(cfg(&format!("{m} / latency measured"), None, &["--comm", m, "--latency", "measured"]));
+                }
+                for b in bws {
+                    v.push(cfg(&format!("{m} / bandwidth Mbit/s"), b.parse().ok(), &["--comm", m, "--bandwidth-mbps", b]));
+                }
+            }
+            v
+        }
+        Experiment::Scale => {
+            // 16 do not fit on the suites' start roads (the planner says so).
+            let ns: &[&str] = if smoke { &["2", "4"] } else { &["2", "4", "8"] };
+            let mut v = Vec::new();
+            for m in ["noncollab", "laco"] {
+                for n in ns {
+                    v.push(cfg(m, n.parse().ok(), &["--comm", m, "--vehicles", n]));
+                }
+            }
+            v
+        }
+    }
+}
+
+/// What one run of one configuration with one seed gave.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RunSummary {
+    pub label: String,
+    pub x: Option<f64>,
+    pub seed: u64,
+    /// The whole `laco run` command line.
+    pub command: String,
+    pub ds: f64,
+    pub rc: f64,
+    pub vehicles: Vec<VehicleLine>,
+    pub wall_s: f64,
+    pub ticks: u64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct VehicleLine {
+    pub id: u32,
+    pub ds: f64,
+    pub rc: f64,
+    pub mean_latency_ms: f64,
+    pub mean_payload_bytes: f64,
+    pub sent: u64,
+}
+
+/// Mean and sample standard deviation.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize)]
+pub struct Stat {
+    pub mean: f64,
+    pub std: f64,
+}
+
+fn stat(v: &[f64]) -> Stat {
+    if v.is_empty() {
+        return Stat::default();
+    }
+    let n = v.len() as f64;
+    let mean = v.iter().sum::<f64>() / n;
+    let var = if v.len() > 1 { v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0) } else { 0.0 };
+    Stat { mean, std: var.sqrt() }
+}
+
+/// One configuration over its seeds.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Row {
+    pub label: String,
+    pub x: Option<f64>,
+    pub command: String,
+    pub seeds: usize,
+    pub ds: Stat,
+    pub rc: Stat,
+    /// Per vehicle id: DS and RC over seeds.
+    pub vehicle_ds: Vec<Stat>,
+    pub vehicle_rc: Vec<Stat>,
+    /// Communication latency (ms) and payload size (KB), means over vehicles then seeds.
+    pub latency_ms: Stat,
+    pub payload_kb: Stat,
+    /// Payload traffic per tick, all vehicles together, KB.
+    pub traffic_kb_per_tick: Stat,
+    /// Wall time per simulated tick, ms (the whole lock-step: simulator and agents).
+    pub wall_ms_per_tick: Stat,
+}
+
+/// An experiment's output.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct ExperimentReport {
+    pub experiment: Experiment,
+    pub suite: String,
+    pub seeds: u64,
+    pub rows: Vec<Row>,
+    pub runs: Vec<RunSummary>,
+}
+
+#[derive(clap::Parser)]
+#[command(name = "laco-run", no_binary_name = false)]
+struct RunLine {
+    #[command(flatten)]
+    run: RunArgs,
+}
+
+fn command_line(c: &Config, suite: &str, seed: u64) -> Vec<String> {
+    let mut a = vec!["--suite".to_string(), suite.to_string(), "--seed".to_string(), seed.to_string()];
+    a.extend(c.args.iter().cloned());
+    a
+}
+
+/// Runs one configuration with one seed through the multi-process runtime.
+fn run_one(c: &Config, suite: &str, seed: u64) -> Result<RunSummary> {
+    let args = command_line(c, suite, seed);
+    let line = RunLine::try_parse_from(std::iter::once("laco-run".to_string()).chain(args.iter().cloned())).map_err(|e| anyhow::anyhow!("configuration `{}`: {e}", c.label))?;
+    let (opts, suite_def) = super::run::options(&line.run)?;
+    let mut routes = Vec::new();
+    for r in &suite_def.routes {
+        routes.push(run_route(&opts, r).with_context(|| format!("`{}`, seed {seed}, route `{}`", c.label, r.name))?);
+    }
+    let run_id = routes.first().map(|r| r.run_id.clone()).unwrap_or_default();
+    let report = RunReport::new(run_id, &opts, routes);
+    Ok(RunSummary {
+        label: c.label.clone(),
+        x: c.x,
+        seed,
+        command: format!("laco run {}", args.join(" ")),
+        ds: report.mean.ds,
+        rc: report.mean.rc,
+        vehicles: report
+            .per_vehicle
+            .iter()
+            .map(|v| VehicleLine { id: v.score.id, ds: v.score.ds, rc: v.score.rc, mean_latency_ms: v.mean_latency_ms, mean_payload_bytes: v.mean_payload_bytes, sent: v.sent })
+            .collect(),
+        wall_s: report.routes.iter().map(|r| r.wall_s).sum(),
+        ticks: report.routes.iter().map(|r| r.ticks).sum(),
+    })
+}
+
+/// The file a finished run is kept in.
+fn run_file(out: &Path, exp: Experiment, c: &Config, seed: u64) -> PathBuf {
+    let key: String = format!("{}-{}", exp.name(), c.args.join("_")).chars().map(|ch| if ch.is_ascii_alphanumeric() || ch == '-' || ch == '.' { ch } else { '_' }).collect();
+    out.join("runs").join(format!("{key}-seed{seed}.json"))
+}
+
+fn rows(configs: &[Config], runs: &[RunSummary], suite: &str) -> Vec<Row> {
+    configs
+        .iter()
+        .map(|c| {
+            let mine: Vec<&RunSummary> = runs.iter().filter(|r| r.label == c.label && r.x == c.x).collect();
+            let n_veh = mine.iter().map(|r| r.vehicles.len()).max().unwrap_or(0);
+            let per = |f: &dyn Fn(&VehicleLine) -> f64| -> Vec<Stat> {
+                (0..n_veh).map(|i| stat(&mine.iter().filter_map(|r| r.vehicles.get(i)).map(f).collect::<Vec<_>>())).collect()
+            };
+            let over = |f: &dyn Fn(&RunSummary) -> f64| stat(&mine.iter().map(|r| f(r)).collect::<Vec<_>>());
+            let mean_of = |r: &RunSummary, f: &dyn Fn(&VehicleLine) -> f64| {
+                let v: Vec<f64> = r.vehicles.iter().filter(|v| v.sent > 0 || f(v) > 0.0).map(f).collect();
+                if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 }
+            };
+            Row {
+                label: c.label.clone(),
+                x: c.x,
+                command: format!("laco run {}", command_line(c, suite, 0).join(" ").replace("--seed 0", "--seed K")),
+                seeds: mine.len(),
+                ds: over(&|r| r.ds),
+                rc: over(&|r| r.rc),
+                vehicle_ds: per(&|v| v.ds),
+                vehicle_rc: per(&|v| v.rc),
+                latency_ms: over(&|r| mean_of(r, &|v| v.mean_latency_ms)),
+                payload_kb: over(&|r| mean_of(r, &|v| v.mean_payload_bytes) / 1e3),
+                traffic_kb_per_tick: over(&|r| r.vehicles.iter().map(|v| v.sent as f64 * v.mean_payload_bytes).sum::<f64>() / 1e3 / r.ticks.max(1) as f64),
+                wall_ms_per_tick: over(&|r| r.wall_s * 1e3 / r.ticks.max(1) as f64),
+            }
+        })
+        .collect()
+}
+
+fn pm(s: &Stat, digits: usize) -> String {
+    format!("{:.*} ± {:.*}", digits, s.mean, digits, s.std)
+}
+
+/// The Markdown table of a report.
+pub fn markdown(r: &ExperimentReport) -> String {
+    use std::fmt::Write;
+    let n_veh = r.rows.iter().map(|row| row.vehicle_ds.len()).max().unwrap_or(0).min(2);
+    let mut o = format!("### `{}` on the {} suite, {} seed(s) (mean ± std over seeds)\n\n", r.experiment.name(), r.suite, r.seeds);
+    let mut head = String::from("| configuration | x | DS | RC |");
+    for i in 0..n_veh {
+        let _ = write!(head, " V{i} DS | V{i} RC |");
+    }
+    head.push_str(" latency ms | payload KB | traffic KB/tick | wall ms/tick |");
+    let cols = head.matches('|').count() - 1;
+    let _ = writeln!(o, "{head}\n|{}", "---|".repeat(cols));
+    for row in &r.rows {
+        let x = row.x.map_or("".to_string(), |x| format!("{x}"));
+        let _ = write!(o, "| {} | {x} | {} | {} |", row.label, pm(&row.ds, 2), pm(&row.rc, 2));
+        for i in 0..n_veh {
+            let d = row.vehicle_ds.get(i).copied().unwrap_or_default();
+            let c = row.vehicle_rc.get(i).copied().unwrap_or_default();
+            let _ = write!(o, " {} | {} |", pm(&d, 2), pm(&c, 2));
+        }
+        let _ = writeln!(o, " {} | {} | {} | {} |", pm(&row.latency_ms, 2), pm(&row.payload_kb, 2), pm(&row.traffic_kb_per_tick, 2), pm(&row.wall_ms_per_tick, 2));
+    }
+    o
+}
+
+/// DS against the swept value, one curve per label; labels `mode / what` (the channel
+/// experiment) get one figure per `what`. Returns the files written.
+fn plots(r: &ExperimentReport, out: &Path) -> Result<Vec<PathBuf>> {
+    let palette = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14), (140, 86, 75), (227, 119, 194), (127, 127, 127)];
+    let group = |l: &str| l.split_once(" / ").map_or(String::new(), |(_, g)| g.to_string());
+    let mut groups: Vec<String> = Vec::new();
+    for row in r.rows.iter().filter(|row| row.x.is_some()) {
+        let g = group(&row.label);
+        if !groups.contains(&g) {
+            groups.push(g);
+        }
+    }
+    let mut files = Vec::new();
+    for g in groups {
+        let mut labels: Vec<&str> = Vec::new();
+        for row in r.rows.iter().filter(|row| row.x.is_some() && group(&row.label) == g) {
+            if !labels.contains(&row.label.as_str()) {
+                labels.push(&row.label);
+            }
+        }
+        let series: Vec<crate::plot::Series> = labels
+            .iter()
+            .enumerate()
+            .map(|(k, l)| crate::plot::Series {
+                label: l,
+                rgb: palette[k % palette.len()],
+                points: r.rows.iter().filter(|row| row.label == *l).filter_map(|row| row.x.map(|x| (x, row.ds.mean))).collect(),
+                dots: false,
+            })
+            .collect();
+        let slug: String = g.chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '-' }).collect();
+        let name = if slug.is_empty() { format!("{}.png", r.experiment.name()) } else { format!("{}-{}.png", r.experiment.name(), slug.split('-').next().unwrap_or("x")) };
+        let path = out.join(name);
+        let x_label = if g.is_empty() { r.experiment.name().to_string() } else { g.clone() };
+        crate::plot::loss_png(&path, &format!("{}: DS", r.experiment.name()), &x_label, &series).map_err(anyhow::Error::msg)?;
+        files.push(path);
+    }
+    Ok(files)
+}
+
+pub fn run(a: SuiteArgs) -> Result<ExitCode> {
+    if a.seeds == 0 {
+        bail!("--seeds must be at least 1");
+    }
+    if a.jobs == Some(0) {
+        bail!("--jobs must be at least 1");
+    }
+    let smoke = a.suite == "smoke";
+    let configs = configs(a.experiment, smoke);
+    std::fs::create_dir_all(a.out.join("runs")).with_context(|| format!("creating {}", a.out.display()))?;
+    let work: Vec<(usize, u64)> = (0..configs.len()).flat_map(|c| (0..a.seeds).map(move |s| (c, s))).collect();
+    let jobs = a.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).clamp(1, work.len().max(1));
+    let progress = Progress::new(work.len() as u64, "runs");
+    let done = AtomicUsize::new(0);
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<RunSummary>> = Mutex::new(Vec::new());
+    let failure: Mutex<Option<anyhow::Error>> = Mutex::new(None);
+    std::thread::scope(|scope| {
+        for _ in 0..jobs {
+            scope.spawn(|| {
+                loop {
+                    let k = next.fetch_add(1, Ordering::SeqCst);
+                    if k >= work.len() || failure.lock().map(|f| f.is_some()).unwrap_or(true) {
+                        break;
+                    }
+                    let (ci, seed) = work[k];
+                    let c = &configs[ci];
+                    let file = run_file(&a.out, a.experiment, c, seed);
+                    let kept = std::fs::read_to_string(&file).ok().and_then(|t| serde_json::from_str::<RunSummary>(&t).ok()).filter(|r| r.label == c.label && r.x == c.x);
+                    let res = match kept {
+                        Some(r) => Ok(r),
+                        None => run_one(c, &a.suite, seed).and_then(|r| {
+                            std::fs::write(&file, serde_json::to_string_pretty(&r)? + "\n").with_context(|| format!("writing {}", file.display()))?;
+                            Ok(r)
+                        }),
+                    };
+                    match res {
+                        Ok(r) => {
+                            if let Ok(mut v) = results.lock() {
+                                v.push(r);
+                            }
+                        }
+                        Err(e) => {
+                            if let Ok(mut f) = failure.lock() {
+                                f.get_or_insert(e);
+                            }
+                        }
+                    }
+                    progress.set(done.fetch_add(1, Ordering::SeqCst) as u64 + 1, work.len() as u64);
+                }
+            });
+        }
+    });
+    progress.finish();
+    if let Some(e) = failure.into_inner().ok().flatten() {
+        return Err(e.context("the sweep stopped; finished runs are kept and a rerun resumes"));
+    }
+    let mut runs = results.into_inner().map_err(|_| anyhow::anyhow!("a run thread panicked"))?;
+    runs.sort_by(|x, y| (&x.label, x.x.unwrap_or(f64::NAN).to_bits(), x.seed).cmp(&(&y.label, y.x.unwrap_or(f64::NAN).to_bits(), y.seed)));
+    let report = ExperimentReport { experiment: a.experiment, suite: a.suite.clone(), seeds: a.seeds, rows: rows(&configs, &runs, &a.suite), runs };
+    let name = a.experiment.name();
+    let json = serde_json::to_string_pretty(&report)? + "\n";
+    std::fs::write(a.out.join(format!("{name}.json")), &json)?;
+    let md = markdown(&report);
+    std::fs::write(a.out.join(format!("{name}.md")), &md)?;
+    plots(&report, &a.out)?;
+    super::sim::emit(if a.json { &json } else { &md })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_configuration_is_a_valid_laco_run_command() {
+        for exp in [Experiment::Main, Experiment::Ablation, Experiment::Depth, Experiment::Ratio, Experiment::LatentSteps, Experiment::Channel, Experiment::Scale] {
+            for smoke in [true, false] {
+                let cs = configs(exp, smoke);
+                assert!(!cs.is_empty());
+                for c in &cs {
+                    let args = command_line(c, if smoke { "smoke" } else { "quick" }, 1);
+                    let line = RunLine::try_parse_from(std::iter::once("laco-run".to_string()).chain(args)).unwrap_or_else(|e| panic!("{}: {e}", c.label));
+                    super::super::run::options(&line.run).unwrap_or_else(|e| panic!("{} {:?}: {e}", exp.name(), c.args));
+                }
+                // Rows are told apart by label and x.
+                for (i, a) in cs.iter().enumerate() {
+                    assert!(!cs[i + 1..].iter().any(|b| b.label == a.label && b.x == a.x), "{}: `{}` twice", exp.name(), a.label);
+                }
+            }
+        }
+        assert_eq!(configs(Experiment::Depth, false).len(), 5);
+        assert_eq!(configs(Experiment::LatentSteps, false).iter().filter_map(|c| c.x).collect::<Vec<_>>(), vec![0.0, 1.0, 5.0, 10.0, 20.0, 40.0]);
+    }
+
+    #[test]
+    fn stats_are_mean_and_sample_deviation() {
+        let s = stat(&[1.0, 2.0, 3.0]);
+        assert!((s.mean - 2.0).abs() < 1e-12 && (s.std - 1.0).abs() < 1e-12);
+        assert_eq!(stat(&[5.0]).std, 0.0);
+    }
+}

@@ -1,0 +1,73 @@
+//! `laco bench suite` on the smoke suite: every row and column, finite values, the files,
+//! and a rerun that resumes from the finished runs instead of repeating them.
+
+use std::process::Command;
+use std::time::Instant;
+
+use serde_json::Value;
+
+fn suite(exp: &str, out: &std::path::Path) -> Value {
+    let o = Command::new(env!("CARGO_BIN_EXE_laco"))
+        .args(["bench", "suite", "--experiment", exp, "--suite", "smoke", "--seeds", "1", "--json", "--out"])
+        .arg(out)
+        .output()
+        .expect("laco runs");
+    assert!(o.status.success(), "{exp}: {}", String::from_utf8_lossy(&o.stderr));
+    serde_json::from_slice(&o.stdout).expect("JSON")
+}
+
+fn check_rows(v: &Value, labels: &[&str]) {
+    let rows = v["rows"].as_array().unwrap();
+    let got: Vec<&str> = rows.iter().map(|r| r["label"].as_str().unwrap()).collect();
+    assert_eq!(got, labels);
+    for r in rows {
+        assert_eq!(r["seeds"], 1, "{r}");
+        for k in ["ds", "rc", "latency_ms", "payload_kb", "traffic_kb_per_tick", "wall_ms_per_tick"] {
+            let m = r[k]["mean"].as_f64().unwrap_or_else(|| panic!("{k} missing: {r}"));
+            assert!(m.is_finite() && m >= 0.0, "{k} = {m}");
+        }
+        assert_eq!(r["vehicle_ds"].as_array().unwrap().len(), 2);
+        assert!(r["command"].as_str().unwrap().starts_with("laco run --suite smoke --seed K"));
+    }
+}
+
+#[test]
+fn main_experiment_has_every_paradigm() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = suite("main", dir.path());
+    check_rows(&v, &["noncollab", "language", "visual", "naive-kv", "laco", "late fusion (sensor expert)"]);
+    let rows = v["rows"].as_array().unwrap();
+    let kb = |i: usize| rows[i]["payload_kb"]["mean"].as_f64().unwrap();
+    assert_eq!(kb(0), 0.0, "noncollab sends nothing");
+    assert!(kb(4) < kb(2) && kb(2) < kb(3), "laco < visual < naive-kv in size");
+    let md = std::fs::read_to_string(dir.path().join("main.md")).unwrap();
+    assert!(md.contains("| laco |") && md.contains("V1 DS"));
+}
+
+#[test]
+fn depth_sweep_draws_its_curve_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let first = suite("depth", dir.path());
+    check_rows(&first, &["laco", "laco"]);
+    let xs: Vec<f64> = first["rows"].as_array().unwrap().iter().map(|r| r["x"].as_f64().unwrap()).collect();
+    assert_eq!(xs, [5.0, 100.0]);
+    let kb: Vec<f64> = first["rows"].as_array().unwrap().iter().map(|r| r["payload_kb"]["mean"].as_f64().unwrap()).collect();
+    assert!(kb[1] > 4.0 * kb[0], "all layers carry more than one: {kb:?}");
+    let png = std::fs::read(dir.path().join("depth.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+    assert_eq!(std::fs::read_dir(dir.path().join("runs")).unwrap().count(), 2);
+    // A rerun finds both runs done.
+    let t = Instant::now();
+    let again = suite("depth", dir.path());
+    assert!(t.elapsed().as_secs_f64() < 5.0, "resumed runs are not repeated");
+    assert_eq!(first["rows"], again["rows"]);
+}
+
+#[test]
+fn bad_suite_arguments_are_named() {
+    for (args, needle) in [(vec!["--experiment", "tables"], "--experiment"), (vec!["--experiment", "main", "--seeds", "0"], "--seeds"), (vec!["--experiment", "main", "--jobs", "0"], "--jobs")] {
+        let o = Command::new(env!("CARGO_BIN_EXE_laco")).args(["bench", "suite"]).args(&args).output().unwrap();
+        assert!(!o.status.success());
+        assert!(String::from_utf8_lossy(&o.stderr).contains(needle), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
+    }
+}
