@@ -1,6 +1,7 @@
 //! laco-agent: the vehicle agent process. It receives its observation and the delivered
 //! V2V payloads, fuses what arrived, decides, and publishes its control and its own payload.
 
+pub mod analysis;
 pub mod bench;
 pub mod comm;
 pub mod dataset;

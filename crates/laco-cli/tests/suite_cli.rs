@@ -71,3 +71,48 @@ fn bad_suite_arguments_are_named() {
         assert!(String::from_utf8_lossy(&o.stderr).contains(needle), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
     }
 }
+
+#[test]
+fn attention_study_reports_every_layer() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = suite("attention", dir.path());
+    let s = &v["studies"][0];
+    let layers = s["layers"].as_u64().unwrap() as usize;
+    assert_eq!(layers, 6);
+    for k in ["entropy_ego", "entropy_full_fusion", "foreign_share_full", "foreign_share_sskd"] {
+        let a = s[k].as_array().unwrap();
+        assert_eq!(a.len(), layers, "{k}");
+        assert!(a.iter().all(|x| x.as_f64().unwrap().is_finite() && x.as_f64().unwrap() >= 0.0), "{k}: {a:?}");
+    }
+    let l_comm = s["l_comm"].as_u64().unwrap() as usize;
+    // SSKD: nothing received is attended to at or beyond L_comm; full depth attends everywhere.
+    for l in 0..layers {
+        let sskd = s["foreign_share_sskd"][l].as_f64().unwrap();
+        let full = s["foreign_share_full"][l].as_f64().unwrap();
+        assert!(if l < l_comm { sskd > 0.0 } else { sskd == 0.0 }, "layer {l}: {sskd}");
+        assert!(full > 0.0 && full < 100.0, "layer {l}: {full}");
+    }
+    let top = s["top_share"].as_array().unwrap();
+    assert_eq!(top.len(), 100);
+    let y = |k: usize| top[k][1].as_f64().unwrap();
+    assert!((y(99) - 100.0).abs() < 1e-6 && (0..99).all(|k| y(k) <= y(k + 1) + 1e-9), "a cumulative share");
+    for f in ["attention.md", "attention.json", "attention-sparsity.png", "attention-entropy.png"] {
+        assert!(dir.path().join(f).exists(), "{f}");
+    }
+}
+
+#[test]
+fn speed_compares_every_mode_with_language_and_visual() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = suite("speed", dir.path());
+    let rows = v["rows"].as_array().unwrap();
+    let modes: Vec<&str> = rows.iter().map(|r| r["mode"].as_str().unwrap()).collect();
+    assert_eq!(modes, ["noncollab", "language", "visual", "naive-kv", "laco"]);
+    for r in rows {
+        for k in ["tick_ms", "comm_ms", "payload_kb", "speedup_vs_language", "speedup_vs_visual"] {
+            let m = r[k]["mean"].as_f64().unwrap();
+            assert!(m.is_finite() && m >= 0.0, "{k}: {r}");
+        }
+    }
+    assert!((rows[1]["speedup_vs_language"]["mean"].as_f64().unwrap() - 1.0).abs() < 1e-9);
+}

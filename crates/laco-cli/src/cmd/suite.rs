@@ -39,6 +39,10 @@ pub enum Experiment {
     Channel,
     /// 2, 4 and 8 vehicles (2 and 4 on the smoke suite).
     Scale,
+    /// Fig. 5: each mode's per-tick cost and its speed-up relative to language and visual.
+    Speed,
+    /// The motivation study: attention sparsity, layer-wise entropy, identity confusion.
+    Attention,
 }
 
 impl Experiment {
@@ -51,6 +55,8 @@ impl Experiment {
             Experiment::LatentSteps => "latent-steps",
             Experiment::Channel => "channel",
             Experiment::Scale => "scale",
+            Experiment::Speed => "speed",
+            Experiment::Attention => "attention",
         }
     }
 }
@@ -151,6 +157,8 @@ pub fn configs(exp: Experiment, smoke: bool) -> Vec<Config> {
             }
             v
         }
+        // Measured in process, not by runs.
+        Experiment::Speed | Experiment::Attention => Vec::new(),
     }
 }
 
@@ -375,12 +383,106 @@ fn plots(r: &ExperimentReport, out: &Path) -> Result<Vec<PathBuf>> {
     Ok(files)
 }
 
+/// Both vehicles' observations of the same tick: every 5th tick of every route of `suite`
+/// (at most `per_route` per route), driven by the privileged expert with world seed `seed`.
+fn scene_pairs(suite: &str, seed: u64, per_route: usize) -> Result<Vec<(laco_sim::observation::Observation, laco_sim::observation::Observation)>> {
+    let map = super::sim::load_map(None)?;
+    let suite = laco_sim::suite::Suite::load(suite, &map)?;
+    let cfg = laco_agent::dataset::CollectConfig { every: 5, ..Default::default() };
+    let mut out = Vec::new();
+    for r in &suite.routes {
+        let scenes = laco_agent::eval::scenes(map.clone(), r, seed, &cfg)?;
+        let mut mine = Vec::new();
+        for w in scenes.windows(2) {
+            if w[0].obs.tick == w[1].obs.tick && w[0].vehicle == 0 && w[1].vehicle == 1 {
+                mine.push((w[0].obs.clone(), w[1].obs.clone()));
+            }
+        }
+        let step = (mine.len() / per_route.max(1)).max(1);
+        out.extend(mine.into_iter().step_by(step).take(per_route));
+    }
+    Ok(out)
+}
+
+/// `speed`: `laco bench comm` per seed (scenes of that seed), p50s averaged over seeds.
+fn speed(a: &SuiteArgs) -> Result<(serde_json::Value, String)> {
+    use std::fmt::Write;
+    let vla = std::sync::Arc::new(super::sim::load_vla(None)?);
+    let opts = laco_agent::comm::CommOptions::default();
+    let mut per_seed = Vec::new();
+    for seed in 0..a.seeds {
+        let pairs = scene_pairs(&a.suite, seed, 4)?;
+        per_seed.push(laco_agent::bench::bench_comm(&vla, &pairs, &laco_sim::sensors::RigSpec::front(), 40, &opts)?);
+    }
+    let modes: Vec<laco_bus::payload::CommMode> = per_seed[0].modes.iter().map(|m| m.mode).collect();
+    let tick = |seed: usize, m: laco_bus::payload::CommMode| per_seed[seed].modes.iter().find(|x| x.mode == m).map_or(0.0, |x| x.tick_ms.p50);
+    let mut rows = Vec::new();
+    let mut md = format!("### `speed` on the {} suite, {} seed(s): per-tick cost of one vehicle (its decision with the payload fused plus generating its own), p50 ms; speed-up = language (or visual) / mode\n\n| mode | tick ms | comm latency ms | payload KB | speed-up vs language | speed-up vs visual |\n|---|---|---|---|---|---|\n", a.suite, a.seeds);
+    for &m in &modes {
+        let ns = per_seed.len();
+        let t: Vec<f64> = (0..ns).map(|s| tick(s, m)).collect();
+        let c: Vec<f64> = (0..ns).map(|s| per_seed[s].modes.iter().find(|x| x.mode == m).map_or(0.0, |x| x.comm_ms.p50)).collect();
+        let kb: Vec<f64> = (0..ns).map(|s| per_seed[s].modes.iter().find(|x| x.mode == m).map_or(0.0, |x| x.payload_bytes.p50 / 1e3)).collect();
+        let vs_l: Vec<f64> = (0..ns).map(|s| tick(s, laco_bus::payload::CommMode::Language) / tick(s, m).max(1e-9)).collect();
+        let vs_v: Vec<f64> = (0..ns).map(|s| tick(s, laco_bus::payload::CommMode::Visual) / tick(s, m).max(1e-9)).collect();
+        let (t, c, kb, vs_l, vs_v) = (stat(&t), stat(&c), stat(&kb), stat(&vs_l), stat(&vs_v));
+        let _ = writeln!(md, "| {} | {} | {} | {} | {} | {} |", m.name(), pm(&t, 2), pm(&c, 2), pm(&kb, 2), pm(&vs_l, 2), pm(&vs_v, 2));
+        rows.push(serde_json::json!({"mode": m, "tick_ms": t, "comm_ms": c, "payload_kb": kb, "speedup_vs_language": vs_l, "speedup_vs_visual": vs_v}));
+    }
+    Ok((serde_json::json!({"experiment": "speed", "suite": a.suite, "seeds": a.seeds, "rows": rows, "per_seed": per_seed}), md))
+}
+
+/// `attention`: the motivation study per seed, averaged over seeds (± std).
+fn attention(a: &SuiteArgs) -> Result<(serde_json::Value, String)> {
+    use std::fmt::Write;
+    let vla = std::sync::Arc::new(super::sim::load_vla(None)?);
+    let opts = laco_agent::comm::CommOptions::default();
+    let mut studies = Vec::new();
+    for seed in 0..a.seeds {
+        let pairs = scene_pairs(&a.suite, seed, 4)?;
+        studies.push(laco_agent::analysis::attention_study(&vla, &pairs, &laco_sim::sensors::RigSpec::front(), &opts)?);
+    }
+    let over = |f: &dyn Fn(&laco_agent::analysis::AttentionStudy) -> f64| stat(&studies.iter().map(f).collect::<Vec<_>>());
+    let layers = studies[0].layers;
+    let mut md = format!(
+        "### `attention` on the {} suite, {} seed(s), {} scenes each: the decision query's attention\n\nObservation 1: the top 10 % of observation tokens take {} % of the attention mass on observation tokens, the top 30 % {} %.\n\n| layer | entropy e^(l), ego only | entropy, full-depth fusion | attention on collaborator, full depth % | attention on collaborator, SSKD (L_comm = {}) % |\n|---|---|---|---|---|\n",
+        a.suite,
+        a.seeds,
+        studies[0].scenes,
+        pm(&over(&|s| s.top_share[9].1), 1),
+        pm(&over(&|s| s.top_share[29].1), 1),
+        studies[0].l_comm
+    );
+    for l in 0..layers {
+        let _ = writeln!(md, "| {l} | {} | {} | {} | {} |", pm(&over(&|s| s.entropy_ego[l]), 3), pm(&over(&|s| s.entropy_full_fusion[l]), 3), pm(&over(&|s| s.foreign_share_full[l]), 2), pm(&over(&|s| s.foreign_share_sskd[l]), 2));
+    }
+    let curve: Vec<(f64, f64)> = (0..100).map(|k| ((k + 1) as f64, over(&|s| s.top_share[k].1).mean)).collect();
+    let series = [crate::plot::Series { label: "attention mass share (%)", rgb: (31, 119, 180), points: curve, dots: false }];
+    crate::plot::loss_png(&a.out.join("attention-sparsity.png"), "attention: top x % of observation tokens", "x %", &series).map_err(anyhow::Error::msg)?;
+    let per_layer = |f: &dyn Fn(&laco_agent::analysis::AttentionStudy, usize) -> f64| (0..layers).map(|l| (l as f64, over(&|s| f(s, l)).mean)).collect::<Vec<_>>();
+    let series = [
+        crate::plot::Series { label: "ego only", rgb: (31, 119, 180), points: per_layer(&|s, l| s.entropy_ego[l]), dots: false },
+        crate::plot::Series { label: "full-depth fusion", rgb: (214, 39, 40), points: per_layer(&|s, l| s.entropy_full_fusion[l]), dots: false },
+    ];
+    crate::plot::loss_png(&a.out.join("attention-entropy.png"), "attention entropy per layer", "layer", &series).map_err(anyhow::Error::msg)?;
+    Ok((serde_json::json!({"experiment": "attention", "suite": a.suite, "seeds": a.seeds, "studies": studies}), md))
+}
+
 pub fn run(a: SuiteArgs) -> Result<ExitCode> {
     if a.seeds == 0 {
         bail!("--seeds must be at least 1");
     }
     if a.jobs == Some(0) {
         bail!("--jobs must be at least 1");
+    }
+    if matches!(a.experiment, Experiment::Speed | Experiment::Attention) {
+        std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+        let (json, md) = if a.experiment == Experiment::Speed { speed(&a)? } else { attention(&a)? };
+        let name = a.experiment.name();
+        let text = serde_json::to_string_pretty(&json)? + "\n";
+        std::fs::write(a.out.join(format!("{name}.json")), &text)?;
+        std::fs::write(a.out.join(format!("{name}.md")), &md)?;
+        return super::sim::emit(if a.json { &text } else { &md });
     }
     let smoke = a.suite == "smoke";
     let configs = configs(a.experiment, smoke);
