@@ -1,0 +1,157 @@
+#!/usr/bin/env python3
+"""Regenerates docs/results.md from scratch: builds the binary, runs every experiment of
+`laco bench suite` (default: the quick suite, 3 seeds), copies the plots to docs/results/
+and writes the report with the exact commands, the machine, the model, and a comparison
+with the paper's claims computed from the numbers (never typed by hand).
+
+    python3 scripts/make_report.py [--suite quick] [--seeds 3] [--out bench-suite/quick]
+
+Finished runs under --out are kept by `laco bench suite`, so an interrupted report resumes.
+"""
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+EXPERIMENTS = ["main", "ablation", "depth", "ratio", "latent-steps", "speed", "attention", "channel", "scale"]
+
+
+def sh(cmd, **kw):
+    print("+", " ".join(cmd), file=sys.stderr, flush=True)
+    return subprocess.run(cmd, check=True, text=True, capture_output=True, cwd=ROOT, **kw).stdout
+
+
+def verdict(ok):
+    return "**agrees**" if ok else "**does not agree**"
+
+
+def by_label(rows):
+    return {r["label"]: r for r in rows}
+
+
+def compare_main(d):
+    r = by_label(d["rows"])
+    out = []
+    ds = {k: r[k]["ds"]["mean"] for k in ["noncollab", "language", "visual", "naive-kv", "laco"] if k in r}
+    best = max(ds, key=ds.get)
+    out.append(f"- Paper: LACO has the highest DS of the paradigms. Here the order by DS is "
+               f"{' > '.join(f'{k} ({v:.2f})' for k, v in sorted(ds.items(), key=lambda kv: -kv[1]))}: {verdict(best == 'laco')}.")
+    out.append(f"- Paper: every collaboration mode beats noncollab. Here: "
+               + ", ".join(f"{k} {'above' if ds[k] > ds['noncollab'] else 'not above'} noncollab" for k in ds if k != "noncollab")
+               + f": {verdict(all(ds[k] > ds['noncollab'] for k in ds if k != 'noncollab'))}.")
+    lat_l, lat_c = r["language"]["latency_ms"]["mean"], r["laco"]["latency_ms"]["mean"]
+    out.append(f"- Paper: language latency is about 20x LACO's (7802 vs 430 ms, ORION). Here {lat_l:.1f} vs {lat_c:.1f} ms "
+               f"({lat_l / max(lat_c, 1e-9):.1f}x): {verdict(lat_l > 5 * lat_c)} that it is several times larger.")
+    kb_v, kb_c = r["visual"]["payload_kb"]["mean"], r["laco"]["payload_kb"]["mean"]
+    saving = 100 * (1 - kb_c / max(kb_v, 1e-9))
+    out.append(f"- Paper: LACO's payload is 40-90 % smaller than the visual one. Here {kb_c:.2f} vs {kb_v:.2f} KB "
+               f"({saving:.0f} % smaller): {verdict(40 <= saving <= 90)}.")
+    return out
+
+
+def compare_curve(d, name, paper, best_range):
+    rows = [r for r in d["rows"] if r["x"] is not None]
+    xs = [r["x"] for r in rows]
+    ds = [r["ds"]["mean"] for r in rows]
+    best = xs[max(range(len(ds)), key=lambda i: ds[i])]
+    spread = max(r["ds"]["std"] for r in rows)
+    head = f"- Paper: {paper}. Here DS by {name}: " + ", ".join(f"{x:g}: {y:.2f}" for x, y in zip(xs, ds))
+    if max(ds) - min(ds) <= max(spread, 0.5):
+        return [head + f"; the differences are within the spread over seeds (std up to {spread:.2f}): **cannot tell**."]
+    return [head + f"; the best is at {best:g}: {verdict(best_range[0] <= best <= best_range[1])}."]
+
+
+def compare_ablation(d):
+    rows = d["rows"]
+    full = rows[-1]["ds"]["mean"]
+    no_sskd = by_label(rows)["ILD + CHSA (SSKD x)"]["ds"]["mean"]
+    others = [r["ds"]["mean"] for r in rows[:-1]]
+    return [f"- Paper: disabling SSKD costs the most; full LACO is best or close to the uncompressed variant. Here full LACO "
+            f"{full:.2f}, without SSKD {no_sskd:.2f}, the other rows " + ", ".join(f"{x:.2f}" for x in others)
+            + f": {verdict(no_sskd == min(others) and full >= max(others) - 1.0)}."]
+
+
+def compare_speed(d):
+    r = {row["mode"]: row for row in d["rows"]}
+    s = r["laco"]["speedup_vs_language"]["mean"]
+    v = r["laco"]["speedup_vs_visual"]["mean"]
+    return [f"- Paper (Fig. 5): LACO is much faster than language and only slightly slower than visual. Here LACO's per-tick "
+            f"speed-up is {s:.2f}x against language and {v:.2f}x against visual: {verdict(s > 1.5 and v > 0.5)}."]
+
+
+def compare_attention(d):
+    st = d["studies"]
+    top10 = sum(s["top_share"][9][1] for s in st) / len(st)
+    ent = [sum(s["entropy_full_fusion"][l] for s in st) / len(st) for l in range(st[0]["layers"])]
+    u = min(ent[1:-1]) < ent[0] and min(ent[1:-1]) < ent[-1] if len(ent) > 2 else False
+    return [f"- Paper (Observation 1): a small share of visual tokens takes most of the attention. Here the top 10 % of observation "
+            f"tokens take {top10:.1f} % of the decision query's attention on them: {verdict(top10 > 30)} (uniform would be 10 %).",
+            f"- Paper (Observation 2): layer-wise entropy is U-shaped under full fusion. Here e^(l) = " + ", ".join(f"{e:.3f}" for e in ent)
+            + f": {verdict(u)}."]
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--suite", default="quick")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--out", default=None)
+    ap.add_argument("--experiments", default=",".join(EXPERIMENTS))
+    a = ap.parse_args()
+    out = a.out or os.path.join("bench-suite", a.suite)
+    sh(["cargo", "build", "--release", "-p", "laco-cli"])
+    laco = os.path.join(ROOT, "target", "release", "laco")
+    results = {}
+    for exp in a.experiments.split(","):
+        cmd = [laco, "bench", "suite", "--experiment", exp, "--suite", a.suite, "--seeds", str(a.seeds), "--out", out, "--json"]
+        results[exp] = (json.loads(sh(cmd)), " ".join(["laco"] + cmd[1:]))
+    figs = os.path.join(ROOT, "docs", "results")
+    os.makedirs(figs, exist_ok=True)
+    for f in os.listdir(os.path.join(ROOT, out)):
+        if f.endswith(".png"):
+            shutil.copy(os.path.join(ROOT, out, f), os.path.join(figs, f))
+    info = sh([laco, "model", "info"])
+    commit = sh(["git", "rev-parse", "HEAD"]).strip()
+    lines = [
+        "# Results: the paper's experiments on this runtime",
+        "",
+        f"Generated by `python3 scripts/make_report.py --suite {a.suite} --seeds {a.seeds}` on "
+        f"{datetime.date.today().isoformat()} at commit `{commit[:12]}`; do not edit by hand.",
+        "",
+        f"Machine: {platform.platform()}, {os.cpu_count()} cores. Model (`laco model info`):",
+        "",
+        "```", info.strip(), "```", "",
+    ]
+    compare = {
+        "main": compare_main,
+        "ablation": compare_ablation,
+        "depth": lambda d: compare_curve(d, "SSKD depth %", "DS is best at a shallow depth (10-30 %) and worst at full depth", (5, 30)),
+        "ratio": lambda d: compare_curve(d, "CHSA retention %", "DS plateaus around 30 % retention", (20, 50)),
+        "latent-steps": lambda d: compare_curve(d, "latent steps", "a moderate number of latent steps (about 10) is best", (5, 20)),
+        "speed": compare_speed,
+        "attention": compare_attention,
+    }
+    for exp, (d, cmd) in results.items():
+        lines += [f"## `{exp}`", "", f"```sh\n{cmd}\n```", ""]
+        md = open(os.path.join(ROOT, out, f"{exp}.md")).read()
+        lines += [md.strip(), ""]
+        for f in sorted(os.listdir(figs)):
+            if f.startswith(exp) and f.endswith(".png"):
+                lines += [f"![{f}](results/{f})", ""]
+        if exp in compare:
+            try:
+                lines += ["Against the paper:", ""] + compare[exp](d) + [""]
+            except (KeyError, ValueError, ZeroDivisionError) as e:
+                lines += [f"(no comparison: {e!r})", ""]
+    with open(os.path.join(ROOT, "docs", "results.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print("wrote docs/results.md", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
