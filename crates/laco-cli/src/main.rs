@@ -31,6 +31,8 @@ enum Command {
     /// Benchmarks.
     #[command(subcommand)]
     Bench(cmd::bench::BenchCommand),
+    /// Draw a recorded route (`laco run --record`) as PNG frames or an animated GIF.
+    Render(cmd::render::RenderArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -44,6 +46,7 @@ fn main() -> std::process::ExitCode {
         Command::Train(args) => cmd::train::run(args),
         Command::Model(cmd) => cmd::model::run(cmd),
         Command::Bench(cmd) => cmd::bench::run(cmd),
+        Command::Render(args) => cmd::render::run(args),
     };
     match result {
         Ok(code) => code,

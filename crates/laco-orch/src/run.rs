@@ -42,6 +42,8 @@ pub struct RunOptions {
     pub max_payload_bytes: usize,
     /// Where run directories (sessions, logs, results) go.
     pub work_dir: PathBuf,
+    /// Record every route into `record/<route>/` (see `laco_sim::record`).
+    pub record: Option<PathBuf>,
     /// Leave wall-clock measurements (payload generation times, wall time, the run's process
     /// id) out of the results, so the same seed and configuration give byte-identical output.
     pub deterministic: bool,
@@ -277,9 +279,18 @@ pub fn run_route(opts: &RunOptions, entry: &RouteEntry) -> Result<RouteRun, RunE
         max_held_payloads: held,
         results: dir.join("sim_results.json"),
         model: opts.model.clone(),
+        record: opts.record.as_ref().map(|d| d.join(&entry.name)),
     };
     let session_path = dir.join("session.json");
     session.save(&session_path).map_err(RunError::Setup)?;
+    let mut v2v_log = match &session.record {
+        Some(rd) => {
+            std::fs::create_dir_all(rd).map_err(|e| RunError::Setup(format!("--record: cannot create {}: {e}", rd.display())))?;
+            session.save(&rd.join(laco_sim::record::SESSION)).map_err(RunError::Setup)?;
+            Some(laco_sim::record::LineWriter::create(&rd.join(laco_sim::record::V2V)).map_err(RunError::Setup)?)
+        }
+        None => None,
+    };
     let sp = session_path.display().to_string();
     let mut children = Children { sim: None, agents: Vec::new() };
     children.sim = Some(spawn(&opts.program, &["sim".into(), "--serve".into(), "--run-id".into(), run_id.clone(), "--session".into(), sp.clone()], &dir.join("sim.log"))?);
@@ -419,6 +430,16 @@ pub fn run_route(opts: &RunOptions, entry: &RouteEntry) -> Result<RouteRun, RunE
                     let fate = channel.fate(m, tx, r as u32, [at_send[r].x, at_send[r].y]);
                     let latency_ms = (m.generation_s + if let Fate::Deliver { delay_s, .. } = &fate { *delay_s } else { 0.0 }) * 1e3;
                     stats[r].received(&fate, latency_ms);
+                    if let Some(log) = v2v_log.as_mut() {
+                        let (name, at_tick) = match &fate {
+                            Fate::Deliver { at_tick, .. } => ("deliver", Some(*at_tick)),
+                            Fate::OutOfRange => ("out_of_range", None),
+                            Fate::Lost => ("lost", None),
+                            Fate::Expired => ("expired", None),
+                        };
+                        let rec = laco_sim::record::V2vRecord { tick: m.tick, sender: m.sender, receiver: r as u32, seq: m.seq, bytes: m.bytes as u64, fate: name.into(), at_tick, latency_ms };
+                        log.write(&rec).map_err(RunError::Setup)?;
+                    }
                     let mut e = PermitEntry { sender: m.sender, seq: m.seq, kind: PermitKind::Discard as u32, ..PermitEntry::default() };
                     let at = match &fate {
                         Fate::Deliver { at_tick, delay_s, damage } => {
@@ -496,6 +517,9 @@ pub fn run_route(opts: &RunOptions, entry: &RouteEntry) -> Result<RouteRun, RunE
         })?;
     }
     children.kill_all();
+    if let Some(log) = v2v_log {
+        log.finish().map_err(RunError::Setup)?;
+    }
     let text = std::fs::read_to_string(&session.results).map_err(|e| RunError::Io { what: format!("{}", session.results.display()), source: e })?;
     let result: RouteResult = serde_json::from_str(&text).map_err(|e| RunError::Simulator(format!("unreadable results: {e}")))?;
     let vehicles = result

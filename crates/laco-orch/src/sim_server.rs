@@ -61,13 +61,22 @@ pub fn serve(session_path: &Path, run_id: &str) -> Result<(), RunError> {
     let rig = session.episode.rig.clone();
     let mut controls = vec![Control::STOP; n];
     let mut buf = Vec::new();
+    let mut recorder = match &session.record {
+        Some(dir) => Some(laco_sim::record::LineWriter::create(&dir.join(laco_sim::record::TICKS)).map_err(RunError::Setup)?),
+        None => None,
+    };
+    let mut detections: Vec<Vec<laco_sim::actors::ObjectState>> = vec![Vec::new(); n];
     loop {
         // Observations and truth of this tick.
         for (v, publisher) in obs_pub.iter().enumerate() {
             let active = world.cavs[v].active();
             buf.clear();
+            detections[v].clear();
             if active {
                 let obs = world.observe(v, &rig);
+                if recorder.is_some() {
+                    detections[v] = obs.sensor.detections.clone();
+                }
                 buf = postcard::to_stdvec(&obs).map_err(|e| RunError::Setup(format!("encoding an observation: {e}")))?;
             }
             let header = ObsHeader { tick: world.tick, time_s: world.time, vehicle: v as u32, active: active as u32, body_len: buf.len() as u64 };
@@ -125,7 +134,13 @@ pub fn serve(session_path: &Path, run_id: &str) -> Result<(), RunError> {
                 return Err(RunError::Interrupted);
             }
         }
+        if let Some(r) = recorder.as_mut() {
+            r.write(&laco_sim::record::tick_record(&world, &detections, &controls)).map_err(RunError::Setup)?;
+        }
         world.step(&controls);
+    }
+    if let Some(r) = recorder {
+        r.finish().map_err(RunError::Setup)?;
     }
     let result = result_of(&world, &session.route, &session.episode.protocol);
     let text = serde_json::to_string_pretty(&result).map_err(|e| RunError::Setup(e.to_string()))?;

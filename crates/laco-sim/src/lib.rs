@@ -16,6 +16,7 @@ pub mod geom;
 pub mod map;
 pub mod observation;
 pub mod physics;
+pub mod record;
 pub mod render;
 pub mod route;
 pub mod rules;

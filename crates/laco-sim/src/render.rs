@@ -255,3 +255,14 @@ pub fn frame(world: &World, frames: &[Option<SensorFrame>], view: View) -> Optio
 pub fn save(pix: &Pixmap, path: &std::path::Path) -> Result<(), String> {
     pix.save_png(path).map_err(|e| format!("{}: {e}", path.display()))
 }
+
+/// Draws V2V deliveries over a frame drawn with `view`: a line from each sender to each
+/// receiver in the sender's colour, with a dot at the receiving end.
+pub fn draw_links(pix: Pixmap, view: View, links: &[(Vec2, Vec2, (u8, u8, u8))]) -> Pixmap {
+    let mut cv = Canvas { pix, view };
+    for &(from, to, (r, g, b)) in links {
+        cv.line(&[from, to], 0.5, &paint(r, g, b, 220));
+        cv.disc(to, 1.0, &paint(r, g, b, 255));
+    }
+    cv.pix
+}

@@ -37,6 +37,9 @@ pub struct Session {
     /// built-in model).
     #[serde(default)]
     pub model: Option<PathBuf>,
+    /// Where this route's recording goes (`laco run --record`; see `laco_sim::record`).
+    #[serde(default)]
+    pub record: Option<PathBuf>,
 }
 
 impl Session {

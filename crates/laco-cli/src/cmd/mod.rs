@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod model;
+pub mod render;
 pub mod run;
 pub mod score;
 pub mod sim;

@@ -82,6 +82,10 @@ pub struct RunArgs {
     /// Print the run's results as one JSON document.
     #[arg(long)]
     pub json: bool,
+    /// Record every route into DIR/<route>/ (session, per-tick poses, detections and
+    /// controls, V2V events as JSON lines); `laco render DIR/<route>` draws it.
+    #[arg(long, value_name = "DIR")]
+    pub record: Option<PathBuf>,
     /// Leave wall-clock measurements out (payload generation times, wall time, process ids):
     /// the same seed then prints byte-identical results. Not with a measured latency.
     #[arg(long)]
@@ -219,6 +223,7 @@ pub(crate) fn options(args: &RunArgs) -> Result<(RunOptions, Suite)> {
         max_payload_bytes: args.max_payload_bytes.max(1024),
         work_dir,
         deterministic: args.deterministic,
+        record: args.record.clone(),
         program: std::env::current_exe().context("finding the laco binary to spawn")?,
     };
     Ok((opts, suite))

@@ -1,0 +1,123 @@
+//! Episode recordings (`laco run --record DIR`), one folder per route:
+//!
+//! * `session.json`: the session the processes ran (map, route, episode, seed, mode): with
+//!   it, the simulator's deterministic world can be rebuilt.
+//! * `ticks.jsonl`: one [`TickRecord`] per line and tick, written by the simulator: time,
+//!   every connected vehicle's pose, speed, whether it drives, what its sensor detects
+//!   (per class, and the nearest), and the control it applied.
+//! * `v2v.jsonl`: one [`V2vRecord`] per line and (message, receiver), written by the
+//!   orchestrator: when it was sent, its size, what the channel did with it and when it
+//!   became readable.
+//!
+//! `laco render DIR` replays `session.json` with the recorded controls (checking every pose
+//! against the record) and draws frames with the V2V deliveries of each tick.
+
+use std::io::{BufRead, Write};
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::actors::{ActorClass, Control};
+use crate::world::World;
+
+pub const SESSION: &str = "session.json";
+pub const TICKS: &str = "ticks.jsonl";
+pub const V2V: &str = "v2v.jsonl";
+
+/// One connected vehicle at one tick.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CavRecord {
+    pub id: u32,
+    pub pose: [f64; 3],
+    pub speed: f64,
+    pub active: bool,
+    /// Objects its sensor detects: vehicles, pedestrians, cyclists.
+    pub detected: [u32; 3],
+    /// Distance to the nearest detected road user, m.
+    pub nearest_m: Option<f64>,
+    /// The control applied after this tick's observation (`None` once inactive).
+    pub control: Option<[f64; 3]>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TickRecord {
+    pub tick: u64,
+    pub time_s: f64,
+    pub cavs: Vec<CavRecord>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct V2vRecord {
+    /// Tick it was sent in.
+    pub tick: u64,
+    pub sender: u32,
+    pub receiver: u32,
+    pub seq: u64,
+    pub bytes: u64,
+    /// deliver, out_of_range, lost, expired.
+    pub fate: String,
+    /// First tick the receiver may read it (deliveries only).
+    pub at_tick: Option<u64>,
+    pub latency_ms: f64,
+}
+
+/// A tick's record from the world (before it steps) and the controls about to be applied.
+pub fn tick_record(world: &World, detections: &[Vec<crate::actors::ObjectState>], controls: &[Control]) -> TickRecord {
+    let cavs = world
+        .cavs
+        .iter()
+        .enumerate()
+        .map(|(i, c)| {
+            let p = c.state.pose;
+            let dets = detections.get(i).map(Vec::as_slice).unwrap_or(&[]);
+            let count = |k: ActorClass| dets.iter().filter(|o| o.class == k).count() as u32;
+            let nearest_m = dets.iter().map(|o| (o.pos() - p.pos()).norm()).min_by(f64::total_cmp);
+            CavRecord {
+                id: i as u32,
+                pose: [p.x, p.y, p.yaw],
+                speed: c.state.speed,
+                active: c.active(),
+                detected: [count(ActorClass::Vehicle), count(ActorClass::Pedestrian), count(ActorClass::Cyclist)],
+                nearest_m,
+                control: c.active().then(|| controls.get(i).map(|c| [c.steer, c.throttle, c.brake])).flatten(),
+            }
+        })
+        .collect();
+    TickRecord { tick: world.tick, time_s: world.time, cavs }
+}
+
+/// Appends JSON lines to a file.
+pub struct LineWriter {
+    out: std::io::BufWriter<std::fs::File>,
+    path: std::path::PathBuf,
+}
+
+impl LineWriter {
+    pub fn create(path: &Path) -> Result<LineWriter, String> {
+        let f = std::fs::File::create(path).map_err(|e| format!("{}: cannot create: {e}", path.display()))?;
+        Ok(LineWriter { out: std::io::BufWriter::new(f), path: path.to_path_buf() })
+    }
+
+    pub fn write<T: Serialize>(&mut self, v: &T) -> Result<(), String> {
+        let line = serde_json::to_string(v).map_err(|e| e.to_string())?;
+        writeln!(self.out, "{line}").map_err(|e| format!("{}: {e}", self.path.display()))
+    }
+
+    pub fn finish(mut self) -> Result<(), String> {
+        self.out.flush().map_err(|e| format!("{}: {e}", self.path.display()))
+    }
+}
+
+/// Reads a JSON-lines file; a bad line is an error naming the file and line.
+pub fn read_lines<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<Vec<T>, String> {
+    let f = std::fs::File::open(path).map_err(|e| format!("{}: cannot open: {e}", path.display()))?;
+    let mut out = Vec::new();
+    for (i, line) in std::io::BufReader::new(f).lines().enumerate() {
+        let line = line.map_err(|e| format!("{}: line {}: {e}", path.display(), i + 1))?;
+        if line.trim().is_empty() {
+            continue;
+        }
+        out.push(serde_json::from_str(&line).map_err(|e| format!("{}: line {}: {e}", path.display(), i + 1))?);
+    }
+    Ok(out)
+}
