@@ -15,8 +15,8 @@
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use laco_model::vla::{Motion, PartnerObs, Sample, Vla, Vocab, special};
-use laco_sim::actors::{ActorClass, Control};
+use laco_model::vla::{Motion, Sample, Vla, Vocab, special};
+use laco_sim::actors::Control;
 use laco_sim::driver::DriverInput;
 use laco_sim::episode::{EpisodeConfig, EpisodeError, build_world, route_seed};
 use laco_sim::expert::{DriverKind, Expert, PlanTrace};
@@ -184,13 +184,6 @@ pub fn rollout(
     Ok(())
 }
 
-/// How often a moment is drawn for the description task: pedestrians (small, few rays)
-/// and cyclists are rarer in the data than vehicles and are drawn more often.
-pub fn describe_weight(obs: &laco_sim::observation::Observation) -> u32 {
-    let has = |c: ActorClass| text::mentioned(obs).iter().any(|o| o.class == c);
-    1 + 2 * u32::from(has(ActorClass::Pedestrian)) + u32::from(has(ActorClass::Cyclist))
-}
-
 /// One episode's samples, or why it could not be driven.
 type EpisodeSamples = Result<Vec<Sample>, EpisodeError>;
 
@@ -199,28 +192,23 @@ pub fn collect_episode(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &Colle
     let mut out = Vec::new();
     rollout(map, entry, seed, cfg, policy, &mut |views| {
         let descs: Vec<String> = views.iter().map(|v| text::describe(v.obs, v.memory, text::action_for(v.reason))).collect();
-        let frames: Vec<_> = views.iter().map(|v| features::frame(v.obs, &cfg.rig, v.memory)).collect();
         for (k, v) in views.iter().enumerate() {
             if v.obs.sensor.rays.is_empty() {
                 continue;
             }
-            // Another vehicle of the same tick: its description (context) and its
-            // observation tokens (visual block).
-            let other = views.iter().position(|o| o.vehicle != v.vehicle && !o.obs.sensor.rays.is_empty());
-            let context = other.map(|j| context_ids(vocab, views[j].vehicle as u32, &descs[j])).unwrap_or_default();
-            let partner = other.map(|j| PartnerObs {
-                agent_word: vocab.id(&views[j].vehicle.to_string()).unwrap_or(special::UNK),
-                obs: frames[j].obs.clone(),
-                n_obs: frames[j].n_obs,
-            });
+            // The context: another vehicle's description of the same tick.
+            let context = views
+                .iter()
+                .zip(&descs)
+                .find(|(o, _)| o.vehicle != v.vehicle)
+                .map(|(o, d)| context_ids(vocab, o.vehicle as u32, d))
+                .unwrap_or_default();
             out.push(Sample {
-                frame: frames[k].clone(),
+                frame: features::frame(v.obs, &cfg.rig, v.memory),
                 instruction: vocab.encode(text::instruction(v.obs.command)),
                 context,
                 description: vocab.encode(&descs[k]),
                 motion: motion_label(&v.trace),
-                partner,
-                describe_weight: describe_weight(v.obs),
             });
         }
     })?;

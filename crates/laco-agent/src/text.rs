@@ -20,7 +20,7 @@ use laco_sim::observation::{Command, Observation};
 use crate::features::{EgoMemory, route_world};
 
 /// At most this many objects are described (the nearest ones).
-pub const MAX_OBJECTS: usize = 6;
+pub const MAX_OBJECTS: usize = 4;
 /// Coordinates and distances are rounded to this many metres.
 const GRID_M: f64 = 2.0;
 /// The coordinate range the vocabulary covers, m.
@@ -60,20 +60,12 @@ fn grid(x: f64) -> i32 {
     g.clamp(-COORD_MAX, COORD_MAX)
 }
 
-/// The objects a description mentions: the [`MAX_OBJECTS`] nearest detected road users,
-/// in the order the sensor sweeps them (left to right, as its rays and tokens are ordered),
-/// so the k-th object named is found by scanning the observation tokens rather than by
-/// ranking world-frame distances.
+/// The objects a description mentions: the nearest detected road users, nearest first.
 pub fn mentioned(obs: &Observation) -> Vec<&ObjectState> {
     let ego = obs.pose.pos();
     let mut v: Vec<&ObjectState> = obs.sensor.detections.iter().filter(|o| class_word(o.class).is_some()).collect();
     v.sort_by(|a, b| (a.pos() - ego).norm().total_cmp(&(b.pos() - ego).norm()));
     v.truncate(MAX_OBJECTS);
-    let bearing = |o: &ObjectState| {
-        let l = obs.pose.to_local(o.pos());
-        l.y.atan2(l.x)
-    };
-    v.sort_by(|a, b| bearing(b).total_cmp(&bearing(a)));
     v
 }
 

@@ -3,7 +3,7 @@
 //! are refused with a message.
 
 use laco_model::candle_core::Tensor;
-use laco_model::vla::{Batch, Frame, Motion, PartnerObs, Prompt, Sample, Task, TrainConfig, Trainer, Vla, VlaConfig};
+use laco_model::vla::{Batch, Frame, Motion, Prompt, Sample, Task, TrainConfig, Trainer, Vla, VlaConfig};
 use laco_model::{ModelConfig, ModelError};
 
 const OBS: usize = 5;
@@ -28,8 +28,6 @@ fn sample(k: usize, n_obs: usize) -> Sample {
         context: if k % 2 == 0 { vec![9, 21, 14] } else { vec![] },
         description: if near { vec![13, 15, 18] } else { vec![14, 16] },
         motion: Motion { v_des: if near { 2.0 } else { 8.0 }, stop_m: near.then_some(6.0), lead_mps: 0.0, shift_m: 0.2, acc: if near { -2.0 } else { 0.5 } },
-        partner: Some(PartnerObs { agent_word: 21, obs: (0..2 * OBS).map(|i| x(i + 300)).collect(), n_obs: 2 }),
-        describe_weight: 1 + (k % 2) as u32,
     }
 }
 

@@ -110,7 +110,6 @@ struct Validation {
     drive: f32,
     describe: f32,
     drive_with_context: f32,
-    drive_with_visual: f32,
 }
 
 fn validate(vla: &Vla, data: &[Sample], step: usize) -> Result<Validation> {
@@ -125,15 +124,7 @@ fn validate(vla: &Vla, data: &[Sample], step: usize) -> Result<Validation> {
         let mut sum = 0.0;
         let mut count = 0;
         for chunk in pick.chunks(32) {
-            let samples: Vec<&Sample> = chunk
-                .iter()
-                .copied()
-                .filter(|s| match task {
-                    Task::DriveWithContext => !s.context.is_empty(),
-                    Task::DriveWithVisual => s.partner.is_some(),
-                    _ => true,
-                })
-                .collect();
+            let samples: Vec<&Sample> = chunk.iter().copied().filter(|s| task != Task::DriveWithContext || !s.context.is_empty()).collect();
             if samples.is_empty() {
                 continue;
             }
@@ -146,7 +137,6 @@ fn validate(vla: &Vla, data: &[Sample], step: usize) -> Result<Validation> {
             Task::Drive => v.drive = mean,
             Task::Describe => v.describe = mean,
             Task::DriveWithContext => v.drive_with_context = mean,
-            Task::DriveWithVisual => v.drive_with_visual = mean,
         }
     }
     Ok(v)
@@ -299,11 +289,10 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     };
     std::fs::write(args.out.join("train.json"), serde_json::to_string_pretty(&report)? + "\n")?;
     eprintln!(
-        "trained in {train_s:.0} s; validation drive {:.4} describe {:.4} drive-with-context {:.4} drive-with-visual {:.4}; model in {}",
+        "trained in {train_s:.0} s; validation drive {:.4} describe {:.4} drive-with-context {:.4}; model in {}",
         final_validation.drive,
         final_validation.describe,
         final_validation.drive_with_context,
-        final_validation.drive_with_visual,
         model_dir.display()
     );
     Ok(ExitCode::SUCCESS)
@@ -318,7 +307,6 @@ fn write_plot(out: &std::path::Path, t: &Trainer, vals: &[Validation]) -> Result
         plot::Series { label: "drive (train)", rgb: (31, 119, 180), points: curve(Task::Drive), dots: false },
         plot::Series { label: "describe (train)", rgb: (214, 39, 40), points: curve(Task::Describe), dots: false },
         plot::Series { label: "context drive (train)", rgb: (44, 160, 44), points: curve(Task::DriveWithContext), dots: false },
-        plot::Series { label: "visual drive (train)", rgb: (148, 103, 189), points: curve(Task::DriveWithVisual), dots: false },
         plot::Series { label: "drive (val)", rgb: (23, 60, 120), points: vals.iter().map(|v| (v.step as f64, v.drive as f64)).collect(), dots: true },
         plot::Series { label: "describe (val)", rgb: (140, 20, 20), points: vals.iter().map(|v| (v.step as f64, v.describe as f64)).collect(), dots: true },
     ];

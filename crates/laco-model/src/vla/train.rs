@@ -11,7 +11,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::VarMap;
 use serde::{Deserialize, Serialize};
 
-use super::{Frame, MOTION_OUT, Motion, Prompt, VisualTokens, Vla, special};
+use super::{Frame, MOTION_OUT, Motion, Prompt, Vla, special};
 use crate::error::{ModelError, Result};
 use crate::model::{Exec, SplitMix64};
 
@@ -25,23 +25,10 @@ pub enum Task {
     Describe,
     /// Motion with a text context from another vehicle.
     DriveWithContext,
-    /// Motion with another vehicle's projected observation tokens as a `<vis>` block
-    /// (multi-vehicle "multi-view" input, used by the visual baseline).
-    DriveWithVisual,
 }
 
 impl Task {
-    pub const ALL: [Task; 4] = [Task::Drive, Task::Describe, Task::DriveWithContext, Task::DriveWithVisual];
-}
-
-/// Another vehicle's observation features at the same moment (for [`Task::DriveWithVisual`]).
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct PartnerObs {
-    /// The vocabulary word naming it (its vehicle index).
-    pub agent_word: u32,
-    /// `n_obs × obs_dim` floats, as [`Frame::obs`].
-    pub obs: Vec<f32>,
-    pub n_obs: usize,
+    pub const ALL: [Task; 3] = [Task::Drive, Task::Describe, Task::DriveWithContext];
 }
 
 /// One recorded moment: the ego's features, its prompt text and the labels.
@@ -54,13 +41,6 @@ pub struct Sample {
     /// The templated description (without `<eos>`).
     pub description: Vec<u32>,
     pub motion: Motion,
-    /// Another vehicle's observation (`None`: not usable for [`Task::DriveWithVisual`]).
-    #[serde(default)]
-    pub partner: Option<PartnerObs>,
-    /// How many times the sample is drawn, relative to others, for [`Task::Describe`]
-    /// (0 counts as 1): lets rare classes be seen as often as common ones.
-    #[serde(default)]
-    pub describe_weight: u32,
 }
 
 /// A batch: samples and the task they train.
@@ -105,42 +85,18 @@ impl Vla {
         let route = self.route_proj.forward(&cat_rows(&|s| &s.frame.route, c.route_dim)?)?;
 
         let with_context = batch.task == Task::DriveWithContext;
-        let with_visual = batch.task == Task::DriveWithVisual;
         let describe = batch.task == Task::Describe;
-        let partners = if with_visual {
-            let mut rows = Vec::new();
-            for (i, s) in batch.samples.iter().enumerate() {
-                let p = s.partner.as_ref().ok_or_else(|| ModelError::Input(format!("sample {i} of a visual batch has no partner observation")))?;
-                if p.n_obs == 0 || p.obs.len() != p.n_obs * c.obs_dim {
-                    return Err(ModelError::Input(format!("sample {i}: partner observation of {} floats for {} tokens", p.obs.len(), p.n_obs)));
-                }
-                rows.extend_from_slice(&p.obs);
-            }
-            let n_rows = rows.len() / c.obs_dim;
-            Some(self.obs_proj.forward(&Tensor::from_vec(rows, (n_rows, c.obs_dim), &dev)?)?)
-        } else {
-            None
-        };
-        let mut pi = 0usize;
         let tail = if describe { special::DESC } else { special::ACT };
         let mut seqs = Vec::with_capacity(n);
         let mut tails = Vec::with_capacity(n);
         let (mut oi, mut ri) = (0usize, 0usize);
         for (i, s) in batch.samples.iter().enumerate() {
             let f = &s.frame;
-            let visual = match (&partners, &s.partner) {
-                (Some(all), Some(p)) => {
-                    let t = all.narrow(0, pi, p.n_obs)?;
-                    pi += p.n_obs;
-                    vec![VisualTokens { agent_word: p.agent_word, tokens: t }]
-                }
-                _ => Vec::new(),
-            };
             let prompt = Prompt {
                 frame: f,
                 instruction: &s.instruction,
                 context: if with_context { &s.context } else { &[] },
-                visual: &visual,
+                visual: &[],
             };
             let (mut e, layout) = self.assemble(&obs.narrow(0, oi, f.n_obs)?, &state.narrow(0, i, 1)?, &route.narrow(0, ri, f.n_route)?, &prompt, tail)?;
             oi += f.n_obs;
@@ -316,14 +272,13 @@ pub struct TrainConfig {
     pub final_lr_frac: f64,
     pub weight_decay: f64,
     pub seed: u64,
-    /// Relative frequency of the tasks: drive, describe, drive with context, drive with
-    /// another vehicle's visual tokens.
-    pub mix: [f64; 4],
+    /// Relative frequency of the tasks: drive, describe, drive with context.
+    pub mix: [f64; 3],
 }
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        TrainConfig { steps: 3000, batch: 24, lr: 1e-3, warmup_steps: 100, final_lr_frac: 0.05, weight_decay: 0.01, seed: 0, mix: [0.4, 0.35, 0.1, 0.15] }
+        TrainConfig { steps: 3000, batch: 24, lr: 1e-3, warmup_steps: 100, final_lr_frac: 0.05, weight_decay: 0.01, seed: 0, mix: [0.55, 0.25, 0.2] }
     }
 }
 
@@ -386,47 +341,18 @@ impl Trainer {
             return Err(ModelError::Input("no training samples".into()));
         }
         let with_ctx: Vec<usize> = (0..data.len()).filter(|&i| !data[i].context.is_empty()).collect();
-        let with_vis: Vec<usize> = (0..data.len()).filter(|&i| data[i].partner.is_some()).collect();
         let mix = self.config.mix;
         let total: f64 = mix.iter().sum::<f64>().max(1e-9);
         let u = self.rng.uniform() * total;
-        let mut task = if u < mix[0] {
-            Task::Drive
-        } else if u < mix[0] + mix[1] {
-            Task::Describe
-        } else if u < mix[0] + mix[1] + mix[2] {
-            Task::DriveWithContext
-        } else {
-            Task::DriveWithVisual
-        };
-        if (task == Task::DriveWithContext && with_ctx.is_empty()) || (task == Task::DriveWithVisual && with_vis.is_empty()) {
+        let mut task = if u < mix[0] { Task::Drive } else if u < mix[0] + mix[1] { Task::Describe } else { Task::DriveWithContext };
+        if task == Task::DriveWithContext && with_ctx.is_empty() {
             task = Task::Drive;
         }
-        // Describe: draw by weight (cumulative weights, binary search).
-        let cum: Vec<u64> = if task == Task::Describe {
-            data.iter().scan(0u64, |acc, s| {
-                *acc += u64::from(s.describe_weight.max(1));
-                Some(*acc)
-            }).collect()
-        } else {
-            Vec::new()
-        };
-        let pool: &[usize] = match task {
-            Task::DriveWithContext => &with_ctx,
-            Task::DriveWithVisual => &with_vis,
-            _ => &[],
-        };
+        let pool: &[usize] = if task == Task::DriveWithContext { &with_ctx } else { &[] };
         let samples: Vec<&Sample> = (0..self.config.batch.max(1))
             .map(|_| {
-                let r = self.rng.next_u64();
-                if let Some(&last) = cum.last() {
-                    let x = r % last;
-                    &data[cum.partition_point(|&c| c <= x)]
-                } else if pool.is_empty() {
-                    &data[r as usize % data.len()]
-                } else {
-                    &data[pool[r as usize % pool.len()]]
-                }
+                let r = self.rng.next_u64() as usize;
+                if pool.is_empty() { &data[r % data.len()] } else { &data[pool[r % pool.len()]] }
             })
             .collect();
         let (loss, parts) = self.vla.batch_loss(&Batch { samples, task })?;
