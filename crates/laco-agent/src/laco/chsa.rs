@@ -19,30 +19,26 @@ pub fn saliency(attention: &[Vec<Tensor>], prefill: usize) -> Result<Vec<f32>> {
     if attention.is_empty() {
         return Err(ModelError::Input("CHSA needs at least one latent step's attention".into()));
     }
-    let mut sum = vec![0f32; prefill];
+    // Per step: the maps of every layer stacked along the head axis, then the max over
+    // layers and heads at once; then the mean over steps (few tensor ops per step: this
+    // runs inside the payload's generation time).
+    let mut per_step = Vec::with_capacity(attention.len());
     for (t, layers) in attention.iter().enumerate() {
-        let mut best = vec![f32::NEG_INFINITY; prefill];
+        if layers.is_empty() {
+            return Err(ModelError::Input(format!("latent step {t} has no layers")));
+        }
+        let mut parts = Vec::with_capacity(layers.len());
         for (l, a) in layers.iter().enumerate() {
             let dims = a.dims();
             if dims.len() != 3 || dims[1] != 1 || dims[2] < prefill {
                 return Err(ModelError::Input(format!("latent step {t}, layer {l}: attention of shape {dims:?} does not cover {prefill} prefill keys with one query")));
             }
-            let rows: Vec<Vec<f32>> = a.narrow(2, 0, prefill)?.squeeze(1)?.to_dtype(DType::F32)?.to_vec2()?;
-            for row in rows {
-                for (b, x) in best.iter_mut().zip(row) {
-                    *b = b.max(x);
-                }
-            }
+            parts.push(a.narrow(2, 0, prefill)?.squeeze(1)?.to_dtype(DType::F32)?);
         }
-        if layers.is_empty() {
-            return Err(ModelError::Input(format!("latent step {t} has no layers")));
-        }
-        for (s, b) in sum.iter_mut().zip(best) {
-            *s += b;
-        }
+        per_step.push(Tensor::cat(&parts, 0)?.max(0)?);
     }
-    let n = attention.len() as f32;
-    Ok(sum.into_iter().map(|s| s / n).collect())
+    let s = Tensor::stack(&per_step, 0)?.mean(0)?;
+    Ok(s.to_vec1()?)
 }
 
 /// The indices of the ⌈ratio·T⌉ most salient tokens (at least one when T > 0), ascending
