@@ -37,14 +37,6 @@ enum Command {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    // The per-vehicle benchmarks time what an agent process does, with the agent's single
-    // compute thread (see laco-orch's spawn); RAYON_NUM_THREADS set by the user wins.
-    let per_vehicle = matches!(&cli.command, Command::Bench(cmd::bench::BenchCommand::Model(_) | cmd::bench::BenchCommand::Comm(_)));
-    if per_vehicle && std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        // SAFETY: nothing else runs yet: no thread has been spawned and no other code reads
-        // or writes the environment concurrently.
-        unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
-    }
     init_logging();
     let result = match cli.command {
         Command::Run(args) => cmd::run::run(args),

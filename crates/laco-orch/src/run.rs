@@ -184,13 +184,6 @@ impl Drop for Children {
 fn spawn(program: &Path, args: &[String], log: &Path) -> Result<Child, RunError> {
     let err = std::fs::File::create(log).map_err(|e| RunError::Io { what: format!("{}", log.display()), source: e })?;
     let mut cmd = Command::new(program);
-    // One vehicle, one compute thread: the model's ops are small enough that a thread pool
-    // costs more than it gains (about twice the latency per decision on 2 cores), and each
-    // process then leaves the other cores to the other vehicles. RAYON_NUM_THREADS set by
-    // the user wins.
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        cmd.env("RAYON_NUM_THREADS", "1");
-    }
     cmd.args(args)
         .stdin(Stdio::null())
         .stdout(Stdio::null())
