@@ -44,8 +44,12 @@ pub struct AttentionStudy {
     pub foreign_share_sskd: Vec<f64>,
 }
 
-/// Per layer `[heads, 1, keys]` attention of the `<act>` query after `prefix`, with `foreign`.
-fn act_attention(vla: &Vla, obs: &Observation, rig: &RigSpec, foreign: Option<&ForeignKv>) -> Result<(Vec<Vec<Vec<f32>>>, std::ops::Range<usize>, usize, Vec<usize>)> {
+/// The decision query's attention: per layer and head the weights over the keys, the
+/// observation tokens' range, the ego key count, and the foreign key count per layer.
+type ActAttention = (Vec<Vec<Vec<f32>>>, std::ops::Range<usize>, usize, Vec<usize>);
+
+/// Per layer `[heads, keys]` attention of the `<act>` query after the ego prefix, with `foreign`.
+fn act_attention(vla: &Vla, obs: &Observation, rig: &RigSpec, foreign: Option<&ForeignKv>) -> Result<ActAttention> {
     let mut mem = EgoMemory::default();
     mem.update(obs);
     let frame = features::frame(obs, rig, &mem);

@@ -8,7 +8,6 @@
 
 use std::sync::Arc;
 
-use laco_bus::payload::CommMode;
 use laco_model::vla::{Motion, Vla};
 use laco_sim::actors::vehicle::{lookahead, pedals_for, pure_pursuit};
 use laco_sim::actors::{Control, VehicleParams, VehicleState};
@@ -18,7 +17,7 @@ use laco_sim::observation::Observation;
 use laco_sim::rules::Idm;
 use laco_sim::sensors::RigSpec;
 
-use crate::comm::{CommAgent, CommOptions};
+use crate::comm::CommAgent;
 use crate::features;
 
 /// Checks that `vla` was trained on this crate's features.
@@ -90,8 +89,7 @@ pub struct ModelDriver {
 
 impl ModelDriver {
     pub fn new(vla: Arc<Vla>, rig: RigSpec) -> Self {
-        let agent = CommAgent::new(vla, rig, CommMode::Noncollab, CommOptions::default()).expect("noncollab with default options needs no set-up that can fail");
-        Self { agent, last: Motion::default(), reason: String::new() }
+        Self { agent: CommAgent::ego_only(vla, rig), last: Motion::default(), reason: String::new() }
     }
 
     /// One decision from an observation (its own sensor frame only).

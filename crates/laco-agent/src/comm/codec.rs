@@ -239,14 +239,14 @@ pub fn decode(header: &PayloadHeader, body: &[u8], expect: CommMode, shape: &Mod
             let per = heads * tokens * dim * dtype.size();
             let mut at = tokens * 4;
             let mut out = Vec::with_capacity(layers);
+            let mut tensor = |what: String| -> Result<Tensor, PayloadError> {
+                let v = get_floats(&body[at..at + per], dtype, &what)?;
+                at += per;
+                Tensor::from_vec(v, (heads, tokens, dim), device).map_err(|e| err(e.to_string()))
+            };
             for l in 0..layers {
-                let mut kv = [None, None];
-                for (i, name) in ["K", "V"].iter().enumerate() {
-                    let v = get_floats(&body[at..at + per], dtype, &format!("layer {l} {name}"))?;
-                    at += per;
-                    kv[i] = Some(Tensor::from_vec(v, (heads, tokens, dim), device).map_err(|e| err(e.to_string()))?);
-                }
-                let [Some(k), Some(v)] = kv else { unreachable!("both filled above") };
+                let k = tensor(format!("layer {l} K"))?;
+                let v = tensor(format!("layer {l} V"))?;
                 out.push(LayerKv::new(k, v).map_err(model_err)?);
             }
             Ok(Received::Kv(KvCache::from_layers(0, out, positions, None).map_err(model_err)?))

@@ -98,6 +98,14 @@ impl CommAgent {
         Ok(CommAgent { vla, rig, mode, opts, realign, shape, l_comm, memory: EgoMemory::default() })
     }
 
+    /// An ego-only (`noncollab`) agent: nothing to set up, so nothing can fail.
+    pub fn ego_only(vla: Arc<Vla>, rig: RigSpec) -> CommAgent {
+        let shape = ModelShape::of(&vla);
+        let opts = CommOptions::default();
+        let l_comm = opts.sskd_depth.layers_of(shape.layers);
+        CommAgent { vla, rig, mode: CommMode::Noncollab, opts, realign: None, shape, l_comm, memory: EgoMemory::default() }
+    }
+
     pub fn mode(&self) -> CommMode {
         self.mode
     }
