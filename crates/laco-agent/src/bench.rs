@@ -25,13 +25,18 @@ pub struct Timing {
     pub p90_ms: f64,
 }
 
-fn timing(mut v: Vec<f64>) -> Timing {
+/// The values of `v` at quantiles `qs` (nearest rank on the sorted values; 0 when empty).
+fn quantiles<const N: usize>(mut v: Vec<f64>, qs: [f64; N]) -> [f64; N] {
     if v.is_empty() {
-        return Timing::default();
+        return [0.0; N];
     }
     v.sort_by(f64::total_cmp);
-    let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
-    Timing { p50_ms: at(0.5), p90_ms: at(0.9) }
+    qs.map(|q| v[((v.len() - 1) as f64 * q).round() as usize])
+}
+
+fn timing(v: Vec<f64>) -> Timing {
+    let [p50_ms, p90_ms] = quantiles(v, [0.5, 0.9]);
+    Timing { p50_ms, p90_ms }
 }
 
 /// The numbers of one benchmark run.
@@ -103,13 +108,9 @@ pub struct P50P95 {
     pub p95: f64,
 }
 
-fn p50_p95(mut v: Vec<f64>) -> P50P95 {
-    if v.is_empty() {
-        return P50P95::default();
-    }
-    v.sort_by(f64::total_cmp);
-    let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
-    P50P95 { p50: at(0.5), p95: at(0.95) }
+fn p50_p95(v: Vec<f64>) -> P50P95 {
+    let [p50, p95] = quantiles(v, [0.5, 0.95]);
+    P50P95 { p50, p95 }
 }
 
 /// One mode's costs.
