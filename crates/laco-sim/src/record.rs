@@ -35,6 +35,11 @@ pub struct CavRecord {
     pub detected: [u32; 3],
     /// Distance to the nearest detected road user, m.
     pub nearest_m: Option<f64>,
+    /// How many of the detected objects are a scenario's hazard actors (the walker behind the
+    /// kiosk, the red-light runner): a tick where V1 has some and V0 none is a moment only
+    /// the collaborator can warn about. Absent in older recordings.
+    #[serde(default)]
+    pub hazards: u32,
     /// The control applied after this tick's observation (`None` once inactive).
     pub control: Option<[f64; 3]>,
 }
@@ -72,6 +77,7 @@ pub fn tick_record(world: &World, detections: &[Vec<crate::actors::ObjectState>]
             let dets = detections.get(i).map(Vec::as_slice).unwrap_or(&[]);
             let count = |k: ActorClass| dets.iter().filter(|o| o.class == k).count() as u32;
             let nearest_m = dets.iter().map(|o| (o.pos() - p.pos()).norm()).min_by(f64::total_cmp);
+            let hazards = dets.iter().filter(|o| world.scenarios.iter().any(|s| s.actors.contains(&o.id))).count() as u32;
             CavRecord {
                 id: i as u32,
                 pose: [p.x, p.y, p.yaw],
@@ -79,6 +85,7 @@ pub fn tick_record(world: &World, detections: &[Vec<crate::actors::ObjectState>]
                 active: c.active(),
                 detected: [count(ActorClass::Vehicle), count(ActorClass::Pedestrian), count(ActorClass::Cyclist)],
                 nearest_m,
+                hazards,
                 control: c.active().then(|| controls.get(i).map(|c| [c.steer, c.throttle, c.brake])).flatten(),
             }
         })
