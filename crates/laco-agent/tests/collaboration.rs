@@ -100,17 +100,22 @@ fn a_hazard_seen_only_by_the_collaborator_makes_laco_cautious() {
     let rig = RigSpec::front();
     let laco = CommOptions { sskd_depth: Depth::Layers(4), ..CommOptions::default() };
     let (mut alone, mut shared, mut erased) = (Vec::new(), Vec::new(), Vec::new());
+    // At the default depth, for the record (not asserted).
+    let (mut shallow, mut shallow_erased) = (Vec::new(), Vec::new());
     for (a, b) in moments("r17") {
         let id = hidden_from_ego(&a, &b).unwrap_or_else(|| panic!("tick {}: no hazard hidden from V0 and seen by V1", a.tick));
         let b_clear = erase(&b, &rig, id);
         alone.push(push(&a, &decide(&vla, None, &a, &b)));
         shared.push(push(&a, &decide(&vla, Some((CommMode::Laco, laco.clone())), &a, &b)));
         erased.push(push(&a, &decide(&vla, Some((CommMode::Laco, laco.clone())), &a, &b_clear)));
+        shallow.push(push(&a, &decide(&vla, Some((CommMode::Laco, CommOptions::default())), &a, &b)));
+        shallow_erased.push(push(&a, &decide(&vla, Some((CommMode::Laco, CommOptions::default())), &a, &b_clear)));
     }
     assert_eq!(alone.len(), 6, "ticks 40..=90");
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     let (m_alone, m_shared, m_erased) = (mean(&alone), mean(&shared), mean(&erased));
     println!("throttle − brake: alone {alone:.2?} (mean {m_alone:.3}), laco {shared:.2?} ({m_shared:.3}), laco without the hazard {erased:.2?} ({m_erased:.3})");
+    println!("at the default depth: laco {shallow:.2?} ({:.3}), without the hazard {shallow_erased:.2?} ({:.3})", mean(&shallow), mean(&shallow_erased));
     assert!(m_shared < m_alone - 0.1, "LACO is more cautious than driving alone: {m_shared:.3} vs {m_alone:.3}");
     assert!(m_shared < m_erased - 0.1, "the hazard, not the payload's presence, does it: {m_shared:.3} vs {m_erased:.3}");
 }
