@@ -17,16 +17,25 @@ fn suite(exp: &str, out: &std::path::Path) -> Value {
 }
 
 fn check_rows(v: &Value, labels: &[&str]) {
+    check_rows_with(v, labels, &vec![2; labels.len()]);
+}
+
+/// Every row in order, with `vehicles[i]` vehicles scored in row i, and every column finite.
+fn check_rows_with(v: &Value, labels: &[&str], vehicles: &[usize]) {
     let rows = v["rows"].as_array().unwrap();
     let got: Vec<&str> = rows.iter().map(|r| r["label"].as_str().unwrap()).collect();
     assert_eq!(got, labels);
-    for r in rows {
+    for (r, &n) in rows.iter().zip(vehicles) {
         assert_eq!(r["seeds"], 1, "{r}");
+        for k in ["vehicle_ds", "vehicle_rc"] {
+            let per = r[k].as_array().unwrap();
+            assert_eq!(per.len(), n, "{k}: {r}");
+            assert!(per.iter().all(|s| s["mean"].as_f64().is_some_and(|m| (0.0..=100.0).contains(&m))), "{k}: {r}");
+        }
         for k in ["ds", "rc", "latency_ms", "payload_kb", "traffic_kb_per_tick", "wall_ms_per_tick"] {
             let m = r[k]["mean"].as_f64().unwrap_or_else(|| panic!("{k} missing: {r}"));
             assert!(m.is_finite() && m >= 0.0, "{k} = {m}");
         }
-        assert_eq!(r["vehicle_ds"].as_array().unwrap().len(), 2);
         assert!(r["command"].as_str().unwrap().starts_with("laco run --suite smoke --seed K"));
     }
 }
@@ -115,4 +124,74 @@ fn speed_compares_every_mode_with_language_and_visual() {
         }
     }
     assert!((rows[1]["speedup_vs_language"]["mean"].as_f64().unwrap() - 1.0).abs() < 1e-9);
+}
+
+/// The sweep's x values and mean payload sizes (KB), row by row.
+fn xs_and_kb(v: &Value) -> (Vec<f64>, Vec<f64>) {
+    let rows = v["rows"].as_array().unwrap();
+    (rows.iter().map(|r| r["x"].as_f64().unwrap()).collect(), rows.iter().map(|r| r["payload_kb"]["mean"].as_f64().unwrap()).collect())
+}
+
+#[test]
+fn ablation_has_every_row_of_table_2() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = suite("ablation", dir.path());
+    let labels = ["none (ILD x, CHSA x, SSKD x)", "SSKD only (ILD x, CHSA x)", "ILD + CHSA (SSKD x)", "ILD + SSKD (CHSA x, full)", "LACO (ILD + CHSA + SSKD)"];
+    check_rows(&v, &labels);
+    let kb: Vec<f64> = v["rows"].as_array().unwrap().iter().map(|r| r["payload_kb"]["mean"].as_f64().unwrap()).collect();
+    // SSKD cuts layers and CHSA cuts tokens: the full method sends the least, nothing cut the most.
+    assert!(kb[4] < kb[3] && kb[4] < kb[2] && kb[1] < kb[0] && kb.iter().all(|&k| k <= kb[0]), "{kb:?}");
+    assert!(std::fs::read_to_string(dir.path().join("ablation.md")).unwrap().contains("| LACO (ILD + CHSA + SSKD) |"));
+}
+
+#[test]
+fn ratio_sweep_keeps_more_tokens_at_higher_retention() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = suite("ratio", dir.path());
+    check_rows(&v, &["laco", "laco"]);
+    let (xs, kb) = xs_and_kb(&v);
+    assert_eq!(xs, [10.0, 100.0]);
+    assert!(kb[1] > 2.0 * kb[0], "all tokens weigh more than a tenth: {kb:?}");
+    assert_eq!(&std::fs::read(dir.path().join("ratio.png")).unwrap()[1..4], b"PNG");
+}
+
+#[test]
+fn latent_step_sweep_sends_latent_tokens() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = suite("latent-steps", dir.path());
+    check_rows(&v, &["laco", "laco"]);
+    let (xs, kb) = xs_and_kb(&v);
+    assert_eq!(xs, [0.0, 10.0]);
+    assert!(kb[1] > kb[0], "ten latent steps add ten tokens: {kb:?}");
+    assert_eq!(&std::fs::read(dir.path().join("latent-steps.png")).unwrap()[1..4], b"PNG");
+}
+
+#[test]
+fn channel_sweep_covers_every_mode_and_impairment() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = suite("channel", dir.path());
+    let mut labels = Vec::new();
+    for m in ["language", "visual", "naive-kv", "laco"] {
+        for k in ["drop", "latency ms", "bandwidth Mbit/s"] {
+            labels.push(format!("{m} / {k}"));
+        }
+    }
+    check_rows(&v, &labels.iter().map(String::as_str).collect::<Vec<_>>());
+    let rows = v["rows"].as_array().unwrap();
+    let xs: Vec<f64> = rows.iter().map(|r| r["x"].as_f64().unwrap()).collect();
+    assert_eq!(xs, [0.9, 1000.0, 1.0].repeat(4));
+    for f in ["channel.md", "channel-drop.png", "channel-latency.png", "channel-bandwidth.png"] {
+        assert!(dir.path().join(f).exists(), "{f}");
+    }
+}
+
+#[test]
+fn scale_sweep_scores_every_vehicle() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = suite("scale", dir.path());
+    check_rows_with(&v, &["noncollab", "noncollab", "laco", "laco"], &[2, 4, 2, 4]);
+    let (xs, _) = xs_and_kb(&v);
+    assert_eq!(xs, [2.0, 4.0, 2.0, 4.0]);
+    let traffic: Vec<f64> = v["rows"].as_array().unwrap().iter().map(|r| r["traffic_kb_per_tick"]["mean"].as_f64().unwrap()).collect();
+    assert!(traffic[0] == 0.0 && traffic[3] > traffic[2] && traffic[2] > 0.0, "four senders send more than two: {traffic:?}");
 }
