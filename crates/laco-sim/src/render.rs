@@ -4,7 +4,8 @@
 //!
 //! Colours: connected vehicles orange (V0), green (V1), then purple, teal...;
 //! background vehicles blue, parked ones grey-blue; pedestrians magenta,
-//! cyclists cyan; buildings dark grey, props brown; sensor rays pale yellow.
+//! cyclists cyan; buildings dark grey, props brown; sensor rays pale yellow; a
+//! scenario's hazard actors (the walker behind the kiosk, the red-light runner) ringed red.
 
 use tiny_skia::{Color, FillRule, Paint, PathBuilder, Pixmap, Rect as SkRect, Stroke, Transform};
 
@@ -241,6 +242,16 @@ pub fn frame(world: &World, frames: &[Option<SensorFrame>], view: View) -> Optio
         // A white nose shows the heading.
         let nose = cav.state.pose.to_world(crate::geom::v2(0.5 * cav.params.length - 0.5, 0.0));
         cv.disc(nose, 0.35, &paint(255, 255, 255, a));
+    }
+    // Scenario hazards: a red ring.
+    for s in &world.scenarios {
+        for &a in &s.actors {
+            if let Some(o) = world.object_index(a).and_then(|k| world.objects().get(k)) {
+                let r = 0.5 * o.size[0].max(o.size[1]) + 1.2;
+                let ring: Vec<Vec2> = (0..=24).map(|k| o.pos() + dir(k as f64 * std::f64::consts::TAU / 24.0) * r).collect();
+                cv.line(&ring, 0.3, &paint(230, 20, 20, 255));
+            }
+        }
     }
     // Walk graph edges over roads are crosswalks; show jaywalkers' lines faintly.
     for w in &world.walkers {
