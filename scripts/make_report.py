@@ -97,6 +97,11 @@ def compare_attention(d):
             + f": {verdict(u)}."]
 
 
+def shown(cmd):
+    """A command line as a reader reruns it: `laco ...`, paths relative to the repository."""
+    return " ".join(["laco"] + [os.path.relpath(c, ROOT) if c.startswith(ROOT + os.sep) else c for c in cmd[1:]])
+
+
 def collaboration_picture(laco, figs, work):
     """Records route r00 with LACO (a walker behind a kiosk that the oncoming V1 sees first),
     finds the first tick where V1's sensor detects a scenario hazard that V0's does not, and
@@ -110,7 +115,7 @@ def collaboration_picture(laco, figs, work):
     v2v = [json.loads(l) for l in open(os.path.join(route, "v2v.jsonl")) if l.strip()]
     moment = next((t for t in ticks if len(t["cavs"]) > 1 and t["cavs"][1].get("hazards", 0) > 0
                    and t["cavs"][0].get("hazards", 0) == 0), None)
-    cmds = [" ".join(["laco"] + run[1:])]
+    cmds = [shown(run)]
     if moment is None:
         return ["No tick of this recording has a hazard seen by V1 only; no picture.", ""], cmds
     tick = moment["tick"]
@@ -118,7 +123,7 @@ def collaboration_picture(laco, figs, work):
     shutil.rmtree(frames, ignore_errors=True)
     draw = [laco, "render", route, "--frames", frames, "--from", str(tick), "--to", str(tick), "--every", "1", "--px-per-m", "6"]
     sh(draw)
-    cmds.append(" ".join(["laco"] + draw[1:]))
+    cmds.append(shown(draw))
     shutil.copy(os.path.join(frames, f"frame_{tick:05d}.png"), os.path.join(figs, "collaboration.png"))
     got = [m for m in v2v if m["receiver"] == 0 and m["fate"] == "deliver" and m["tick"] <= tick]
     v0, v1 = moment["cavs"][0], moment["cavs"][1]
