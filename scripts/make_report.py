@@ -83,7 +83,8 @@ def compare_speed(d):
     s = r["laco"]["speedup_vs_language"]["mean"]
     v = r["laco"]["speedup_vs_visual"]["mean"]
     return [f"- Paper (Fig. 5): LACO is much faster than language and only slightly slower than visual. Here LACO's per-tick "
-            f"speed-up is {s:.2f}x against language and {v:.2f}x against visual: {verdict(s > 1.5 and v > 0.5)}."]
+            f"speed-up is {s:.2f}x against language and {v:.2f}x against visual (\"slightly slower\" read as at most 25 % slower): "
+            f"{verdict(s > 1.5 and v >= 0.75)}."]
 
 
 def compare_attention(d):
