@@ -21,6 +21,9 @@ fn a_recorded_route_renders_to_frames_and_a_gif() {
     let first: serde_json::Value = serde_json::from_str(ticks.lines().next().unwrap()).unwrap();
     assert_eq!(first["cavs"].as_array().unwrap().len(), 2);
     assert!(first["cavs"][0]["control"].is_array() && first["cavs"][0]["pose"].is_array());
+    // r09: V1, waiting on the cross street, sees the red-light runner while V0 cannot.
+    let hazards = |l: &str, i: usize| serde_json::from_str::<serde_json::Value>(l).unwrap()["cavs"][i]["hazards"].as_u64().unwrap();
+    assert!(ticks.lines().any(|l| hazards(l, 1) > 0 && hazards(l, 0) == 0), "a tick where only V1 detects the scenario's hazard");
     let v2v = std::fs::read_to_string(route.join("v2v.jsonl")).unwrap();
     assert!(v2v.lines().any(|l| l.contains("\"fate\":\"deliver\"")), "deliveries are recorded");
 
