@@ -105,9 +105,7 @@ fn attention_study_reports_every_layer() {
     assert_eq!(top.len(), 100);
     let y = |k: usize| top[k][1].as_f64().unwrap();
     assert!((y(99) - 100.0).abs() < 1e-6 && (0..99).all(|k| y(k) <= y(k + 1) + 1e-9), "a cumulative share");
-    for f in ["attention.md", "attention.json", "attention-sparsity.png", "attention-entropy.png"] {
-        assert!(dir.path().join(f).exists(), "{f}");
-    }
+    has_files(dir.path(), &["attention.md", "attention.json", "attention-sparsity.png", "attention-entropy.png"]);
 }
 
 #[test]
@@ -124,6 +122,13 @@ fn speed_compares_every_mode_with_language_and_visual() {
         }
     }
     assert!((rows[1]["speedup_vs_language"]["mean"].as_f64().unwrap() - 1.0).abs() < 1e-9);
+}
+
+/// Every file of `names` exists in `dir`.
+fn has_files(dir: &std::path::Path, names: &[&str]) {
+    for f in names {
+        assert!(dir.join(f).exists(), "{f}");
+    }
 }
 
 /// The sweep's x values and mean payload sizes (KB), row by row.
@@ -177,12 +182,8 @@ fn channel_sweep_covers_every_mode_and_impairment() {
         }
     }
     check_rows(&v, &labels.iter().map(String::as_str).collect::<Vec<_>>());
-    let rows = v["rows"].as_array().unwrap();
-    let xs: Vec<f64> = rows.iter().map(|r| r["x"].as_f64().unwrap()).collect();
-    assert_eq!(xs, [0.9, 1000.0, 1.0].repeat(4));
-    for f in ["channel.md", "channel-drop.png", "channel-latency.png", "channel-bandwidth.png"] {
-        assert!(dir.path().join(f).exists(), "{f}");
-    }
+    assert_eq!(xs_and_kb(&v).0, [0.9, 1000.0, 1.0].repeat(4));
+    has_files(dir.path(), &["channel.md", "channel-drop.png", "channel-latency.png", "channel-bandwidth.png"]);
 }
 
 #[test]
