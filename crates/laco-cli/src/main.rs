@@ -8,6 +8,12 @@ use clap::{Parser, Subcommand};
 #[derive(Parser)]
 #[command(name = "laco", version, about = "Latent communication for collaborative driving: simulator, runtime, model, benchmarks")]
 struct Cli {
+    /// Threads one model computation may use (candle's CPU kernels; sets RAYON_NUM_THREADS,
+    /// which the agent processes of `laco run` inherit). Default: RAYON_NUM_THREADS if set,
+    /// else the cores this process may run on. With many vehicles on few cores,
+    /// `--threads 1` keeps the agent processes from competing for the same cores.
+    #[arg(long, global = true, value_name = "N", value_parser = clap::value_parser!(u16).range(1..=1024))]
+    threads: Option<u16>,
     #[command(subcommand)]
     command: Command,
 }
@@ -37,6 +43,7 @@ enum Command {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
+    set_compute_threads(cli.threads);
     init_logging();
     let result = match cli.command {
         Command::Run(args) => cmd::run::run(args),
@@ -61,6 +68,22 @@ fn main() -> std::process::ExitCode {
 
 fn is_broken_pipe(err: &anyhow::Error) -> bool {
     err.chain().any(|e| e.downcast_ref::<std::io::Error>().is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe))
+}
+
+/// Fixes how many threads candle's CPU kernels use. candle reads RAYON_NUM_THREADS at every
+/// matrix product and, when it is unset, counts the physical cores from /proc/cpuinfo each
+/// time; for the shipped model's small products that parse cost more than the product
+/// (`laco bench model`, decode step p50: 2.1–2.4 ms unset, 0.9 ms with it set to the same 2
+/// threads), so it is always set here, to the cores this process may use.
+fn set_compute_threads(threads: Option<u16>) {
+    let n = match threads {
+        Some(n) => usize::from(n),
+        None if std::env::var_os("RAYON_NUM_THREADS").is_some() => return,
+        None => std::thread::available_parallelism().map_or(1, |n| n.get()),
+    };
+    // SAFETY: called first thing in main, before this process starts any thread, so no
+    // other thread can be reading the environment.
+    unsafe { std::env::set_var("RAYON_NUM_THREADS", n.to_string()) };
 }
 
 /// Log lines on stderr, filtered by RUST_LOG (default: warnings and errors).
