@@ -54,7 +54,8 @@ fn act_attention(vla: &Vla, obs: &Observation, rig: &RigSpec, foreign: Option<&F
     mem.update(obs);
     let frame = features::frame(obs, rig, &mem);
     let inst = vla.vocab().encode(text::instruction(obs.command));
-    let (mut cache, _, prefix) = vla.prefill_prefix(&frame, &inst)?;
+    let pre = vla.prefill_prefix(&frame, &inst)?;
+    let (mut cache, prefix) = (pre.cache, pre.layout);
     let opts = ForwardOptions { exec: Exec::Fused, foreign, capture_attention: true, ..Default::default() };
     let p = Prompt { frame: &frame, instruction: &[], context: &[], visual: &[] };
     let (out, _) = vla.run_suffix(&p, special::ACT, &mut cache, &prefix, &opts)?;

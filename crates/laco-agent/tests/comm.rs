@@ -110,7 +110,8 @@ fn fusion_reaches_only_the_layers_below_l_comm_and_leaves_the_ego_cache_alone() 
     assert_eq!(&moved[..3], &p.positions()[..3]);
 
     // A decision with the fused payload: layers ≥ L_comm attend to the ego's keys only.
-    let (prefix, _, layout) = ego.vla().prefill_prefix(&laco_agent::features::frame(&a, &RigSpec::front(), &Default::default()), &[]).unwrap();
+    let pre = ego.vla().prefill_prefix(&laco_agent::features::frame(&a, &RigSpec::front(), &Default::default()), &[]).unwrap();
+    let (prefix, layout) = (pre.cache, pre.layout);
     let before: Vec<(Vec<u32>, Vec<u32>)> = prefix.layers().iter().map(|l| (bits(&l.k), bits(&l.v))).collect();
     let mut cache = prefix.clone();
     let opts = ForwardOptions { exec: Exec::Fused, foreign: Some(&foreign), capture_attention: true, ..Default::default() };
@@ -221,7 +222,7 @@ fn laco_payloads_follow_their_options_and_undercut_the_visual_payload() {
         let mut t = s.prefill(&b).unwrap();
         let out = s.outgoing(&mut t).unwrap().unwrap();
         let (h, len) = codec::header_for(&out, mode, dtype, 1, 0, 0, [0.0; 3]).unwrap();
-        (h, len, t.prefix_len() + 1)
+        (h, len, t.prefix_len())
     };
     let d = CommOptions::default();
     let (h, laco, t) = size(CommMode::Laco, d.clone());

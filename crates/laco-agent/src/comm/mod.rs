@@ -1,8 +1,9 @@
 //! The model's communication modes inside one agent, tick by tick (`laco run --comm`):
 //!
 //! 1. [`CommAgent::prefill`]: features of the ego's own observation → the **ego prefix**
-//!    prefilled once ([`Vla::prefill_prefix`]: its KV cache and projected observation
-//!    tokens). Nothing received changes it, so it is never recomputed ("latent prefilling").
+//!    prefilled once ([`Vla::prefill_prefix`]: its KV cache, projected observation tokens
+//!    and last hidden state). Nothing received changes it, so it is never recomputed
+//!    ("latent prefilling").
 //! 2. [`CommAgent::decide`]: what arrived is fused and only the suffix runs on top of the
 //!    prefix: `<ctx>` text (language), `<vis>` blocks (visual) or foreign KV attended to by
 //!    the `<act>` query (naive KV at every layer, LACO at layers `< L_comm` only, see
@@ -12,11 +13,16 @@
 //!    * `language`: the reasoning text decoded after `<desc>` (objects, scene, intent,
 //!      action), word ids;
 //!    * `visual`: the projected observation tokens of the prefix;
-//!    * `naive-kv`: the whole cache after the ego `<act>` step and m ILD latent steps, every layer;
-//!    * `laco`: ILD (m latent steps through W_a) → CHSA (the top ⌈ρT⌉ prefill tokens by
-//!      the latent queries' attention, `[KV_salient ‖ KV_latent]`) → SSKD (layers
-//!      `0 .. L_comm`). `--no-ild`: no latent steps, CHSA scores the `<act>` query's
-//!      attention instead; `--no-chsa`: every prefill token; `--no-sskd`: every layer.
+//!    * `naive-kv`: the whole cache after the prefix and m ILD latent steps, every layer;
+//!    * `laco`: ILD (m latent steps through W_a, starting from the prefix's last hidden
+//!      state `h^(0)` as in the paper's Sec. 4.2) → CHSA (the top ⌈ρT⌉ of the T prefix
+//!      tokens by the latent queries' attention, `[KV_salient ‖ KV_latent]`) → SSKD (layers
+//!      `0 .. L_comm`). `--no-ild`: no latent steps, CHSA scores the ego `<act>` query's
+//!      attention instead; `--no-chsa`: every prefix token; `--no-sskd`: every layer.
+//!
+//!    The latent steps continue the prefill directly: no ego `<act>` step is run for the
+//!    payload, so a vehicle that fused something for its own decision does not pay for a
+//!    second, ego-only decision step before its latent steps.
 //!
 //! [`codec`] puts these on the wire and checks what comes off it.
 
@@ -43,11 +49,8 @@ type Result<T> = std::result::Result<T, ModelError>;
 /// The ego-only `<act>` step after the prefix.
 #[derive(Clone, Debug)]
 struct EgoStep {
-    /// Prefix + `<act>`: the prefill `KV_prefill` of the paper (T tokens).
-    cache: KvCache,
-    /// `<act>`'s final hidden state `[1, d]`.
-    hidden: Tensor,
-    /// `<act>`'s attention per layer `[heads, 1, T]` (when CHSA may need it).
+    /// `<act>`'s attention per layer `[heads, 1, T + 1]` (when CHSA without latent steps
+    /// needs it).
     attention: Option<Vec<Tensor>>,
     motion: Motion,
 }
@@ -56,9 +59,12 @@ struct EgoStep {
 #[derive(Clone, Debug)]
 pub struct Tick {
     frame: Frame,
+    /// The prefix's cache: the paper's `KV_prefill` (T tokens).
     prefix_cache: KvCache,
     prefix: PromptLayout,
     obs_tokens: Tensor,
+    /// The prefix's last final hidden state `h^(0)`, `[1, d]`.
+    prefix_hidden: Tensor,
     ego: Option<EgoStep>,
 }
 
@@ -132,8 +138,8 @@ impl CommAgent {
         self.memory.update(obs);
         let frame = features::frame(obs, &self.rig, &self.memory);
         let inst = self.vla.vocab().encode(text::instruction(obs.command));
-        let (prefix_cache, obs_tokens, prefix) = self.vla.prefill_prefix(&frame, &inst)?;
-        Ok(Tick { frame, prefix_cache, prefix, obs_tokens, ego: None })
+        let p = self.vla.prefill_prefix(&frame, &inst)?;
+        Ok(Tick { frame, prefix_cache: p.cache, prefix: p.layout, obs_tokens: p.obs_tokens, prefix_hidden: p.last_hidden, ego: None })
     }
 
     fn ego_step(&self, tick: &mut Tick) -> Result<EgoStep> {
@@ -145,9 +151,8 @@ impl CommAgent {
         let opts = ForwardOptions { exec: Exec::Fused, capture_attention: capture, ..Default::default() };
         let p = Prompt { frame: &tick.frame, instruction: &[], context: &[], visual: &[] };
         let (out, _) = self.vla.run_suffix(&p, special::ACT, &mut cache, &tick.prefix, &opts)?;
-        let hidden = out.hidden.narrow(0, out.hidden.dims()[0] - 1, 1)?;
-        let motion = self.vla.motion_at(&hidden, 0)?;
-        let step = EgoStep { cache, hidden, attention: out.attention.map(|a| a.per_layer), motion };
+        let motion = self.vla.motion_at(&out.hidden, out.hidden.dims()[0] - 1)?;
+        let step = EgoStep { attention: out.attention.map(|a| a.per_layer), motion };
         tick.ego = Some(step.clone());
         Ok(step)
     }
@@ -201,27 +206,27 @@ impl CommAgent {
                 Ok(Some(Outgoing::Text(ids)))
             }
             CommMode::NaiveKv => {
-                let ego = self.ego_step(tick)?;
-                let mut cache = ego.cache;
+                let mut cache = tick.prefix_cache.clone();
                 if let Some(r) = &self.realign {
-                    ild::latent_steps(&self.vla.lm, r, &mut cache, &ego.hidden, self.opts.steps(), false)?;
+                    ild::latent_steps(&self.vla.lm, r, &mut cache, &tick.prefix_hidden, self.opts.steps(), false)?;
                 }
                 Ok(Some(Outgoing::Kv(cache)))
             }
             CommMode::Laco => {
-                let ego = self.ego_step(tick)?;
-                let t = ego.cache.len();
-                let mut cache = ego.cache;
+                let t = tick.prefix_cache.len();
+                let mut cache = tick.prefix_cache.clone();
                 let m = self.opts.steps();
                 let trace = match &self.realign {
-                    Some(r) if m > 0 => Some(ild::latent_steps(&self.vla.lm, r, &mut cache, &ego.hidden, m, self.opts.chsa)?),
+                    Some(r) if m > 0 => Some(ild::latent_steps(&self.vla.lm, r, &mut cache, &tick.prefix_hidden, m, self.opts.chsa)?),
                     _ => None,
                 };
                 let kept: Vec<usize> = if self.opts.chsa {
-                    let saliency = match (&trace, &ego.attention) {
-                        (Some(tr), _) => chsa::saliency(&tr.attention, t)?,
-                        (None, Some(a)) => chsa::saliency(std::slice::from_ref(a), t)?,
-                        (None, None) => return Err(ModelError::Input("CHSA without latent steps needs the <act> step's attention".into())),
+                    let saliency = match &trace {
+                        Some(tr) => chsa::saliency(&tr.attention, t)?,
+                        None => match self.ego_step(tick)?.attention {
+                            Some(a) => chsa::saliency(std::slice::from_ref(&a), t)?,
+                            None => return Err(ModelError::Input("CHSA without latent steps needs the <act> step's attention".into())),
+                        },
                     };
                     chsa::select(&saliency, self.opts.chsa_ratio)?
                 } else {

@@ -6,7 +6,7 @@
 //! Received keys keep the rotary phase the sender computed them with (see
 //! [`laco_model::ForeignKv`]): with the same prompt layout on both vehicles a
 //! collaborator's observation token j lands at the same relative distance from the ego's
-//! query as the ego's own token j. The sender's tail and latent tokens, however, sit at or
+//! query as the ego's own token j. The sender's latent tokens, however, sit at or
 //! after the ego's query position `q` (they were computed after the sender's prefill), so
 //! they would look like "future" tokens, which a causally trained model never saw. The
 //! receiver therefore re-rotates every received token at position ≥ `q` by one common

@@ -199,6 +199,20 @@ pub struct PromptLayout {
     pub len: usize,
 }
 
+/// The ego prefix of one tick, prefilled ([`Vla::prefill_prefix`]).
+#[derive(Clone, Debug)]
+pub struct PrefilledPrefix {
+    /// The prefix's KV cache (`layout.prefix` tokens).
+    pub cache: KvCache,
+    /// The projected observation tokens `[n_obs, d]` (the visual baseline's payload).
+    pub obs_tokens: Tensor,
+    /// Where each part sits (`tail`/`len` unset).
+    pub layout: PromptLayout,
+    /// The final hidden state (after the final norm) of the prefix's last token, `[1, d]`:
+    /// the paper's `h^(0)`, where ILD's latent steps start.
+    pub last_hidden: Tensor,
+}
+
 /// Embedding pieces in order, with the running length.
 #[derive(Default)]
 struct Seq {
@@ -492,17 +506,16 @@ impl Vla {
     }
 
     /// Prefills the ego prefix of `frame` and `instruction` into a fresh cache: the part of
-    /// every prompt of this tick that collaboration does not change. Returns the cache,
-    /// the projected observation tokens `[n_obs, d]` (the visual baseline's payload) and the
-    /// prefix layout (`layout.prefix` tokens; `tail`/`len` unset).
-    pub fn prefill_prefix(&self, frame: &Frame, instruction: &[u32]) -> Result<(KvCache, Tensor, PromptLayout)> {
+    /// every prompt of this tick that collaboration does not change.
+    pub fn prefill_prefix(&self, frame: &Frame, instruction: &[u32]) -> Result<PrefilledPrefix> {
         let (obs, state, route) = self.project(frame)?;
         let mut seq = Seq::default();
         let layout = self.assemble_prefix(&mut seq, &obs, &state, &route, instruction)?;
         let mut cache = self.lm.new_cache();
         let opts = ForwardOptions { exec: Exec::Fused, ..Default::default() };
-        self.lm.forward_embeds(&Tensor::cat(&seq.parts, 0)?, &mut cache, &opts)?;
-        Ok((cache, obs, layout))
+        let out = self.lm.forward_embeds(&Tensor::cat(&seq.parts, 0)?, &mut cache, &opts)?;
+        let last_hidden = out.hidden.narrow(0, layout.prefix - 1, 1)?;
+        Ok(PrefilledPrefix { cache, obs_tokens: obs, layout, last_hidden })
     }
 
     /// Runs the suffix of `p` (its visual blocks, context and `tail`) after a prefilled
