@@ -69,13 +69,30 @@ def compare_curve(d, name, paper, best_range):
 
 
 def compare_ablation(d):
-    rows = d["rows"]
-    full = rows[-1]["ds"]["mean"]
-    no_sskd = by_label(rows)["ILD + CHSA (SSKD x)"]["ds"]["mean"]
-    others = [r["ds"]["mean"] for r in rows[:-1]]
-    return [f"- Paper: disabling SSKD costs the most; full LACO is best or close to the uncompressed variant. Here full LACO "
-            f"{full:.2f}, without SSKD {no_sskd:.2f}, the other rows " + ", ".join(f"{x:.2f}" for x in others)
-            + f": {verdict(no_sskd == min(others) and full >= max(others) - 1.0)}."]
+    r = by_label(d["rows"])
+    full = r["LACO (ILD + CHSA + SSKD)"]
+    # The paper's rows 2-4 each take one module away from full LACO (without ILD, CHSA has
+    # no latent queries, so row 2 drops both); row 1 (nothing) is not such a variant.
+    variants = {"without SSKD": r["ILD + CHSA (SSKD x)"], "without ILD (and so CHSA)": r["SSKD only (ILD x, CHSA x)"],
+                "without CHSA (every prefill token)": r["ILD + SSKD (CHSA x, full)"]}
+    ds = {k: v["ds"]["mean"] for k, v in variants.items()}
+    worst = min(ds, key=ds.get)
+    listed = ", ".join(f"{k} {v:.2f}" for k, v in ds.items())
+
+    def notable(a, b):
+        return b["ds"]["mean"] - a["ds"]["mean"] > max(a["ds"]["std"], b["ds"]["std"])
+
+    no_ild, no_chsa = variants["without ILD (and so CHSA)"], variants["without CHSA (every prefill token)"]
+    close = abs(full["ds"]["mean"] - no_chsa["ds"]["mean"]) <= max(full["ds"]["std"], no_chsa["ds"]["std"], 1.0)
+    return [f"- Paper: of the variants that take one module away from LACO, disabling SSKD costs the most. Here full LACO "
+            f"{full['ds']['mean']:.2f}; {listed}: {verdict(worst == 'without SSKD')}.",
+            f"- Paper: removing ILD also causes a notable drop. Here {no_ild['ds']['mean']:.2f} without ILD against "
+            f"{full['ds']['mean']:.2f} (\"notable\" read as more than the larger std over seeds): {verdict(notable(no_ild, full))}.",
+            f"- Paper: CHSA keeps about the DS of the uncompressed cache while sending a fraction of it. Here {full['ds']['mean']:.2f} "
+            f"with CHSA ({full['payload_kb']['mean']:.2f} KB) against {no_chsa['ds']['mean']:.2f} without "
+            f"({no_chsa['payload_kb']['mean']:.2f} KB; \"about\" read as within the larger std, at least 1 DS): {verdict(close)}.",
+            f"- Paper: with no module at all (row 1) DS is lowest. Here {r['none (ILD x, CHSA x, SSKD x)']['ds']['mean']:.2f}: "
+            f"{verdict(r['none (ILD x, CHSA x, SSKD x)']['ds']['mean'] <= min(ds.values()))}."]
 
 
 def compare_speed(d):
