@@ -369,3 +369,35 @@ fn the_decoder_survives_100k_random_and_mutated_payloads() {
     assert_eq!(accepted + rejected, 100_000);
     assert!(rejected > 50_000 && accepted > 1_000, "accepted {accepted}, rejected {rejected}");
 }
+
+#[test]
+fn latent_steps_continue_the_prefill_from_its_last_hidden_state() {
+    let (_, b) = two_views();
+    let m = 3;
+    let mut s = agent(CommMode::NaiveKv, CommOptions { latent_steps: m, ..CommOptions::default() });
+    let mut t = s.prefill(&b).unwrap();
+    let Some(Outgoing::Kv(p)) = s.outgoing(&mut t).unwrap() else { panic!("naive-kv sends KV") };
+    assert_eq!(p.len(), t.prefix_len() + m, "the prefill and the latent steps, no <act> token");
+
+    // By hand: the same prefix, h^(0) = the final hidden state of its last token, then m
+    // latent steps through W_a.
+    let vla = s.vla();
+    let mut mem = laco_agent::features::EgoMemory::default();
+    mem.update(&b);
+    let frame = laco_agent::features::frame(&b, &RigSpec::front(), &mem);
+    let inst = vla.vocab().encode(laco_agent::text::instruction(b.command));
+    let pre = vla.prefill_prefix(&frame, &inst).unwrap();
+    let prompt = laco_model::vla::Prompt { frame: &frame, instruction: &inst, context: &[], visual: &[] };
+    let (out, _) = vla.prefill(&prompt, &mut vla.lm.new_cache(), &ForwardOptions::default()).unwrap();
+    let full = out.hidden.narrow(0, pre.layout.prefix - 1, 1).unwrap();
+    assert!(max_diff(&full, &pre.last_hidden) < 1e-4, "h^(0) is the prefix's last row of a full prefill");
+    let realign = laco_agent::laco::ild::Realignment::compute(&vla.lm, laco_agent::laco::ild::DEFAULT_RIDGE).unwrap();
+    let mut cache = pre.cache;
+    laco_agent::laco::ild::latent_steps(&vla.lm, &realign, &mut cache, &pre.last_hidden, m, false).unwrap();
+    assert_eq!(cache.positions(), p.positions());
+    for l in 0..p.num_layers() {
+        let (x, y) = (cache.layer(l).unwrap(), p.layer(l).unwrap());
+        assert_eq!(bits(&x.k), bits(&y.k), "layer {l} K");
+        assert_eq!(bits(&x.v), bits(&y.v), "layer {l} V");
+    }
+}
