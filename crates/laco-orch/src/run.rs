@@ -341,13 +341,17 @@ pub fn run_route(opts: &RunOptions, entry: &RouteEntry) -> Result<RouteRun, RunE
             WaitOutcome::Interrupted => return Err(RunError::Interrupted),
             WaitOutcome::TimedOut | WaitOutcome::Ready => {}
         }
-        // Dead children: an agent that exits while its vehicle drives has crashed.
+        // Dead children: an agent that exits while its vehicle drives has crashed. One that
+        // exits successfully has read its vehicle's end from the simulator, whose truth
+        // saying so may simply not have been read here yet: not a crash.
         let mut ended = VehicleEndHeader::default();
         for (v, slot) in children.agents.iter_mut().enumerate() {
             let Some(c) = slot else { continue };
             if let Ok(Some(status)) = c.try_wait() {
                 *slot = None;
-                if active[v] && !dead[v] {
+                if status.success() {
+                    dead[v] = true;
+                } else if active[v] && !dead[v] {
                     tracing::warn!(vehicle = v, "agent exited while driving ({status})");
                     dead[v] = true;
                     ended.ended[ended.count as usize] = [v as u32, VehicleEnd::AgentCrashed as u32];
