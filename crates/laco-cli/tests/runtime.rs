@@ -34,6 +34,11 @@ fn leftovers(run_id: &str) -> Vec<PathBuf> {
     out
 }
 
+/// The process directory (session, logs) of each route of a run without `--out`.
+fn run_dirs(v: &Value) -> Vec<PathBuf> {
+    v["routes"].as_array().expect("routes").iter().map(|r| std::env::temp_dir().join("laco-runs").join(r["run_id"].as_str().expect("run id"))).collect()
+}
+
 fn vehicles(v: &Value) -> Vec<&Value> {
     v["routes"].as_array().expect("routes").iter().flat_map(|r| r["vehicles"].as_array().expect("vehicles").iter()).collect()
 }
@@ -58,6 +63,9 @@ fn two_four_and_eight_vehicles_complete_a_scenario() {
             assert!(veh["comm"]["sent"].as_u64().unwrap() > 0, "every vehicle sends in perception mode");
         }
         assert_clean(&v);
+        for d in run_dirs(&v) {
+            assert!(!d.exists(), "the process directory of a route that ended normally stays: {}", d.display());
+        }
     }
 }
 
@@ -143,6 +151,11 @@ fn a_hung_agent_is_a_communication_timeout() {
     assert_eq!(vs[0]["termination"].as_str(), Some("comm_timeout"));
     assert_ne!(vs[1]["termination"].as_str(), Some("comm_timeout"));
     assert_clean(&v);
+    // The hung agent's log stays for the user to read.
+    for d in run_dirs(&v) {
+        assert!(d.join("agent0.log").exists(), "{} has no agent0.log", d.display());
+        let _ = std::fs::remove_dir_all(&d);
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 

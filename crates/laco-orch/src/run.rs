@@ -18,7 +18,7 @@ use laco_bus::wire::{
 };
 use laco_bus::{Run, RunGuard, SliceChannel, SliceChannelConfig, WaitOutcome, Waiter};
 use laco_sim::episode::{EpisodeConfig, RouteResult, VehicleMean};
-use laco_sim::scoring::{MeanScore, RouteScore, mean_scores};
+use laco_sim::scoring::{MeanScore, RouteScore, Termination, mean_scores};
 use laco_sim::session::Session;
 use laco_sim::suite::RouteEntry;
 
@@ -42,6 +42,10 @@ pub struct RunOptions {
     pub max_payload_bytes: usize,
     /// Where run directories (sessions, logs, results) go.
     pub work_dir: PathBuf,
+    /// Keep a route's run directory after it ends normally. Otherwise it is removed then;
+    /// it stays (and the run says where) when a vehicle's agent crashed or timed out, for
+    /// its log, and when the route fails.
+    pub keep_work_dir: bool,
     /// Record every route into `record/<route>/` (see `laco_sim::record`).
     pub record: Option<PathBuf>,
     /// Leave wall-clock measurements (payload generation times, wall time, the run's process
@@ -526,7 +530,7 @@ pub fn run_route(opts: &RunOptions, entry: &RouteEntry) -> Result<RouteRun, RunE
     }
     let text = std::fs::read_to_string(&session.results).map_err(|e| RunError::Io { what: format!("{}", session.results.display()), source: e })?;
     let result: RouteResult = serde_json::from_str(&text).map_err(|e| RunError::Simulator(format!("unreadable results: {e}")))?;
-    let vehicles = result
+    let vehicles: Vec<VehicleRun> = result
         .vehicles
         .into_iter()
         .map(|r| {
@@ -545,6 +549,12 @@ pub fn run_route(opts: &RunOptions, entry: &RouteEntry) -> Result<RouteRun, RunE
     drop((keep_obs, keep, keep_v2v, truth, to_sim, permit_pubs, v2v_subs, ctrl_subs, truth_sub, to_sim_pub));
     drop(node);
     guard.cleanup()?;
+    let troubled = vehicles.iter().any(|v| matches!(v.result.termination, Termination::AgentCrashed | Termination::CommTimeout));
+    if troubled {
+        tracing::warn!(dir = %dir.display(), "a vehicle's agent crashed or timed out: its log is kept");
+    } else if !opts.keep_work_dir {
+        std::fs::remove_dir_all(&dir).map_err(|e| RunError::Io { what: format!("removing {}", dir.display()), source: e })?;
+    }
     Ok(RouteRun {
         route: result.route,
         hidden_hazard: result.hidden_hazard,

@@ -222,6 +222,7 @@ pub(crate) fn options(args: &RunArgs) -> Result<(RunOptions, Suite)> {
         comm_timeout_s: args.comm_timeout_s,
         max_payload_bytes: args.max_payload_bytes.max(1024),
         work_dir,
+        keep_work_dir: args.out.is_some(),
         deterministic: args.deterministic,
         record: args.record.clone(),
         program: std::env::current_exe().context("finding the laco binary to spawn")?,
