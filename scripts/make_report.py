@@ -36,6 +36,51 @@ def by_label(rows):
     return {r["label"]: r for r in rows}
 
 
+def summarise_channel(d, main=None):
+    """What the channel sweep shows (the paper has no such experiment): per mode, DS on a
+    clean channel (drop 0) and at the harshest setting of each sweep, and whether the worst
+    of them is below the clean DS by more than the spread over seeds."""
+    rows = d["rows"]
+    modes = []
+    for r in rows:
+        m = r["label"].split(" / ")[0]
+        if m not in modes:
+            modes.append(m)
+    out = ["- The paper does not study the channel; this is what this runtime shows."]
+    if main is not None:
+        nc = by_label(main["rows"]).get("noncollab")
+        if nc:
+            out.append(f"- For reference, noncollab (no messages at all) scores DS {nc['ds']['mean']:.2f} ± {nc['ds']['std']:.2f} (main experiment).")
+    for m in modes:
+        mine = [r for r in rows if r["label"].startswith(m + " / ")]
+        clean = next((r for r in mine if r["label"].endswith("/ drop") and r["x"] == 0), None)
+        if clean is None:
+            continue
+        parts = []
+        worst = None
+        for what, pick in [("drop", max), ("latency ms", max), ("bandwidth Mbit/s", min)]:
+            sweep = [r for r in mine if r["label"].endswith("/ " + what) and r["x"] is not None]
+            if not sweep:
+                continue
+            r = next(r for r in sweep if r["x"] == pick(x["x"] for x in sweep))
+            parts.append(f"{what} {r['x']:g}: {r['ds']['mean']:.2f}")
+            if worst is None or r["ds"]["mean"] < worst["ds"]["mean"]:
+                worst = r
+        measured = next((r for r in mine if r["label"].endswith("/ latency measured")), None)
+        if measured:
+            parts.append(f"measured latency: {measured['ds']['mean']:.2f}")
+        c = clean["ds"]
+        line = f"- `{m}`: clean channel DS {c['mean']:.2f} ± {c['std']:.2f}; " + ", ".join(parts)
+        if worst is not None:
+            gap = c["mean"] - worst["ds"]["mean"]
+            spread = max(c["std"], worst["ds"]["std"])
+            line += (f"; the worst ({worst['label'].split(' / ')[1]} {worst['x']:g}) is {gap:.2f} below the clean channel, "
+                     + ("more than the spread over seeds." if gap > spread else f"within the spread over seeds (std up to {spread:.2f}).")
+                     )
+        out.append(line)
+    return out
+
+
 def compare_main(d):
     r = by_label(d["rows"])
     out = []
@@ -195,6 +240,7 @@ def main():
         "latent-steps": lambda d: compare_curve(d, "latent steps", "a moderate number of latent steps (about 10) is best", (5, 20)),
         "speed": compare_speed,
         "attention": compare_attention,
+        "channel": lambda d: summarise_channel(d, results["main"][0] if "main" in results else None),
     }
     missing = [e for e in EXPERIMENTS if e not in results]
     if missing:
@@ -210,7 +256,7 @@ def main():
                 lines += [f"![{f}](results/{f})", ""]
         if exp in compare:
             try:
-                lines += ["Against the paper:", ""] + compare[exp](d) + [""]
+                lines += ["What it shows:" if exp == "channel" else "Against the paper:", ""] + compare[exp](d) + [""]
             except (KeyError, ValueError, ZeroDivisionError) as e:
                 lines += [f"(no comparison: {e!r})", ""]
     pic, cmds = collaboration_picture(laco, figs, os.path.join(ROOT, out))
