@@ -39,7 +39,9 @@ fn mode_runs(mode: &str, extra: &[&str], bytes: std::ops::Range<f64>) {
             assert!((0.0..=100.0).contains(&f("ds")) && (0.0..=100.0).contains(&f("rc")), "{p}");
             assert!(f("sent") > 0.0 && f("delivered") > 0.0, "{mode} ×{n}: no traffic: {p}");
             assert!(bytes.contains(&f("mean_payload_bytes")), "{mode} ×{n}: payload {} bytes, expected {bytes:?}", f("mean_payload_bytes"));
-            assert!(f("mean_latency_ms") > 0.0 && f("p95_latency_ms") >= f("mean_latency_ms") * 0.5, "{p}");
+            // (A mean can lie above the p95: one stalled message among hundreds of
+            // sub-millisecond ones, on a loaded machine, moves the mean but not the p95.)
+            assert!(f("mean_latency_ms") > 0.0 && f("p95_latency_ms") > 0.0, "{p}");
         }
         for r in v["routes"].as_array().unwrap() {
             for veh in r["vehicles"].as_array().unwrap() {
