@@ -553,7 +553,10 @@ pub fn run_route(opts: &RunOptions, entry: &RouteEntry) -> Result<RouteRun, RunE
     if troubled {
         tracing::warn!(dir = %dir.display(), "a vehicle's agent crashed or timed out: its log is kept");
     } else if !opts.keep_work_dir {
-        std::fs::remove_dir_all(&dir).map_err(|e| RunError::Io { what: format!("removing {}", dir.display()), source: e })?;
+        if let Err(e) = std::fs::remove_dir_all(&dir) {
+            // The route is scored: a folder that cannot be removed is no reason to lose that.
+            tracing::warn!(dir = %dir.display(), "could not remove the route's process folder: {e}");
+        }
     }
     Ok(RouteRun {
         route: result.route,
