@@ -212,6 +212,13 @@ fn ctrl_c_reaps_every_child_and_cleans_up() {
     assert!(ps.stdout.is_empty(), "children left: {}", String::from_utf8_lossy(&ps.stdout));
     let left: Vec<_> = std::fs::read_dir("/dev/shm").unwrap().flatten().filter(|e| e.file_name().to_string_lossy().starts_with(&prefix)).collect();
     assert!(left.is_empty(), "{left:?}");
+    // The interrupted route's process folder stays, as for any route that did not end
+    // normally; this test removes it.
+    if let Ok(rd) = std::fs::read_dir(std::env::temp_dir().join("laco-runs")) {
+        for e in rd.flatten().filter(|e| e.file_name().to_string_lossy().starts_with(&prefix)) {
+            let _ = std::fs::remove_dir_all(e.path());
+        }
+    }
 }
 
 #[test]
