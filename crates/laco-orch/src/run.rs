@@ -336,6 +336,7 @@ pub fn run_route(opts: &RunOptions, entry: &RouteEntry) -> Result<RouteRun, RunE
     let mut stats: Vec<StatsBuilder> = vec![StatsBuilder::default(); n];
     let mut counts: Vec<(u64, u64, u64)> = vec![(0, 0, 0); n];
     let mut dead = vec![false; n];
+    let mut crashed = vec![false; n];
     let mut active = vec![true; n];
     let mut faults_done = vec![false; opts.faults.processes.len()];
     let mut last_tick = 0u64;
@@ -358,6 +359,7 @@ pub fn run_route(opts: &RunOptions, entry: &RouteEntry) -> Result<RouteRun, RunE
                 } else if active[v] && !dead[v] {
                     tracing::warn!(vehicle = v, "agent exited while driving ({status})");
                     dead[v] = true;
+                    crashed[v] = true;
                     ended.ended[ended.count as usize] = [v as u32, VehicleEnd::AgentCrashed as u32];
                     ended.count += 1;
                 }
@@ -366,6 +368,11 @@ pub fn run_route(opts: &RunOptions, entry: &RouteEntry) -> Result<RouteRun, RunE
         if ended.count > 0 {
             to_sim_pub.publish(ended, &[])?;
         }
+        // A simulator that has exited normally may have published truths (the last one
+        // included) and the agents messages that are not read yet: read them all first, or
+        // a loaded machine would end the run a tick early (seen as one message and one tick
+        // fewer in deterministic results).
+        let mut sim_exited = false;
         if let Some(c) = &mut children.sim {
             if let Ok(Some(status)) = c.try_wait() {
                 children.sim = None;
@@ -373,7 +380,7 @@ pub fn run_route(opts: &RunOptions, entry: &RouteEntry) -> Result<RouteRun, RunE
                     let log = std::fs::read_to_string(dir.join("sim.log")).unwrap_or_default();
                     return Err(RunError::Simulator(format!("{status}: {}", log.trim())));
                 }
-                break;
+                sim_exited = true;
             }
         }
         let mut truths = Vec::new();
@@ -432,7 +439,10 @@ pub fn run_route(opts: &RunOptions, entry: &RouteEntry) -> Result<RouteRun, RunE
                 let tx = channel.transmit(m);
                 let Some(at_send) = history.get(&m.tick) else { continue };
                 for r in 0..n {
-                    if r == m.sender as usize || dead[r] || at_send[r].active == 0 {
+                    // Whether the receiver drove when the message was sent decides, not when
+                    // this process noticed that a finished agent exited (a wall-clock race
+                    // that made deterministic results differ by a delivery under load).
+                    if r == m.sender as usize || crashed[r] || at_send[r].active == 0 {
                         continue;
                     }
                     let fate = channel.fate(m, tx, r as u32, [at_send[r].x, at_send[r].y]);
@@ -501,6 +511,9 @@ pub fn run_route(opts: &RunOptions, entry: &RouteEntry) -> Result<RouteRun, RunE
                 let c = s.header();
                 counts[v] = (c.accepted, c.rejected, c.missing);
             })?;
+        }
+        if sim_exited {
+            break;
         }
     }
     // The simulator writes its results and exits; agents end with their routes.
