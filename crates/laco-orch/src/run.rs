@@ -43,8 +43,8 @@ pub struct RunOptions {
     /// Where run directories (sessions, logs, results) go.
     pub work_dir: PathBuf,
     /// Keep a route's run directory after it ends normally. Otherwise it is removed then;
-    /// it stays (and the run says where) when a vehicle's agent crashed or timed out, for
-    /// its log, and when the route fails.
+    /// it stays when a vehicle's agent crashed or timed out (for its log; a warning names
+    /// the folder) and when the route fails.
     pub keep_work_dir: bool,
     /// Record every route into `record/<route>/` (see `laco_sim::record`).
     pub record: Option<PathBuf>,
