@@ -24,6 +24,27 @@
 //! | 73 | share of the patch's rays that hit something |
 //! | 74..130 | per ray: class one-hot (5), hit point − nearest hit point, world axes, / 10 m (2) |
 //!
+//! # Object tokens (also [`OBS_DIM`] floats, [`OBJECT_TOKENS`] of them, after the patches)
+//! The road users the ego's own sensor detected (hit by at least one ray, with what can be
+//! observed of them: position, velocity, class, heading, size, hazard lights; no intent),
+//! nearest first, as a VLM's detection queries would summarise them; padded with empty
+//! tokens when fewer are seen. The patches say where something is; these say what it is,
+//! in the same world frame, so a receiver reads a collaborator's object token as its own.
+//! | floats | feature |
+//! |---|---|
+//! | 0..34 | position: raw (2) + Fourier (32) (all 0 for an empty token) |
+//! | 34..66 | Fourier of the position moved on by the velocity for 1.5 s |
+//! | 66..71 | class one-hot as for patches (none for an empty token) |
+//! | 71..73 | velocity, world frame, / 10 m/s |
+//! | 73 | 0 (the patches' hit share) |
+//! | 74 | 1: an object token |
+//! | 75 | speed / 10 m/s |
+//! | 76 | hazard lights on |
+//! | 77..79 | heading, world frame: cos, sin |
+//! | 79..81 | length, width / 5 m |
+//! | 81 | distance from the ego / 50 m |
+//! | 82..130 | 0 |
+//!
 //! # State token ([`STATE_DIM`])
 //! ego position raw + Fourier (34), cos/sin yaw (2), speed / 10, steer, traffic light seen
 //! (now or within 1.5 s) one-hot none/red/yellow/green (4) and its stop line / 50 m,
@@ -35,14 +56,17 @@
 //! along the route / 40 m.
 
 use laco_model::vla::Frame;
+use laco_sim::actors::ObjectState;
 use laco_sim::geom::{Vec2, dir};
 use laco_sim::map::LightState;
 use laco_sim::observation::{Command, Observation, WAYPOINT_SPACING_M};
 use laco_sim::sensors::{HitClass, RigSpec};
 
 /// Name of this feature layout (recorded in the model's config).
-pub const FEATURES: &str = "laco-world-v1";
+pub const FEATURES: &str = "laco-world-v2";
 pub const RAYS_PER_TOKEN: usize = 8;
+/// Object tokens per frame (the nearest detected road users).
+pub const OBJECT_TOKENS: usize = 6;
 pub const WAVELENGTHS_M: [f64; 8] = [4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0];
 const FOURIER: usize = 4 * WAVELENGTHS_M.len();
 const POS: usize = 2 + FOURIER;
@@ -135,6 +159,40 @@ impl EgoMemory {
     }
 }
 
+/// The road users (vehicles, pedestrians, cyclists) the ego's sensor detected, nearest first.
+pub fn road_users(obs: &Observation) -> Vec<&ObjectState> {
+    let ego = obs.pose.pos();
+    let mut v: Vec<&ObjectState> = obs.sensor.detections.iter().filter(|o| o.class != laco_sim::actors::ActorClass::Static).collect();
+    v.sort_by(|a, b| (a.pos() - ego).norm().total_cmp(&(b.pos() - ego).norm()));
+    v
+}
+
+/// One object token (see the module docs); `None`: an empty one.
+fn push_object(out: &mut Vec<f32>, o: Option<&ObjectState>, ego: Vec2) {
+    let before = out.len();
+    match o {
+        Some(o) => {
+            let (p, v) = (o.pos(), o.vel());
+            push_pos(out, p);
+            push_fourier(out, p + v * 1.5);
+            let mut one_hot = [0.0f32; 5];
+            one_hot[class_slot(o.class.into())] = 1.0;
+            out.extend_from_slice(&one_hot);
+            out.extend_from_slice(&[(v.x / 10.0) as f32, (v.y / 10.0) as f32, 0.0, 1.0]);
+            out.push((o.speed() / 10.0) as f32);
+            out.push(if o.hazard_lights { 1.0 } else { 0.0 });
+            out.extend_from_slice(&[o.pose.yaw.cos() as f32, o.pose.yaw.sin() as f32]);
+            out.extend_from_slice(&[(o.size[0] / 5.0) as f32, (o.size[1] / 5.0) as f32]);
+            out.push(((p - ego).norm() / 50.0) as f32);
+        }
+        None => {
+            out.resize(before + POS + FOURIER, 0.0);
+            out.extend_from_slice(&[1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+        }
+    }
+    out.resize(before + OBS_DIM, 0.0);
+}
+
 /// The route waypoints of `obs` in the world frame.
 pub fn route_world(obs: &Observation) -> Vec<Vec2> {
     obs.waypoints.iter().map(|w| obs.pose.to_world(Vec2::new(w[0], w[1]))).collect()
@@ -183,6 +241,11 @@ pub fn frame(obs: &Observation, rig: &RigSpec, mem: &EgoMemory) -> Frame {
             debug_assert_eq!(obs_f.len() - before, OBS_DIM);
             n_obs += 1;
         }
+    }
+    let users = road_users(obs);
+    for k in 0..OBJECT_TOKENS {
+        push_object(&mut obs_f, users.get(k).copied(), pose.pos());
+        n_obs += 1;
     }
 
     let mut state = Vec::with_capacity(STATE_DIM);
@@ -310,8 +373,8 @@ mod tests {
         let b = Pose2::new(20.0, 10.0, std::f64::consts::FRAC_PI_2);
         let fa = frame(&obs_with(a, rays_seeing(a, walker, vel)), &rig(RAYS_PER_TOKEN), &EgoMemory::default());
         let fb = frame(&obs_with(b, rays_seeing(b, walker, vel)), &rig(RAYS_PER_TOKEN), &EgoMemory::default());
-        assert_eq!((fa.n_obs, fb.n_obs), (1, 1));
-        assert_eq!(fa.obs.len(), OBS_DIM);
+        assert_eq!((fa.n_obs, fb.n_obs), (1 + OBJECT_TOKENS, 1 + OBJECT_TOKENS));
+        assert_eq!(fa.obs.len(), fa.n_obs * OBS_DIM);
         let object = 0..74;
         let err = object.clone().map(|i| (fa.obs[i] - fb.obs[i]).abs()).fold(0.0f32, f32::max);
         assert!(err < 1e-4, "object features differ by {err}");
@@ -319,6 +382,52 @@ mod tests {
         // (In the ego frames the walker is 20 m straight ahead of A but 20 m ahead of B
         // moving the other way across: an ego-relative token would differ.) The ego states do.
         assert!((fa.state[0] - fb.state[0]).abs() > 0.05, "the ego states are different");
+    }
+
+    fn detected(class: laco_sim::actors::ActorClass, at: Vec2, vel: Vec2, n: u32) -> ObjectState {
+        ObjectState {
+            id: laco_sim::actors::ActorRef::Walker(n),
+            class,
+            pose: Pose2::new(at.x, at.y, vel.y.atan2(vel.x)),
+            velocity: [vel.x, vel.y],
+            size: [0.6, 0.6],
+            lane: None,
+            intent: None,
+            hazard_lights: false,
+            waiting_since: None,
+            threat: None,
+        }
+    }
+
+    #[test]
+    fn object_tokens_list_the_detected_road_users_nearest_first_in_the_world_frame() {
+        use laco_sim::actors::ActorClass;
+        let walker = detected(ActorClass::Pedestrian, Vec2::new(20.0, 30.0), Vec2::new(1.5, -0.5), 0);
+        let mut far_car = detected(ActorClass::Vehicle, Vec2::new(60.0, 30.0), Vec2::new(-8.0, 0.0), 1);
+        far_car.hazard_lights = true;
+        let wall = detected(ActorClass::Static, Vec2::new(5.0, 30.0), Vec2::zeros(), 2);
+        let tokens = |pose: Pose2| {
+            let mut o = obs_with(pose, Vec::new());
+            o.sensor.detections = vec![far_car.clone(), wall.clone(), walker.clone()];
+            let f = frame(&o, &rig(0), &EgoMemory::default());
+            assert_eq!(f.n_obs, OBJECT_TOKENS);
+            f.obs
+        };
+        // Seen from the west driving east and from the south driving north.
+        let (a, b) = (tokens(Pose2::new(0.0, 30.0, 0.0)), tokens(Pose2::new(20.0, 10.0, std::f64::consts::FRAC_PI_2)));
+        let (wa, ca) = (&a[..OBS_DIM], &a[OBS_DIM..2 * OBS_DIM]);
+        assert_eq!(wa[66 + 3], 1.0, "the nearer road user first: the walker (statics are no road users)");
+        assert_eq!((ca[66 + 2], ca[76]), (1.0, 1.0), "then the vehicle, hazard lights on");
+        assert!((wa[0] - 0.1).abs() < 1e-6 && (wa[1] - 0.15).abs() < 1e-6, "world position / 200 m");
+        assert!((wa[75] - 0.158_113_9).abs() < 1e-5, "speed / 10");
+        // Everything but the distance from the ego is the same from both viewpoints.
+        for (k, (x, y)) in a.iter().zip(&b).enumerate() {
+            if k % OBS_DIM != 81 {
+                assert!((x - y).abs() < 1e-5, "float {k} differs: {x} vs {y}");
+            }
+        }
+        assert_eq!(&a[2 * OBS_DIM..], &b[2 * OBS_DIM..], "empty tokens");
+        assert_eq!(a[2 * OBS_DIM + 66], 1.0);
     }
 
     #[test]
@@ -336,7 +445,12 @@ mod tests {
         assert_eq!(f.state.len(), STATE_DIM);
         assert_eq!(f.n_route, 10);
         assert_eq!(f.route.len(), 10 * ROUTE_DIM);
-        assert_eq!(f.n_obs, 0);
+        assert_eq!(f.n_obs, OBJECT_TOKENS, "no patches; the object tokens, all empty");
+        for k in 0..OBJECT_TOKENS {
+            let t = &f.obs[k * OBS_DIM..(k + 1) * OBS_DIM];
+            assert_eq!((t[66], t[74]), (1.0, 1.0), "an empty object token: class none, object flag");
+            assert_eq!(t.iter().filter(|x| **x != 0.0).count(), 2);
+        }
         // Stop sign seen, served after standing 1.1 s within 4 m of it.
         let base = POS + 2 + 2 + 5;
         assert_eq!(&f.state[base..base + 3], &[1.0, 0.05, 1.0]);

@@ -17,10 +17,11 @@ use laco_sim::geom::Vec2;
 use laco_sim::map::LightState;
 use laco_sim::observation::{Command, Observation};
 
-use crate::features::{EgoMemory, route_world};
+use crate::features::{EgoMemory, road_users, route_world};
 
 /// At most this many objects are described (the nearest ones).
 pub const MAX_OBJECTS: usize = 4;
+const _: () = assert!(MAX_OBJECTS <= crate::features::OBJECT_TOKENS, "the model sees every object a description mentions");
 /// Coordinates and distances are rounded to this many metres.
 const GRID_M: f64 = 2.0;
 /// The coordinate range the vocabulary covers, m.
@@ -61,10 +62,9 @@ fn grid(x: f64) -> i32 {
 }
 
 /// The objects a description mentions: the nearest detected road users, nearest first.
+/// (They are the first of the model's object tokens, `features::road_users`.)
 pub fn mentioned(obs: &Observation) -> Vec<&ObjectState> {
-    let ego = obs.pose.pos();
-    let mut v: Vec<&ObjectState> = obs.sensor.detections.iter().filter(|o| class_word(o.class).is_some()).collect();
-    v.sort_by(|a, b| (a.pos() - ego).norm().total_cmp(&(b.pos() - ego).norm()));
+    let mut v = road_users(obs);
     v.truncate(MAX_OBJECTS);
     v
 }
