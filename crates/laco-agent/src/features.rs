@@ -43,7 +43,8 @@
 //! | 77..79 | heading, world frame: cos, sin |
 //! | 79..81 | length, width / 5 m |
 //! | 81 | distance from the ego / 50 m |
-//! | 82..130 | 0 |
+//! | 82..88 | its rank, one-hot (0 nearest; set on empty tokens too) |
+//! | 88..130 | 0 |
 //!
 //! # State token ([`STATE_DIM`])
 //! ego position raw + Fourier (34), cos/sin yaw (2), speed / 10, steer, traffic light seen
@@ -168,7 +169,7 @@ pub fn road_users(obs: &Observation) -> Vec<&ObjectState> {
 }
 
 /// One object token (see the module docs); `None`: an empty one.
-fn push_object(out: &mut Vec<f32>, o: Option<&ObjectState>, ego: Vec2) {
+fn push_object(out: &mut Vec<f32>, rank: usize, o: Option<&ObjectState>, ego: Vec2) {
     let before = out.len();
     match o {
         Some(o) => {
@@ -190,6 +191,10 @@ fn push_object(out: &mut Vec<f32>, o: Option<&ObjectState>, ego: Vec2) {
             out.extend_from_slice(&[1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
         }
     }
+    out.resize(before + 82, 0.0);
+    let mut one_hot = [0.0f32; OBJECT_TOKENS];
+    one_hot[rank] = 1.0;
+    out.extend_from_slice(&one_hot);
     out.resize(before + OBS_DIM, 0.0);
 }
 
@@ -244,7 +249,7 @@ pub fn frame(obs: &Observation, rig: &RigSpec, mem: &EgoMemory) -> Frame {
     }
     let users = road_users(obs);
     for k in 0..OBJECT_TOKENS {
-        push_object(&mut obs_f, users.get(k).copied(), pose.pos());
+        push_object(&mut obs_f, k, users.get(k).copied(), pose.pos());
         n_obs += 1;
     }
 
@@ -449,7 +454,8 @@ mod tests {
         for k in 0..OBJECT_TOKENS {
             let t = &f.obs[k * OBS_DIM..(k + 1) * OBS_DIM];
             assert_eq!((t[66], t[74]), (1.0, 1.0), "an empty object token: class none, object flag");
-            assert_eq!(t.iter().filter(|x| **x != 0.0).count(), 2);
+            assert_eq!(t[82 + k], 1.0, "its rank");
+            assert_eq!(t.iter().filter(|x| **x != 0.0).count(), 3);
         }
         // Stop sign seen, served after standing 1.1 s within 4 m of it.
         let base = POS + 2 + 2 + 5;

@@ -7,7 +7,7 @@
 //! received from another vehicle must mean the same to the receiver.
 //!
 //! ```text
-//! objects : pedestrian at 20 30 moving east 2 ; vehicle at 52 -38 standing .
+//! objects : first pedestrian at 20 30 moving east 2 ; second vehicle at 52 -38 standing .
 //! scene : junction ahead , light red 12 m . intent : pedestrian crossing our path .
 //! action : stop for the light .
 //! ```
@@ -26,6 +26,10 @@ const _: () = assert!(MAX_OBJECTS <= crate::features::OBJECT_TOKENS, "the model 
 const GRID_M: f64 = 2.0;
 /// The coordinate range the vocabulary covers, m.
 const COORD_MAX: i32 = 240;
+
+/// Each mentioned object is introduced by its rank (nearest first), which is also its object
+/// token's rank (`features`): the word says which token the rest of the entry describes.
+pub const ORDINALS: [&str; MAX_OBJECTS] = ["first", "second", "third", "fourth"];
 
 /// The classes a description names.
 pub const CLASS_WORDS: [&str; 3] = ["vehicle", "pedestrian", "cyclist"];
@@ -120,7 +124,7 @@ pub fn describe(obs: &Observation, mem: &EgoMemory, action: &str) -> String {
             s.push_str(" ;");
         }
         let p = o.pos();
-        s.push_str(&format!(" {} at {} {}", class_word(o.class).unwrap_or("object"), grid(p.x), grid(p.y)));
+        s.push_str(&format!(" {} {} at {} {}", ORDINALS[k], class_word(o.class).unwrap_or("object"), grid(p.x), grid(p.y)));
         if o.speed() < 0.3 {
             s.push_str(" standing");
         } else {
@@ -178,7 +182,7 @@ pub fn vocabulary() -> Vec<String> {
     }
     add("objects : none ; at standing moving with hazard lights . scene road junction ahead , light red yellow green m stop sign intent");
     add("crossing our path oncoming blocking ahead in lane action agent");
-    for c in CLASS_WORDS {
+    for c in ORDINALS.iter().chain(&CLASS_WORDS) {
         add(c);
     }
     for c in COMPASS {
