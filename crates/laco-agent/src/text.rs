@@ -240,7 +240,7 @@ mod tests {
         let text = describe(&obs, &EgoMemory::default(), action_for("crossing"));
         assert_eq!(
             text,
-            "objects : pedestrian at 12 6 moving south 2 ; vehicle at 30 4 moving west 6 . scene : road ahead , stop sign 18 m . \
+            "objects : first pedestrian at 12 6 moving south 2 ; second vehicle at 30 4 moving west 6 . scene : road ahead , stop sign 18 m . \
              intent : pedestrian crossing our path ; vehicle oncoming . action : yield to crossing traffic ."
         );
         text
