@@ -23,6 +23,7 @@
 //! | 71..73 | its velocity, world frame, / 10 m/s |
 //! | 73 | share of the patch's rays that hit something |
 //! | 74..130 | per ray: class one-hot (5), hit point − nearest hit point, world axes, / 10 m (2) |
+//! | 130..144 | 0 (the object tokens' own features) |
 //!
 //! # Object tokens (also [`OBS_DIM`] floats, [`OBJECT_TOKENS`] of them, after the patches)
 //! The road users the ego's own sensor detected (hit by at least one ray, with what can be
@@ -37,14 +38,20 @@
 //! | 66..71 | class one-hot as for patches (none for an empty token) |
 //! | 71..73 | velocity, world frame, / 10 m/s |
 //! | 73 | 0 (the patches' hit share) |
-//! | 74 | 1: an object token |
-//! | 75 | speed / 10 m/s |
-//! | 76 | hazard lights on |
-//! | 77..79 | heading, world frame: cos, sin |
-//! | 79..81 | length, width / 5 m |
-//! | 81 | distance from the ego / 50 m |
-//! | 82..88 | its rank, one-hot (0 nearest; set on empty tokens too) |
-//! | 88..130 | 0 |
+//! | 74..130 | 0 (the patches' per-ray features) |
+//! | 130 | 1: an object token |
+//! | 131 | speed / 10 m/s |
+//! | 132 | hazard lights on |
+//! | 133..135 | heading, world frame: cos, sin |
+//! | 135..137 | length, width / 5 m |
+//! | 137 | distance from the ego / 50 m |
+//! | 138..144 | its rank, one-hot (0 nearest; set on empty tokens too) |
+//!
+//! Floats 0..74 mean the same in both kinds of token (what is at a point: its position,
+//! motion and class), so a patch whose nearest hit is a road user resembles that road
+//! user's object token; what only one kind has lies in slots the other leaves at 0
+//! (patches: 74..130, objects: 130..144), so that the model's linear input projection can
+//! tell "the object of rank k" from "a patch whose second ray hit a vehicle".
 //!
 //! # State token ([`STATE_DIM`])
 //! ego position raw + Fourier (34), cos/sin yaw (2), speed / 10, steer, traffic light seen
@@ -64,14 +71,19 @@ use laco_sim::observation::{Command, Observation, WAYPOINT_SPACING_M};
 use laco_sim::sensors::{HitClass, RigSpec};
 
 /// Name of this feature layout (recorded in the model's config).
-pub const FEATURES: &str = "laco-world-v2";
+pub const FEATURES: &str = "laco-world-v3";
 pub const RAYS_PER_TOKEN: usize = 8;
 /// Object tokens per frame (the nearest detected road users).
 pub const OBJECT_TOKENS: usize = 6;
 pub const WAVELENGTHS_M: [f64; 8] = [4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0];
 const FOURIER: usize = 4 * WAVELENGTHS_M.len();
 const POS: usize = 2 + FOURIER;
-pub const OBS_DIM: usize = POS + FOURIER + 5 + 2 + 1 + RAYS_PER_TOKEN * 7;
+/// Floats of a patch's own features; an observation token has [`OBJECT_FEATURES`] more.
+const PATCH_DIM: usize = POS + FOURIER + 5 + 2 + 1 + RAYS_PER_TOKEN * 7;
+/// Floats only object tokens use: object flag, speed, hazard lights, heading (2), size (2),
+/// distance, rank one-hot.
+const OBJECT_FEATURES: usize = 8 + OBJECT_TOKENS;
+pub const OBS_DIM: usize = PATCH_DIM + OBJECT_FEATURES;
 pub const STATE_DIM: usize = POS + 2 + 2 + 5 + 4 + 4 + 1;
 pub const ROUTE_DIM: usize = POS + 2 + 1;
 
@@ -179,7 +191,9 @@ fn push_object(out: &mut Vec<f32>, rank: usize, o: Option<&ObjectState>, ego: Ve
             let mut one_hot = [0.0f32; 5];
             one_hot[class_slot(o.class.into())] = 1.0;
             out.extend_from_slice(&one_hot);
-            out.extend_from_slice(&[(v.x / 10.0) as f32, (v.y / 10.0) as f32, 0.0, 1.0]);
+            out.extend_from_slice(&[(v.x / 10.0) as f32, (v.y / 10.0) as f32, 0.0]);
+            out.resize(before + PATCH_DIM, 0.0);
+            out.push(1.0);
             out.push((o.speed() / 10.0) as f32);
             out.push(if o.hazard_lights { 1.0 } else { 0.0 });
             out.extend_from_slice(&[o.pose.yaw.cos() as f32, o.pose.yaw.sin() as f32]);
@@ -188,10 +202,12 @@ fn push_object(out: &mut Vec<f32>, rank: usize, o: Option<&ObjectState>, ego: Ve
         }
         None => {
             out.resize(before + POS + FOURIER, 0.0);
-            out.extend_from_slice(&[1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+            out.push(1.0); // class none
+            out.resize(before + PATCH_DIM, 0.0);
+            out.push(1.0);
         }
     }
-    out.resize(before + 82, 0.0);
+    out.resize(before + PATCH_DIM + 8, 0.0);
     let mut one_hot = [0.0f32; OBJECT_TOKENS];
     one_hot[rank] = 1.0;
     out.extend_from_slice(&one_hot);
@@ -243,7 +259,8 @@ pub fn frame(obs: &Observation, rig: &RigSpec, mem: &EgoMemory) -> Frame {
                 }
                 obs_f.extend_from_slice(&ray);
             }
-            debug_assert_eq!(obs_f.len() - before, OBS_DIM);
+            debug_assert_eq!(obs_f.len() - before, PATCH_DIM);
+            obs_f.resize(before + OBS_DIM, 0.0);
             n_obs += 1;
         }
     }
@@ -422,12 +439,14 @@ mod tests {
         let (a, b) = (tokens(Pose2::new(0.0, 30.0, 0.0)), tokens(Pose2::new(20.0, 10.0, std::f64::consts::FRAC_PI_2)));
         let (wa, ca) = (&a[..OBS_DIM], &a[OBS_DIM..2 * OBS_DIM]);
         assert_eq!(wa[66 + 3], 1.0, "the nearer road user first: the walker (statics are no road users)");
-        assert_eq!((ca[66 + 2], ca[76]), (1.0, 1.0), "then the vehicle, hazard lights on");
+        assert_eq!((ca[66 + 2], ca[132]), (1.0, 1.0), "then the vehicle, hazard lights on");
         assert!((wa[0] - 0.1).abs() < 1e-6 && (wa[1] - 0.15).abs() < 1e-6, "world position / 200 m");
-        assert!((wa[75] - 0.158_113_9).abs() < 1e-5, "speed / 10");
+        assert!((wa[131] - 0.158_113_9).abs() < 1e-5, "speed / 10");
+        assert_eq!((wa[130], wa[138]), (1.0, 1.0), "object flag, rank 0");
+        assert!(wa[74..130].iter().all(|x| *x == 0.0), "no per-ray features");
         // Everything but the distance from the ego is the same from both viewpoints.
         for (k, (x, y)) in a.iter().zip(&b).enumerate() {
-            if k % OBS_DIM != 81 {
+            if k % OBS_DIM != 137 {
                 assert!((x - y).abs() < 1e-5, "float {k} differs: {x} vs {y}");
             }
         }
@@ -453,8 +472,8 @@ mod tests {
         assert_eq!(f.n_obs, OBJECT_TOKENS, "no patches; the object tokens, all empty");
         for k in 0..OBJECT_TOKENS {
             let t = &f.obs[k * OBS_DIM..(k + 1) * OBS_DIM];
-            assert_eq!((t[66], t[74]), (1.0, 1.0), "an empty object token: class none, object flag");
-            assert_eq!(t[82 + k], 1.0, "its rank");
+            assert_eq!((t[66], t[130]), (1.0, 1.0), "an empty object token: class none, object flag");
+            assert_eq!(t[138 + k], 1.0, "its rank");
             assert_eq!(t.iter().filter(|x| **x != 0.0).count(), 3);
         }
         // Stop sign seen, served after standing 1.1 s within 4 m of it.

@@ -54,6 +54,9 @@ pub struct TrainArgs {
     /// Seed of initialisation, route generation and batch order.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Relative frequency of the tasks: drive, describe, drive with a text context.
+    #[arg(long, value_delimiter = ',', value_name = "DRIVE,DESCRIBE,CONTEXT", default_values_t = TrainConfig::default().mix)]
+    pub mix: Vec<f64>,
     /// Backbone: hidden size, layers, attention heads, KV heads, MLP width.
     #[arg(long, default_value_t = 128)]
     pub hidden: usize,
@@ -143,6 +146,9 @@ fn validate(vla: &Vla, data: &[Sample], step: usize) -> Result<Validation> {
 }
 
 pub fn run(args: TrainArgs) -> Result<ExitCode> {
+    if args.mix.len() != 3 || args.mix.iter().any(|m| !m.is_finite() || *m < 0.0) || args.mix.iter().sum::<f64>() <= 0.0 {
+        bail!("--mix: give three shares, drive,describe,context, each at least 0 and not all 0 (got {:?})", args.mix);
+    }
     if args.steps == 0 || args.batch == 0 {
         bail!("--steps and --batch must be at least 1");
     }
@@ -206,7 +212,7 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     }
 
     let ck = args.out.join("checkpoint");
-    let tcfg = TrainConfig { steps: args.steps, batch: args.batch, lr: args.lr, warmup_steps: (args.steps / 20).clamp(1, 200), seed: args.seed, ..TrainConfig::default() };
+    let tcfg = TrainConfig { steps: args.steps, batch: args.batch, lr: args.lr, warmup_steps: (args.steps / 20).clamp(1, 200), seed: args.seed, mix: [args.mix[0], args.mix[1], args.mix[2]], ..TrainConfig::default() };
     let mut trainer = if args.resume && ck.join("trainer.json").exists() {
         let t = Trainer::resume(&ck, Some(args.steps)).with_context(|| format!("--resume: {}", ck.display()))?;
         eprintln!("resuming at step {} of {}", t.step, t.config.steps);
