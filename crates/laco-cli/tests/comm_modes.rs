@@ -61,8 +61,8 @@ fn language_runs_with_two_and_four_vehicles() {
 
 #[test]
 fn visual_runs_with_two_and_four_vehicles() {
-    // 32 projected tokens × 128 floats × 4 bytes.
-    mode_runs("visual", &[], 16_383.0..16_385.0);
+    // 38 projected tokens (32 patches, 6 object tokens) × 128 floats × 4 bytes.
+    mode_runs("visual", &[], 19_455.0..19_457.0);
 }
 
 #[test]
@@ -72,7 +72,8 @@ fn naive_kv_runs_with_two_and_four_vehicles() {
 
 #[test]
 fn laco_runs_with_two_and_four_vehicles() {
-    mode_runs("laco", &[], 10_000.0..16_384.0);
+    // Smaller than the visual payload.
+    mode_runs("laco", &[], 10_000.0..19_456.0);
 }
 
 #[test]

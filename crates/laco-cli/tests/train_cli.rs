@@ -78,6 +78,10 @@ fn bad_training_arguments_are_named() {
         (vec!["train", "--out", o, "--noise", "2"], "--noise"),
         (vec!["train", "--out", o, "--dagger-at", "0"], "--dagger-at"),
         (vec!["train", "--out", o, "--dagger-at", "x"], "--dagger-at"),
+        (vec!["train", "--out", o, "--mix", "0.5,0.5"], "--mix"),
+        (vec!["train", "--out", o, "--mix", "1,-1,1"], "--mix"),
+        (vec!["train", "--out", o, "--mix", "0,0,0"], "--mix"),
+        (vec!["train", "--out", o, "--mix", "a,b,c"], "--mix"),
         (vec!["train", "--out", o, "--resume", "--routes", "1", "--seeds", "1", "--max-ticks", "20", "--suite-routes", "false"], "no checkpoint"),
     ] {
         let r = laco(&args);

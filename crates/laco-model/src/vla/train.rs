@@ -278,7 +278,7 @@ pub struct TrainConfig {
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        TrainConfig { steps: 3000, batch: 24, lr: 1e-3, warmup_steps: 100, final_lr_frac: 0.05, weight_decay: 0.01, seed: 0, mix: [0.55, 0.25, 0.2] }
+        TrainConfig { steps: 3000, batch: 24, lr: 1e-3, warmup_steps: 100, final_lr_frac: 0.05, weight_decay: 0.01, seed: 0, mix: [0.45, 0.35, 0.2] }
     }
 }
 
