@@ -54,11 +54,7 @@ fn the_built_in_model_drives_the_quick_suite_ego_only() {
     assert!(rc >= 70.0, "RC on routes without hidden hazards {rc:.2} < 70: {table:?}");
 }
 
-// Not met yet by the shipped model (issue 4 stays open): on these scenes it names 91.5 % of
-// the vehicles and 77.4 % of the cyclists but only 29.1 % of the pedestrians. Run it with
-// `cargo nextest run -p laco-cli --run-ignored all builtin_model`.
 #[test]
-#[ignore = "the shipped model names 29 % of pedestrians and 77 % of cyclists (needs 80 %); see the README"]
 fn the_built_in_model_describes_held_out_scenes() {
     // The quick suite's routes are not trained on, and seed 7 is an evaluation seed
     // (training used seeds from 1000 on): these scenes were never seen.
