@@ -82,7 +82,9 @@ const POS: usize = 2 + FOURIER;
 const PATCH_DIM: usize = POS + FOURIER + 5 + 2 + 1 + RAYS_PER_TOKEN * 7;
 /// Floats only object tokens use: object flag, speed, hazard lights, heading (2), size (2),
 /// distance, rank one-hot.
-const OBJECT_FEATURES: usize = 8 + OBJECT_TOKENS;
+const OBJECT_FEATURES: usize = OBJECT_OWN + OBJECT_TOKENS;
+/// Of those, the ones before the rank one-hot.
+const OBJECT_OWN: usize = 8;
 pub const OBS_DIM: usize = PATCH_DIM + OBJECT_FEATURES;
 pub const STATE_DIM: usize = POS + 2 + 2 + 5 + 4 + 4 + 1;
 pub const ROUTE_DIM: usize = POS + 2 + 1;
@@ -207,7 +209,7 @@ fn push_object(out: &mut Vec<f32>, rank: usize, o: Option<&ObjectState>, ego: Ve
             out.push(1.0);
         }
     }
-    out.resize(before + PATCH_DIM + 8, 0.0);
+    out.resize(before + PATCH_DIM + OBJECT_OWN, 0.0);
     let mut one_hot = [0.0f32; OBJECT_TOKENS];
     one_hot[rank] = 1.0;
     out.extend_from_slice(&one_hot);
