@@ -70,6 +70,24 @@ fn depth_sweep_draws_its_curve_and_resumes() {
     let again = suite("depth", dir.path());
     assert!(t.elapsed().as_secs_f64() < 5.0, "resumed runs are not repeated");
     assert_eq!(first["rows"], again["rows"]);
+    // Every run names the model that drove it; a run kept from another model is redone.
+    let model = first["model"].as_str().unwrap().to_string();
+    assert!(model.len() == 16 && model.chars().all(|c| c.is_ascii_hexdigit()), "{model}");
+    assert!(first["runs"].as_array().unwrap().iter().all(|r| r["model"] == model.as_str()));
+    let mut files: Vec<_> = std::fs::read_dir(dir.path().join("runs")).unwrap().map(|e| e.unwrap().path()).collect();
+    files.sort();
+    let stale = &files[0];
+    let mut run: Value = serde_json::from_str(&std::fs::read_to_string(stale).unwrap()).unwrap();
+    run["model"] = "0123456789abcdef".into();
+    run["ds"] = 123.0.into();
+    std::fs::write(stale, serde_json::to_string(&run).unwrap()).unwrap();
+    let untouched = std::fs::read_to_string(&files[1]).unwrap();
+    let redone = suite("depth", dir.path());
+    let scores = |v: &Value| v["rows"].as_array().unwrap().iter().map(|r| (r["ds"]["mean"].as_f64().unwrap(), r["rc"]["mean"].as_f64().unwrap())).collect::<Vec<_>>();
+    assert_eq!(scores(&first), scores(&redone), "the stale run is replaced, not averaged in");
+    let run: Value = serde_json::from_str(&std::fs::read_to_string(stale).unwrap()).unwrap();
+    assert_eq!(run["model"], model.as_str());
+    assert_eq!(std::fs::read_to_string(&files[1]).unwrap(), untouched);
 }
 
 #[test]

@@ -138,6 +138,38 @@ fn save_load_and_bytes_give_the_same_decisions() {
 }
 
 #[test]
+fn the_fingerprint_names_the_model_however_it_was_loaded() {
+    let (lm, vc) = config();
+    let (vla, _) = Vla::new_trainable(lm.clone(), vc.clone(), 7).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    vla.save(dir.path()).unwrap();
+    let cfg = std::fs::read_to_string(dir.path().join("config.json")).unwrap();
+    let bytes = std::fs::read(dir.path().join("model.safetensors")).unwrap();
+    let id = vla.fingerprint().unwrap();
+    assert_eq!(id.len(), 16);
+    assert_eq!(Vla::load(dir.path()).unwrap().fingerprint().unwrap(), id);
+    assert_eq!(Vla::from_bytes(&cfg, &bytes, "<test>").unwrap().fingerprint().unwrap(), id);
+    // Another seed (other weights), and the same weights under another config field.
+    let (other, _) = Vla::new_trainable(lm.clone(), vc.clone(), 8).unwrap();
+    assert_ne!(other.fingerprint().unwrap()[8..], id[8..]);
+    assert_eq!(other.fingerprint().unwrap()[..8], id[..8], "same config");
+    let renamed = Vla::from_bytes(&cfg.replace("test-v1", "test-v2"), &bytes, "<test>").unwrap();
+    assert_ne!(renamed.fingerprint().unwrap()[..8], id[..8]);
+    assert_eq!(renamed.fingerprint().unwrap()[8..], id[8..], "same weights");
+    // One weight changed by one ulp.
+    let mut tensors: Vec<(String, Tensor)> = vla.named_parameters();
+    let (name, t) = tensors[0].clone();
+    let mut v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    v[0] = f32::from_bits(v[0].to_bits() + 1);
+    tensors[0] = (name, Tensor::from_vec(v, t.dims(), t.device()).unwrap());
+    let nudged = tempfile::tempdir().unwrap();
+    std::fs::write(nudged.path().join("config.json"), &cfg).unwrap();
+    let tensors: std::collections::HashMap<String, Tensor> = tensors.into_iter().collect();
+    laco_model::candle_core::safetensors::save(&tensors, nudged.path().join("model.safetensors")).unwrap();
+    assert_ne!(Vla::load(nudged.path()).unwrap().fingerprint().unwrap(), id);
+}
+
+#[test]
 fn bad_frames_and_configs_are_named() {
     let (lm, vc) = config();
     let (vla, _) = Vla::new_trainable(lm, vc, 8).unwrap();

@@ -38,6 +38,9 @@ pub struct RunOptions {
     pub map: Option<PathBuf>,
     /// The driving model's folder for `DriverKind::Model` (`None`: the built-in model).
     pub model: Option<PathBuf>,
+    /// That model's fingerprint (`laco_model::vla::Vla::fingerprint`) when a model drives,
+    /// recorded in the results so they name the model that gave them.
+    pub model_fingerprint: Option<String>,
     pub comm_timeout_s: f64,
     pub max_payload_bytes: usize,
     /// Where run directories (sessions, logs, results) go.
@@ -83,6 +86,8 @@ pub struct RunReport {
     pub comm: CommMode,
     /// The mode's options (null: not a model mode).
     pub comm_options: serde_json::Value,
+    /// The driving model's fingerprint (null when the rule-based expert drives).
+    pub model: Option<String>,
     /// Same seed and configuration give byte-identical results (false with a measured latency).
     pub deterministic: bool,
     pub routes: Vec<RouteRun>,
@@ -141,6 +146,7 @@ impl RunReport {
             seed: opts.episode.seed,
             comm: opts.comm,
             comm_options: opts.comm_options.clone(),
+            model: opts.model_fingerprint.clone(),
             deterministic: opts.deterministic && opts.channel.is_deterministic(),
             mean: mean_scores(&all),
             per_vehicle,

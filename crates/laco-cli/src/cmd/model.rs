@@ -174,5 +174,6 @@ fn info(args: InfoArgs) -> Result<ExitCode> {
     writeln!(out, "vocabulary    {} tokens ({} words), untied LM head: {}", c.vocab_size, v.vocab.len(), !c.tie_word_embeddings)?;
     writeln!(out, "features      {} (observation {} floats, state {}, route {})", v.features, v.obs_dim, v.state_dim, v.route_dim)?;
     writeln!(out, "parameters    {}", vla.parameter_count())?;
+    writeln!(out, "fingerprint   {} (recorded in run results and experiment runs)", vla.fingerprint()?)?;
     Ok(ExitCode::SUCCESS)
 }

@@ -158,10 +158,8 @@ pub(crate) fn options(args: &RunArgs) -> Result<(RunOptions, Suite)> {
         }
         (Some(d), _) => d,
     };
-    if driver == DriverKind::Model {
-        // Fail here, not in every agent, if the model cannot be used.
-        super::sim::load_vla(args.model.as_deref())?;
-    }
+    // Fail here, not in every agent, if the model cannot be used.
+    let model_fingerprint = if driver == DriverKind::Model { Some(super::sim::load_vla(args.model.as_deref())?.fingerprint()?) } else { None };
     if !(args.comm_timeout_s.is_finite() && args.comm_timeout_s > 0.0) {
         bail!("--comm-timeout-s must be positive");
     }
@@ -219,6 +217,7 @@ pub(crate) fn options(args: &RunArgs) -> Result<(RunOptions, Suite)> {
         faults,
         map: args.map.clone(),
         model: args.model.clone(),
+        model_fingerprint,
         comm_timeout_s: args.comm_timeout_s,
         max_payload_bytes: args.max_payload_bytes.max(1024),
         work_dir,

@@ -80,6 +80,9 @@ pub struct SuiteArgs {
     /// Print the experiment's JSON instead of the table.
     #[arg(long)]
     pub json: bool,
+    /// The driving model's folder (default: the model built into the binary).
+    #[arg(long, value_name = "DIR")]
+    pub model: Option<PathBuf>,
 }
 
 /// One configuration: a row of the table, or a point of a curve.
@@ -170,6 +173,10 @@ pub struct RunSummary {
     pub seed: u64,
     /// The whole `laco run` command line.
     pub command: String,
+    /// The fingerprint of the model that drove (`none`: the rule-based expert); a kept run
+    /// whose model differs from the sweep's is run again.
+    #[serde(default)]
+    pub model: String,
     pub ds: f64,
     pub rc: f64,
     pub vehicles: Vec<VehicleLine>,
@@ -231,6 +238,9 @@ pub struct ExperimentReport {
     pub experiment: Experiment,
     pub suite: String,
     pub seeds: u64,
+    /// The driving model's fingerprint (`laco model info`).
+    #[serde(default)]
+    pub model: String,
     pub rows: Vec<Row>,
     pub runs: Vec<RunSummary>,
 }
@@ -242,28 +252,58 @@ struct RunLine {
     run: RunArgs,
 }
 
-fn command_line(c: &Config, suite: &str, seed: u64) -> Vec<String> {
+fn command_line(c: &Config, suite: &str, seed: u64, model: Option<&Path>) -> Vec<String> {
     let mut a = vec!["--suite".to_string(), suite.to_string(), "--seed".to_string(), seed.to_string()];
     a.extend(c.args.iter().cloned());
+    if let Some(m) = model {
+        a.extend(["--model".to_string(), m.display().to_string()]);
+    }
     a
 }
 
+/// One configuration with one seed, ready to run: its command line and its options.
+struct Prepared {
+    args: Vec<String>,
+    opts: laco_orch::run::RunOptions,
+    suite: laco_sim::suite::Suite,
+}
+
+impl Prepared {
+    fn new(c: &Config, suite: &str, seed: u64, model: Option<&Path>) -> Result<Prepared> {
+        let args = command_line(c, suite, seed, model);
+        let line = RunLine::try_parse_from(std::iter::once("laco-run".to_string()).chain(args.iter().cloned())).map_err(|e| anyhow::anyhow!("configuration `{}`: {e}", c.label))?;
+        let (opts, suite) = super::run::options(&line.run).with_context(|| format!("configuration `{}`", c.label))?;
+        Ok(Prepared { args, opts, suite })
+    }
+
+    /// The fingerprint a run of this configuration records.
+    fn model(&self) -> String {
+        self.opts.model_fingerprint.clone().unwrap_or_else(|| "none".to_string())
+    }
+}
+
+/// A finished run kept in `file`, if it is this configuration's and was driven by the same
+/// model (runs from before fingerprints were recorded have none, so they are redone).
+fn kept_run(file: &Path, c: &Config, model: &str) -> Option<RunSummary> {
+    let text = std::fs::read_to_string(file).ok()?;
+    serde_json::from_str::<RunSummary>(&text).ok().filter(|r| r.label == c.label && r.x == c.x && r.model == model)
+}
+
 /// Runs one configuration with one seed through the multi-process runtime.
-fn run_one(c: &Config, suite: &str, seed: u64) -> Result<RunSummary> {
-    let args = command_line(c, suite, seed);
-    let line = RunLine::try_parse_from(std::iter::once("laco-run".to_string()).chain(args.iter().cloned())).map_err(|e| anyhow::anyhow!("configuration `{}`: {e}", c.label))?;
-    let (opts, suite_def) = super::run::options(&line.run)?;
+fn run_one(c: &Config, p: &Prepared, seed: u64) -> Result<RunSummary> {
+    let (opts, suite_def, args) = (&p.opts, &p.suite, &p.args);
     let mut routes = Vec::new();
     for r in &suite_def.routes {
-        routes.push(run_route(&opts, r).with_context(|| format!("`{}`, seed {seed}, route `{}`", c.label, r.name))?);
+        routes.push(run_route(opts, r).with_context(|| format!("`{}`, seed {seed}, route `{}`", c.label, r.name))?);
     }
     let run_id = routes.first().map(|r| r.run_id.clone()).unwrap_or_default();
-    let report = RunReport::new(run_id, &opts, routes);
+    let report = RunReport::new(run_id, opts, routes);
     Ok(RunSummary {
         label: c.label.clone(),
         x: c.x,
         seed,
         command: format!("laco run {}", args.join(" ")),
+        model: p.model(),
         ds: report.mean.ds,
         rc: report.mean.rc,
         vehicles: report
@@ -282,7 +322,7 @@ fn run_file(out: &Path, exp: Experiment, c: &Config, seed: u64) -> PathBuf {
     out.join("runs").join(format!("{key}-seed{seed}.json"))
 }
 
-fn rows(configs: &[Config], runs: &[RunSummary], suite: &str) -> Vec<Row> {
+fn rows(configs: &[Config], runs: &[RunSummary], suite: &str, model: Option<&Path>) -> Vec<Row> {
     configs
         .iter()
         .map(|c| {
@@ -299,7 +339,7 @@ fn rows(configs: &[Config], runs: &[RunSummary], suite: &str) -> Vec<Row> {
             Row {
                 label: c.label.clone(),
                 x: c.x,
-                command: format!("laco run {}", command_line(c, suite, 0).join(" ").replace("--seed 0", "--seed K")),
+                command: format!("laco run {}", command_line(c, suite, 0, model).join(" ").replace("--seed 0", "--seed K")),
                 seeds: mine.len(),
                 ds: over(&|r| r.ds),
                 rc: over(&|r| r.rc),
@@ -407,7 +447,7 @@ fn scene_pairs(suite: &str, seed: u64, per_route: usize) -> Result<Vec<(laco_sim
 /// `speed`: `laco bench comm` per seed (scenes of that seed), p50s averaged over seeds.
 fn speed(a: &SuiteArgs) -> Result<(serde_json::Value, String)> {
     use std::fmt::Write;
-    let vla = std::sync::Arc::new(super::sim::load_vla(None)?);
+    let vla = std::sync::Arc::new(super::sim::load_vla(a.model.as_deref())?);
     let opts = laco_agent::comm::CommOptions::default();
     let mut per_seed = Vec::new();
     for seed in 0..a.seeds {
@@ -429,13 +469,13 @@ fn speed(a: &SuiteArgs) -> Result<(serde_json::Value, String)> {
         let _ = writeln!(md, "| {} | {} | {} | {} | {} | {} |", m.name(), pm(&t, 2), pm(&c, 2), pm(&kb, 2), pm(&vs_l, 2), pm(&vs_v, 2));
         rows.push(serde_json::json!({"mode": m, "tick_ms": t, "comm_ms": c, "payload_kb": kb, "speedup_vs_language": vs_l, "speedup_vs_visual": vs_v}));
     }
-    Ok((serde_json::json!({"experiment": "speed", "suite": a.suite, "seeds": a.seeds, "rows": rows, "per_seed": per_seed}), md))
+    Ok((serde_json::json!({"experiment": "speed", "suite": a.suite, "seeds": a.seeds, "model": vla.fingerprint()?, "rows": rows, "per_seed": per_seed}), md))
 }
 
 /// `attention`: the motivation study per seed, averaged over seeds (± std).
 fn attention(a: &SuiteArgs) -> Result<(serde_json::Value, String)> {
     use std::fmt::Write;
-    let vla = std::sync::Arc::new(super::sim::load_vla(None)?);
+    let vla = std::sync::Arc::new(super::sim::load_vla(a.model.as_deref())?);
     let opts = laco_agent::comm::CommOptions::default();
     let mut studies = Vec::new();
     for seed in 0..a.seeds {
@@ -465,7 +505,7 @@ fn attention(a: &SuiteArgs) -> Result<(serde_json::Value, String)> {
         crate::plot::Series { label: "full-depth fusion", rgb: (214, 39, 40), points: per_layer(&|s, l| s.entropy_full_fusion[l]), dots: false },
     ];
     crate::plot::loss_png(&a.out.join("attention-entropy.png"), "attention entropy per layer", "layer", &series).map_err(anyhow::Error::msg)?;
-    Ok((serde_json::json!({"experiment": "attention", "suite": a.suite, "seeds": a.seeds, "studies": studies}), md))
+    Ok((serde_json::json!({"experiment": "attention", "suite": a.suite, "seeds": a.seeds, "model": vla.fingerprint()?, "studies": studies}), md))
 }
 
 pub fn run(a: SuiteArgs) -> Result<ExitCode> {
@@ -505,14 +545,13 @@ pub fn run(a: SuiteArgs) -> Result<ExitCode> {
                     let (ci, seed) = work[k];
                     let c = &configs[ci];
                     let file = run_file(&a.out, a.experiment, c, seed);
-                    let kept = std::fs::read_to_string(&file).ok().and_then(|t| serde_json::from_str::<RunSummary>(&t).ok()).filter(|r| r.label == c.label && r.x == c.x);
-                    let res = match kept {
+                    let res = Prepared::new(c, &a.suite, seed, a.model.as_deref()).and_then(|p| match kept_run(&file, c, &p.model()) {
                         Some(r) => Ok(r),
-                        None => run_one(c, &a.suite, seed).and_then(|r| {
+                        None => run_one(c, &p, seed).and_then(|r| {
                             std::fs::write(&file, serde_json::to_string_pretty(&r)? + "\n").with_context(|| format!("writing {}", file.display()))?;
                             Ok(r)
                         }),
-                    };
+                    });
                     match res {
                         Ok(r) => {
                             if let Ok(mut v) = results.lock() {
@@ -536,7 +575,8 @@ pub fn run(a: SuiteArgs) -> Result<ExitCode> {
     }
     let mut runs = results.into_inner().map_err(|_| anyhow::anyhow!("a run thread panicked"))?;
     runs.sort_by(|x, y| (&x.label, x.x.unwrap_or(f64::NAN).to_bits(), x.seed).cmp(&(&y.label, y.x.unwrap_or(f64::NAN).to_bits(), y.seed)));
-    let report = ExperimentReport { experiment: a.experiment, suite: a.suite.clone(), seeds: a.seeds, rows: rows(&configs, &runs, &a.suite), runs };
+    let model = super::sim::load_vla(a.model.as_deref())?.fingerprint()?;
+    let report = ExperimentReport { experiment: a.experiment, suite: a.suite.clone(), seeds: a.seeds, model, rows: rows(&configs, &runs, &a.suite, a.model.as_deref()), runs };
     let name = a.experiment.name();
     let json = serde_json::to_string_pretty(&report)? + "\n";
     std::fs::write(a.out.join(format!("{name}.json")), &json)?;
@@ -557,9 +597,7 @@ mod tests {
                 let cs = configs(exp, smoke);
                 assert!(!cs.is_empty());
                 for c in &cs {
-                    let args = command_line(c, if smoke { "smoke" } else { "quick" }, 1);
-                    let line = RunLine::try_parse_from(std::iter::once("laco-run".to_string()).chain(args)).unwrap_or_else(|e| panic!("{}: {e}", c.label));
-                    super::super::run::options(&line.run).unwrap_or_else(|e| panic!("{} {:?}: {e}", exp.name(), c.args));
+                    Prepared::new(c, if smoke { "smoke" } else { "quick" }, 1, None).unwrap_or_else(|e| panic!("{} {:?}: {e:#}", exp.name(), c.args));
                 }
                 // Rows are told apart by label and x.
                 for (i, a) in cs.iter().enumerate() {
@@ -569,6 +607,25 @@ mod tests {
         }
         assert_eq!(configs(Experiment::Depth, false).len(), 5);
         assert_eq!(configs(Experiment::LatentSteps, false).iter().filter_map(|c| c.x).collect::<Vec<_>>(), vec![0.0, 1.0, 5.0, 10.0, 20.0, 40.0]);
+    }
+
+    #[test]
+    fn a_kept_run_counts_only_for_its_configuration_and_model() {
+        let dir = tempfile::tempdir().unwrap();
+        let c = cfg("laco", Some(10.0), &["--comm", "laco"]);
+        let file = dir.path().join("run.json");
+        let run = RunSummary { label: c.label.clone(), x: c.x, seed: 0, command: String::new(), model: "00c0ffee12345678".into(), ds: 50.0, rc: 80.0, vehicles: vec![], wall_s: 1.0, ticks: 10 };
+        std::fs::write(&file, serde_json::to_string(&run).unwrap()).unwrap();
+        assert_eq!(kept_run(&file, &c, "00c0ffee12345678").map(|r| r.ds), Some(50.0));
+        assert!(kept_run(&file, &c, "00c0ffee87654321").is_none(), "another model");
+        assert!(kept_run(&file, &cfg("laco", Some(30.0), &[]), "00c0ffee12345678").is_none(), "another point");
+        // A run file from before fingerprints were recorded.
+        let mut old: serde_json::Value = serde_json::to_value(&run).unwrap();
+        old.as_object_mut().unwrap().remove("model");
+        std::fs::write(&file, old.to_string()).unwrap();
+        assert!(kept_run(&file, &c, "00c0ffee12345678").is_none());
+        std::fs::write(&file, "{ truncated").unwrap();
+        assert!(kept_run(&file, &c, "00c0ffee12345678").is_none());
     }
 
     #[test]

@@ -385,6 +385,31 @@ impl Vla {
         self.lm.named_parameters().iter().cloned().chain(self.params.iter().cloned()).collect()
     }
 
+    /// The model's identity: two CRC-32s (hex), one of its configuration (backbone and
+    /// encoder, as [`Vla::save`] writes them) and one of every parameter's f32 values in
+    /// name order. The same model gives the same fingerprint however it was loaded (folder,
+    /// bytes, built-in); changing one weight or one config field changes it. Results that
+    /// depend on the model record it, so they are not mixed across models.
+    pub fn fingerprint(&self) -> Result<String> {
+        let mut json = self.lm.config().to_hf_json();
+        json["laco_vla"] = serde_json::to_value(&self.cfg).map_err(|e| ModelError::Input(format!("fingerprint of the config: {e}")))?;
+        let cfg = crc32fast::hash(json.to_string().as_bytes());
+        let mut params = self.named_parameters();
+        params.sort_by(|a, b| a.0.cmp(&b.0));
+        let mut h = crc32fast::Hasher::new();
+        for (name, t) in &params {
+            h.update(name.as_bytes());
+            h.update(&(t.dims().len() as u32).to_le_bytes());
+            for &d in t.dims() {
+                h.update(&(d as u64).to_le_bytes());
+            }
+            let v = t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+            let bytes: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+            h.update(&bytes);
+        }
+        Ok(format!("{cfg:08x}{:08x}", h.finalize()))
+    }
+
     /// Number of scalar parameters.
     pub fn parameter_count(&self) -> usize {
         self.named_parameters().iter().map(|(_, t)| t.elem_count()).sum()
