@@ -4,10 +4,13 @@
 and writes the report with the exact commands, the machine, the model, and a comparison
 with the paper's claims computed from the numbers (never typed by hand).
 
-    python3 scripts/make_report.py [--suite quick] [--seeds 3] [--out bench-suite/quick]
+    python3 scripts/make_report.py [--suite quick] [--seeds 3] [--out docs/results/quick]
                                    [--experiments main,ablation,...] [--jobs 1]
 
 Finished runs under --out are kept by `laco bench suite`, so an interrupted report resumes.
+The default --out lies inside docs/results/ and its run files and per-experiment JSON and
+Markdown are committed with the report: they are the data the report is made from, and a
+sweep longer than one sitting (the channel experiment) resumes from them on a fresh clone.
 """
 
 import argparse
@@ -208,7 +211,7 @@ def main():
     # other's latencies and wall times.
     ap.add_argument("--jobs", type=int, default=1)
     a = ap.parse_args()
-    out = a.out or os.path.join("bench-suite", a.suite)
+    out = a.out or os.path.join("docs", "results", a.suite)
     sh(["cargo", "build", "--release", "-p", "laco-cli"])
     laco = os.path.join(ROOT, "target", "release", "laco")
     results = {}
