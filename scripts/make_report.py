@@ -5,7 +5,7 @@ and writes the report with the exact commands, the machine, the model, and a com
 with the paper's claims computed from the numbers (never typed by hand).
 
     python3 scripts/make_report.py [--suite quick] [--seeds 3] [--out docs/results/quick]
-                                   [--experiments main,ablation,...] [--jobs 1]
+                                   [--experiments main,ablation:2,...] [--jobs 1]
 
 Finished runs under --out are kept by `laco bench suite`, so an interrupted report resumes.
 The default --out lies inside docs/results/ and its run files and per-experiment JSON and
@@ -215,9 +215,17 @@ def main():
     sh(["cargo", "build", "--release", "-p", "laco-cli"])
     laco = os.path.join(ROOT, "target", "release", "laco")
     results = {}
-    for exp in a.experiments.split(","):
-        cmd = [laco, "bench", "suite", "--experiment", exp, "--suite", a.suite, "--seeds", str(a.seeds), "--out", out, "--jobs", str(a.jobs), "--json"]
+    shared = []
+    for item in a.experiments.split(","):
+        # `NAME:J` runs that experiment J runs at a time (one candle thread each), for the
+        # sweeps whose latency and wall-time columns do not matter to their question.
+        exp, _, jobs = item.partition(":")
+        jobs = int(jobs) if jobs else a.jobs
+        threads = ["--threads", "1"] if jobs > 1 else []
+        cmd = [laco] + threads + ["bench", "suite", "--experiment", exp, "--suite", a.suite, "--seeds", str(a.seeds), "--out", out, "--jobs", str(jobs), "--json"]
         results[exp] = (json.loads(sh(cmd)), " ".join(["laco"] + cmd[1:]))
+        if jobs > 1:
+            shared.append(exp)
     figs = os.path.join(ROOT, "docs", "results")
     os.makedirs(figs, exist_ok=True)
     for f in os.listdir(os.path.join(ROOT, out)):
@@ -235,6 +243,11 @@ def main():
         "",
         "```", info.strip(), "```", "",
     ]
+    if shared:
+        lines += ["Ran several runs side by side (`--jobs` > 1, see each command): " + ", ".join(f"`{e}`" for e in shared)
+                  + ". Their DS and RC are what they would be alone (the simulator does not depend on wall-clock time), "
+                  "but their latency and wall-time columns carry the load of the runs beside them; read time from the "
+                  "experiments that ran one at a time.", ""]
     compare = {
         "main": compare_main,
         "ablation": compare_ablation,
