@@ -411,13 +411,18 @@ fn plots(r: &ExperimentReport, out: &Path) -> Result<Vec<PathBuf>> {
                 rgb: palette[k % palette.len()],
                 points: r.rows.iter().filter(|row| row.label == *l).filter_map(|row| row.x.map(|x| (x, row.ds.mean))).collect(),
                 dots: false,
+                spread: r.rows.iter().filter(|row| row.label == *l && row.x.is_some()).map(|row| row.ds.std).collect(),
             })
             .collect();
+        // Label the x axis at the swept values themselves.
+        let mut ticks: Vec<f64> = series.iter().flat_map(|s| s.points.iter().map(|p| p.0)).collect();
+        ticks.sort_by(f64::total_cmp);
+        ticks.dedup();
         let slug: String = g.chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '-' }).collect();
         let name = if slug.is_empty() { format!("{}.png", r.experiment.name()) } else { format!("{}-{}.png", r.experiment.name(), slug.split('-').next().unwrap_or("x")) };
         let path = out.join(name);
         let x_label = if g.is_empty() { r.experiment.name().to_string() } else { g.clone() };
-        crate::plot::loss_png(&path, &format!("{}: DS", r.experiment.name()), &x_label, &series).map_err(anyhow::Error::msg)?;
+        crate::plot::curve_png(&path, &format!("{}: DS (mean and std over seeds)", r.experiment.name()), &x_label, &series, &ticks).map_err(anyhow::Error::msg)?;
         files.push(path);
     }
     Ok(files)
@@ -497,14 +502,15 @@ fn attention(a: &SuiteArgs) -> Result<(serde_json::Value, String)> {
         let _ = writeln!(md, "| {l} | {} | {} | {} | {} |", pm(&over(&|s| s.entropy_ego[l]), 3), pm(&over(&|s| s.entropy_full_fusion[l]), 3), pm(&over(&|s| s.foreign_share_full[l]), 2), pm(&over(&|s| s.foreign_share_sskd[l]), 2));
     }
     let curve: Vec<(f64, f64)> = (0..100).map(|k| ((k + 1) as f64, over(&|s| s.top_share[k].1).mean)).collect();
-    let series = [crate::plot::Series { label: "attention mass share (%)", rgb: (31, 119, 180), points: curve, dots: false }];
-    crate::plot::loss_png(&a.out.join("attention-sparsity.png"), "attention: top x % of observation tokens", "x %", &series).map_err(anyhow::Error::msg)?;
+    let series = [crate::plot::Series { label: "attention mass share (%)", rgb: (31, 119, 180), points: curve, dots: false, spread: Vec::new() }];
+    crate::plot::curve_png(&a.out.join("attention-sparsity.png"), "attention: top x % of observation tokens", "x %", &series, &[]).map_err(anyhow::Error::msg)?;
     let per_layer = |f: &dyn Fn(&laco_agent::analysis::AttentionStudy, usize) -> f64| (0..layers).map(|l| (l as f64, over(&|s| f(s, l)).mean)).collect::<Vec<_>>();
     let series = [
-        crate::plot::Series { label: "ego only", rgb: (31, 119, 180), points: per_layer(&|s, l| s.entropy_ego[l]), dots: false },
-        crate::plot::Series { label: "full-depth fusion", rgb: (214, 39, 40), points: per_layer(&|s, l| s.entropy_full_fusion[l]), dots: false },
+        crate::plot::Series { label: "ego only", rgb: (31, 119, 180), points: per_layer(&|s, l| s.entropy_ego[l]), dots: false, spread: Vec::new() },
+        crate::plot::Series { label: "full-depth fusion", rgb: (214, 39, 40), points: per_layer(&|s, l| s.entropy_full_fusion[l]), dots: false, spread: Vec::new() },
     ];
-    crate::plot::loss_png(&a.out.join("attention-entropy.png"), "attention entropy per layer", "layer", &series).map_err(anyhow::Error::msg)?;
+    let layer_ticks: Vec<f64> = (0..layers).map(|l| l as f64).collect();
+    crate::plot::curve_png(&a.out.join("attention-entropy.png"), "attention entropy per layer", "layer", &series, &layer_ticks).map_err(anyhow::Error::msg)?;
     Ok((serde_json::json!({"experiment": "attention", "suite": a.suite, "seeds": a.seeds, "model": vla.fingerprint()?, "studies": studies}), md))
 }
 

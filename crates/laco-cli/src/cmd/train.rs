@@ -310,11 +310,11 @@ fn write_plot(out: &std::path::Path, t: &Trainer, vals: &[Validation]) -> Result
         plot::smooth(&pts, (pts.len() / 150).max(1))
     };
     let series = [
-        plot::Series { label: "drive (train)", rgb: (31, 119, 180), points: curve(Task::Drive), dots: false },
-        plot::Series { label: "describe (train)", rgb: (214, 39, 40), points: curve(Task::Describe), dots: false },
-        plot::Series { label: "context drive (train)", rgb: (44, 160, 44), points: curve(Task::DriveWithContext), dots: false },
-        plot::Series { label: "drive (val)", rgb: (23, 60, 120), points: vals.iter().map(|v| (v.step as f64, v.drive as f64)).collect(), dots: true },
-        plot::Series { label: "describe (val)", rgb: (140, 20, 20), points: vals.iter().map(|v| (v.step as f64, v.describe as f64)).collect(), dots: true },
+        plot::Series { label: "drive (train)", rgb: (31, 119, 180), points: curve(Task::Drive), dots: false, spread: Vec::new() },
+        plot::Series { label: "describe (train)", rgb: (214, 39, 40), points: curve(Task::Describe), dots: false, spread: Vec::new() },
+        plot::Series { label: "context drive (train)", rgb: (44, 160, 44), points: curve(Task::DriveWithContext), dots: false, spread: Vec::new() },
+        plot::Series { label: "drive (val)", rgb: (23, 60, 120), points: vals.iter().map(|v| (v.step as f64, v.drive as f64)).collect(), dots: true, spread: Vec::new() },
+        plot::Series { label: "describe (val)", rgb: (140, 20, 20), points: vals.iter().map(|v| (v.step as f64, v.describe as f64)).collect(), dots: true, spread: Vec::new() },
     ];
     plot::loss_png(&out.join("loss.png"), "laco train: loss", "step", &series).map_err(anyhow::Error::msg)
 }
