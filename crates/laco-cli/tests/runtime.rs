@@ -212,13 +212,15 @@ fn ctrl_c_reaps_every_child_and_cleans_up() {
     assert!(ps.stdout.is_empty(), "children left: {}", String::from_utf8_lossy(&ps.stdout));
     let left: Vec<_> = std::fs::read_dir("/dev/shm").unwrap().flatten().filter(|e| e.file_name().to_string_lossy().starts_with(&prefix)).collect();
     assert!(left.is_empty(), "{left:?}");
-    // The interrupted route's process folder stays, as for any route that did not end
-    // normally; this test removes it.
-    if let Ok(rd) = std::fs::read_dir(std::env::temp_dir().join("laco-runs")) {
-        for e in rd.flatten().filter(|e| e.file_name().to_string_lossy().starts_with(&prefix)) {
-            let _ = std::fs::remove_dir_all(e.path());
-        }
+    // Nor its process folder: an interrupted route's logs explain no failure.
+    let folders: Vec<_> = match std::fs::read_dir(std::env::temp_dir().join("laco-runs")) {
+        Ok(rd) => rd.flatten().filter(|e| e.file_name().to_string_lossy().starts_with(&prefix)).map(|e| e.path()).collect(),
+        Err(_) => Vec::new(),
+    };
+    for f in &folders {
+        let _ = std::fs::remove_dir_all(f);
     }
+    assert!(folders.is_empty(), "process folders left: {folders:?}");
 }
 
 #[test]

@@ -16,7 +16,7 @@ use laco_bus::wire::{
     ControlMsg, MAX_FLIPS, MAX_PERMITS, MAX_VEHICLES, ObsHeader, PermitEntry, PermitHeader, PermitKind, READY_TICK, TruthEntry, TruthHeader,
     VehicleEnd, VehicleEndHeader, service,
 };
-use laco_bus::{Run, RunGuard, SliceChannel, SliceChannelConfig, WaitOutcome, Waiter};
+use laco_bus::{Run, RunGuard, RunNode, SliceChannel, SliceChannelConfig, WaitOutcome, Waiter};
 use laco_sim::episode::{EpisodeConfig, RouteResult, VehicleMean};
 use laco_sim::scoring::{MeanScore, RouteScore, Termination, mean_scores};
 use laco_sim::session::Session;
@@ -47,7 +47,7 @@ pub struct RunOptions {
     pub work_dir: PathBuf,
     /// Keep a route's run directory after it ends normally. Otherwise it is removed then;
     /// it stays when a vehicle's agent crashed or timed out (for its log; a warning names
-    /// the folder) and when the route fails.
+    /// the folder) and when the route fails, except when it was interrupted (Ctrl-C).
     pub keep_work_dir: bool,
     /// Record every route into `record/<route>/` (see `laco_sim::record`).
     pub record: Option<PathBuf>,
@@ -231,7 +231,6 @@ pub fn run_route(opts: &RunOptions, entry: &RouteEntry) -> Result<RouteRun, RunE
     if n == 0 || n > MAX_VEHICLES {
         return Err(RunError::Setup(format!("--vehicles must be 1 to {MAX_VEHICLES}")));
     }
-    let tick_s = opts.episode.timing.tick_s();
     let started = Instant::now();
     let guard = RunGuard::generate()?;
     let run: Run = guard.run().clone();
@@ -239,6 +238,20 @@ pub fn run_route(opts: &RunOptions, entry: &RouteEntry) -> Result<RouteRun, RunE
     let node = run.node("orch")?;
     let dir = opts.work_dir.join(&run_id);
     std::fs::create_dir_all(&dir).map_err(|e| RunError::Io { what: format!("{}", dir.display()), source: e })?;
+    let result = drive_route(opts, entry, started, guard, node, &dir);
+    // A route the user interrupted leaves nothing behind: its logs explain no failure.
+    if matches!(result, Err(RunError::Interrupted)) && !opts.keep_work_dir {
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    result
+}
+
+/// The body of `run_route`, once the run's folder exists: services, children, the tick
+/// loop and the results. Every child is reaped when it returns, whatever it returns.
+fn drive_route(opts: &RunOptions, entry: &RouteEntry, started: Instant, guard: RunGuard, node: RunNode, dir: &Path) -> Result<RouteRun, RunError> {
+    let n = opts.episode.vehicles;
+    let tick_s = opts.episode.timing.tick_s();
+    let run_id = guard.run().id().to_string();
 
     // Services, sized before anyone opens them.
     let small = |subs: usize| SliceChannelConfig { max_slice_len: 1, max_subscribers: subs, subscriber_buffer: 4, ..SliceChannelConfig::default() };

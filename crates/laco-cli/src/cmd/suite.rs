@@ -7,10 +7,14 @@
 //! stopped. The experiment's output is `OUT/<experiment>.json` (every run and the means with
 //! standard deviations over seeds), `OUT/<experiment>.md` (a Markdown table) and, for the
 //! figure-like experiments, `OUT/<experiment>.png` (DS against the swept value).
+//!
+//! A run with a measured latency (`--latency measured`) delays each message by the time its
+//! payload really took, so it runs alone: it waits for the runs in flight and no run starts
+//! beside it. The other runs' DS and RC do not depend on the load.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::sync::Mutex;
+use std::sync::{Mutex, RwLock};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use anyhow::{Context, Result, bail};
@@ -98,6 +102,14 @@ pub struct Config {
 
 fn cfg(label: &str, x: Option<f64>, args: &[&str]) -> Config {
     Config { label: label.to_string(), x, args: args.iter().map(|s| s.to_string()).collect() }
+}
+
+impl Config {
+    /// Whether its results depend on the machine's load (a measured latency), so it must
+    /// run with nothing beside it.
+    fn runs_alone(&self) -> bool {
+        self.args.windows(2).any(|w| w[0] == "--latency" && w[1] == "measured")
+    }
 }
 
 /// The configurations of `exp`; `smoke` keeps the sweeps' end points only.
@@ -540,6 +552,8 @@ pub fn run(a: SuiteArgs) -> Result<ExitCode> {
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<RunSummary>> = Mutex::new(Vec::new());
     let failure: Mutex<Option<anyhow::Error>> = Mutex::new(None);
+    // Runs share it; a run that must run alone holds it exclusively.
+    let machine = RwLock::new(());
     std::thread::scope(|scope| {
         for _ in 0..jobs {
             scope.spawn(|| {
@@ -553,10 +567,17 @@ pub fn run(a: SuiteArgs) -> Result<ExitCode> {
                     let file = run_file(&a.out, a.experiment, c, seed);
                     let res = Prepared::new(c, &a.suite, seed, a.model.as_deref()).and_then(|p| match kept_run(&file, c, &p.model()) {
                         Some(r) => Ok(r),
-                        None => run_one(c, &p, seed).and_then(|r| {
+                        None => {
+                            let r = if c.runs_alone() {
+                                let _alone = machine.write();
+                                run_one(c, &p, seed)?
+                            } else {
+                                let _shared = machine.read();
+                                run_one(c, &p, seed)?
+                            };
                             std::fs::write(&file, serde_json::to_string_pretty(&r)? + "\n").with_context(|| format!("writing {}", file.display()))?;
                             Ok(r)
-                        }),
+                        }
                     });
                     match res {
                         Ok(r) => {
@@ -612,6 +633,10 @@ mod tests {
             }
         }
         assert_eq!(configs(Experiment::Depth, false).len(), 5);
+        // One measured-latency row per mode; nothing else must wait for an idle machine.
+        let alone: Vec<String> = configs(Experiment::Channel, false).iter().filter(|c| c.runs_alone()).map(|c| c.label.clone()).collect();
+        assert_eq!(alone, ["language", "visual", "naive-kv", "laco"].map(|m| format!("{m} / latency measured")));
+        assert!(configs(Experiment::Main, false).iter().all(|c| !c.runs_alone()));
         assert_eq!(configs(Experiment::LatentSteps, false).iter().filter_map(|c| c.x).collect::<Vec<_>>(), vec![0.0, 1.0, 5.0, 10.0, 20.0, 40.0]);
     }
 
