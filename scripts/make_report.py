@@ -247,7 +247,10 @@ def main():
         lines += ["Ran several runs side by side (`--jobs` > 1, see each command): " + ", ".join(f"`{e}`" for e in shared)
                   + ". Their DS and RC are what they would be alone (the simulator does not depend on wall-clock time), "
                   "but their latency and wall-time columns carry the load of the runs beside them; read time from the "
-                  "experiments that ran one at a time.", ""]
+                  "experiments that ran one at a time."
+                  + (" The channel sweep's measured-latency rows are the exception: `laco bench suite` runs each of them "
+                     "alone (no other run beside it), since their delays are the payloads' measured generation times."
+                     if "channel" in shared else ""), ""]
     compare = {
         "main": compare_main,
         "ablation": compare_ablation,
