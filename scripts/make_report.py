@@ -80,6 +80,14 @@ def summarise_channel(d, main=None):
             line += (f"; the worst ({worst['label'].split(' / ')[1]} {worst['x']:g}) is {gap:.2f} below the clean channel, "
                      + ("more than the spread over seeds." if gap > spread else f"within the spread over seeds (std up to {spread:.2f}).")
                      )
+        # Anywhere in the sweep, not only at its harshest setting: a setting whose DS differs
+        # from the clean channel's by more than the spread, and which way.
+        off = [r for r in mine if r is not clean
+               and abs(r["ds"]["mean"] - c["mean"]) > max(c["std"], r["ds"]["std"])]
+        if off:
+            line += " Beyond the spread elsewhere in its sweep: " + ", ".join(
+                f"{r['label'].split(' / ')[1]}{'' if r['x'] is None else ' ' + format(r['x'], 'g')}: {r['ds']['mean']:.2f} ± {r['ds']['std']:.2f} "
+                f"({'above' if r['ds']['mean'] > c['mean'] else 'below'})" for r in off) + "."
         out.append(line)
     return out
 
