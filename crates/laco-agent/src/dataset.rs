@@ -299,12 +299,52 @@ pub fn random_routes(map: &Map, n: usize, seed: u64) -> Vec<RouteEntry> {
             "layout": layout,
             "scenario": scenarios,
         });
-        let Ok(entry) = serde_json::from_value::<RouteEntry>(entry) else { continue };
-        // Accept only routes whose world builds (route fits the map, scenarios fit the route).
-        let cfg = EpisodeConfig { driver: DriverKind::Privileged, vehicles: 2, seed, density: Density { vehicles: 0, pedestrians: 0, cyclists: 0, rule_breaker_share: 0.0 }, ..EpisodeConfig::default() };
-        if build_world(Arc::new(map.clone()), &entry, &cfg).is_ok() {
+        if let Some(entry) = accepted(map, entry, seed) {
             out.push(entry);
         }
     }
     out
+}
+
+/// `n` generated routes that each put a broken-down vehicle in the lane of one of the two
+/// vehicles, where the expert can pass it before the next junction: lane changes to pass
+/// are rare in [`random_routes`] (about 0.6 % of its samples shift the path by more than
+/// 0.5 m), so the model learns to stop behind a standing vehicle rather than to pass it.
+/// Kerb-lane starts (passed on the left) and inner-lane starts (passed on the right)
+/// alternate; names are `ovt0`, `ovt1`, ...
+pub fn overtake_routes(map: &Map, n: usize, seed: u64) -> Vec<RouteEntry> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6f76_7274_616b_6521);
+    let mut out = Vec::with_capacity(n);
+    let mut tries = 0;
+    while out.len() < n && tries < 50 * n.max(1) {
+        tries += 1;
+        let lane = 1 - out.len() % 2;
+        let distance = rng.random_range(55.0..80.0f64).round();
+        // Room to pass: the expert is back in lane about 25 m past the obstacle.
+        let at_m = rng.random_range(20.0..(distance - 27.0)).round();
+        let turns: Vec<&str> = (0..rng.random_range(1..=2)).map(|_| ["straight", "straight", "left", "right"][rng.random_range(0..4)]).collect();
+        let layout = ["same_lane_ahead", "oncoming", "cross_street", "cross_street_right"][rng.random_range(0..4)];
+        let vehicle = if rng.random::<f64>() < 0.3 { 1 } else { 0 };
+        let junction = [rng.random_range(0..4), rng.random_range(0..4)];
+        let arm = ["north", "east", "south", "west"][rng.random_range(0..4)];
+        let entry = serde_json::json!({
+            "name": format!("ovt{}", out.len()),
+            "start": {"junction": junction, "arm": arm, "lane": lane, "distance_m": distance},
+            "turns": turns,
+            "end_m": rng.random_range(30.0..60.0f64).round(),
+            "layout": layout,
+            "scenario": [{"kind": "obstacle_in_lane", "vehicle": vehicle, "at_m": at_m}],
+        });
+        if let Some(entry) = accepted(map, entry, seed) {
+            out.push(entry);
+        }
+    }
+    out
+}
+
+/// The route, if it parses and its world builds (route fits the map, scenarios fit the route).
+fn accepted(map: &Map, entry: serde_json::Value, seed: u64) -> Option<RouteEntry> {
+    let entry = serde_json::from_value::<RouteEntry>(entry).ok()?;
+    let cfg = EpisodeConfig { driver: DriverKind::Privileged, vehicles: 2, seed, density: Density { vehicles: 0, pedestrians: 0, cyclists: 0, rule_breaker_share: 0.0 }, ..EpisodeConfig::default() };
+    build_world(Arc::new(map.clone()), &entry, &cfg).is_ok().then_some(entry)
 }

@@ -12,7 +12,7 @@ use anyhow::{Context, Result, bail};
 use laco_agent::dataset::{self, CollectConfig};
 use laco_agent::{features, text};
 use laco_model::ModelConfig;
-use laco_model::vla::{Batch, Sample, Task, TrainConfig, Trainer, Vla, VlaConfig, Vocab};
+use laco_model::vla::{Batch, SHIFT_SAMPLE_M, Sample, Task, TrainConfig, Trainer, Vla, VlaConfig, Vocab};
 use laco_sim::sensors::RigSpec;
 use laco_sim::suite::Suite;
 use serde::Serialize;
@@ -32,6 +32,14 @@ pub struct TrainArgs {
     /// Procedurally generated training routes.
     #[arg(long, default_value_t = 160)]
     pub routes: usize,
+    /// Extra generated routes, each with a broken-down vehicle to pass (kerb and inner
+    /// lane alternating), on top of --routes.
+    #[arg(long, default_value_t = 0)]
+    pub overtake_routes: usize,
+    /// Driving batches draw samples whose label changes lanes (|shift| > 0.5 m) this many
+    /// times as often as the others (1: uniform).
+    #[arg(long, default_value_t = 1)]
+    pub shift_repeat: usize,
     /// Also train on the full suite's routes that are not in the quick suite.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub suite_routes: bool,
@@ -149,8 +157,8 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     if args.mix.len() != 3 || args.mix.iter().any(|m| !m.is_finite() || *m < 0.0) || args.mix.iter().sum::<f64>() <= 0.0 {
         bail!("--mix: give three shares, drive,describe,context, each at least 0 and not all 0 (got {:?})", args.mix);
     }
-    if args.steps == 0 || args.batch == 0 {
-        bail!("--steps and --batch must be at least 1");
+    if args.steps == 0 || args.batch == 0 || args.shift_repeat == 0 {
+        bail!("--steps, --batch and --shift-repeat must be at least 1");
     }
     if !(0.0..0.9).contains(&args.noise) {
         bail!("--noise must be a share in [0, 0.9), got {}", args.noise);
@@ -176,6 +184,7 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     let mut routes = dataset::random_routes(&map, args.routes, args.seed);
     let n_val = (routes.len() / 12).max(usize::from(routes.len() >= 2));
     let val_routes = routes.split_off(routes.len() - n_val);
+    routes.extend(dataset::overtake_routes(&map, args.overtake_routes, args.seed));
     if args.suite_routes {
         let full = Suite::load("full", &map)?;
         let quick = Suite::load("quick", &map)?;
@@ -210,9 +219,11 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     if train.is_empty() {
         bail!("the expert rollouts gave no samples");
     }
+    let lane_changes = |d: &[Sample]| d.iter().filter(|s| s.motion.shift_m.abs() > SHIFT_SAMPLE_M).count();
+    eprintln!("{} training samples change lanes (|shift| > {SHIFT_SAMPLE_M} m; drawn {}x as often in driving batches)", lane_changes(&train), args.shift_repeat);
 
     let ck = args.out.join("checkpoint");
-    let tcfg = TrainConfig { steps: args.steps, batch: args.batch, lr: args.lr, warmup_steps: (args.steps / 20).clamp(1, 200), seed: args.seed, mix: [args.mix[0], args.mix[1], args.mix[2]], ..TrainConfig::default() };
+    let tcfg = TrainConfig { steps: args.steps, batch: args.batch, lr: args.lr, warmup_steps: (args.steps / 20).clamp(1, 200), seed: args.seed, mix: [args.mix[0], args.mix[1], args.mix[2]], shift_repeat: args.shift_repeat, ..TrainConfig::default() };
     let mut trainer = if args.resume && ck.join("trainer.json").exists() {
         let t = Trainer::resume(&ck, Some(args.steps)).with_context(|| format!("--resume: {}", ck.display()))?;
         eprintln!("resuming at step {} of {}", t.step, t.config.steps);

@@ -260,6 +260,26 @@ impl AdamW {
     }
 }
 
+/// The indices a batch of `task` draws from (empty: every sample, uniformly): driving
+/// with a context needs a context; driving tasks repeat lane-change samples
+/// `shift_repeat` times ([`TrainConfig::shift_repeat`]).
+fn batch_pool(data: &[Sample], task: Task, shift_repeat: usize) -> Vec<usize> {
+    let repeat = if task == Task::Describe { 1 } else { shift_repeat.max(1) };
+    let needs_ctx = task == Task::DriveWithContext;
+    if repeat == 1 && !needs_ctx {
+        return Vec::new();
+    }
+    let mut pool = Vec::with_capacity(data.len());
+    for (i, s) in data.iter().enumerate() {
+        if needs_ctx && s.context.is_empty() {
+            continue;
+        }
+        let n = if s.motion.shift_m.abs() > SHIFT_SAMPLE_M { repeat } else { 1 };
+        pool.extend(std::iter::repeat_n(i, n));
+    }
+    pool
+}
+
 /// How to train.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -274,11 +294,23 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Relative frequency of the tasks: drive, describe, drive with context.
     pub mix: [f64; 3],
+    /// Driving batches draw a sample whose label shifts the path sideways (a lane change to
+    /// pass, |shift_m| > [`SHIFT_SAMPLE_M`]) this many times as often as the others; 1: no
+    /// reweighting. Such samples are rare, so without it the shift output stays near 0.
+    #[serde(default = "one")]
+    pub shift_repeat: usize,
+}
+
+/// A driving label whose lateral shift exceeds this (metres) counts as a lane change.
+pub const SHIFT_SAMPLE_M: f32 = 0.5;
+
+fn one() -> usize {
+    1
 }
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        TrainConfig { steps: 3000, batch: 24, lr: 1e-3, warmup_steps: 100, final_lr_frac: 0.05, weight_decay: 0.01, seed: 0, mix: [0.45, 0.35, 0.2] }
+        TrainConfig { steps: 3000, batch: 24, lr: 1e-3, warmup_steps: 100, final_lr_frac: 0.05, weight_decay: 0.01, seed: 0, mix: [0.45, 0.35, 0.2], shift_repeat: 1 }
     }
 }
 
@@ -340,15 +372,14 @@ impl Trainer {
         if data.is_empty() {
             return Err(ModelError::Input("no training samples".into()));
         }
-        let with_ctx: Vec<usize> = (0..data.len()).filter(|&i| !data[i].context.is_empty()).collect();
         let mix = self.config.mix;
         let total: f64 = mix.iter().sum::<f64>().max(1e-9);
         let u = self.rng.uniform() * total;
         let mut task = if u < mix[0] { Task::Drive } else if u < mix[0] + mix[1] { Task::Describe } else { Task::DriveWithContext };
-        if task == Task::DriveWithContext && with_ctx.is_empty() {
+        if task == Task::DriveWithContext && !data.iter().any(|s| !s.context.is_empty()) {
             task = Task::Drive;
         }
-        let pool: &[usize] = if task == Task::DriveWithContext { &with_ctx } else { &[] };
+        let pool = batch_pool(data, task, self.config.shift_repeat);
         let samples: Vec<&Sample> = (0..self.config.batch.max(1))
             .map(|_| {
                 let r = self.rng.next_u64() as usize;
@@ -417,5 +448,33 @@ impl Trainer {
     /// The variables being trained.
     pub fn varmap(&self) -> &VarMap {
         &self.varmap
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample(shift_m: f32, context: bool) -> Sample {
+        Sample {
+            frame: Frame { obs: vec![0.0; 4], n_obs: 1, state: vec![0.0; 2], route: vec![0.0; 2], n_route: 1 },
+            instruction: vec![1],
+            context: if context { vec![2] } else { Vec::new() },
+            description: vec![3],
+            motion: Motion { v_des: 5.0, stop_m: None, lead_mps: 0.0, shift_m, acc: 0.0 },
+        }
+    }
+
+    #[test]
+    fn lane_change_samples_are_repeated_in_driving_batches_only() {
+        let data = vec![sample(0.0, true), sample(-2.5, false), sample(0.4, true), sample(3.0, true)];
+        // Uniform draws: no pool, except that a context is required.
+        assert!(batch_pool(&data, Task::Drive, 1).is_empty());
+        assert_eq!(batch_pool(&data, Task::DriveWithContext, 1), vec![0, 2, 3]);
+        // Samples shifting by more than SHIFT_SAMPLE_M (1 and 3; not 0.4 m) come `repeat` times.
+        assert_eq!(batch_pool(&data, Task::Drive, 3), vec![0, 1, 1, 1, 2, 3, 3, 3]);
+        assert_eq!(batch_pool(&data, Task::DriveWithContext, 3), vec![0, 2, 3, 3, 3]);
+        // Descriptions are not reweighted.
+        assert!(batch_pool(&data, Task::Describe, 3).is_empty());
     }
 }
