@@ -21,8 +21,8 @@ fn mean_loss(h: &[serde_json::Value], task: &str, first: bool, n: usize) -> f64 
     part.iter().sum::<f64>() / n as f64
 }
 
-const TINY: [&str; 20] = [
-    "--routes", "3", "--suite-routes", "false", "--seeds", "1", "--batch", "6", "--lr", "5e-3", "--hidden", "32", "--layers", "2", "--heads", "2", "--kv-heads", "1", "--mlp", "64",
+const TINY: [&str; 24] = [
+    "--routes", "3", "--overtake-routes", "1", "--shift-repeat", "1", "--suite-routes", "false", "--seeds", "1", "--batch", "6", "--lr", "5e-3", "--hidden", "32", "--layers", "2", "--heads", "2", "--kv-heads", "1", "--mlp", "64",
 ];
 
 #[test]
@@ -76,6 +76,7 @@ fn bad_training_arguments_are_named() {
     for (args, needle) in [
         (vec!["train", "--out", o, "--steps", "0"], "--steps"),
         (vec!["train", "--out", o, "--noise", "2"], "--noise"),
+        (vec!["train", "--out", o, "--shift-repeat", "0"], "--shift-repeat"),
         (vec!["train", "--out", o, "--dagger-at", "0"], "--dagger-at"),
         (vec!["train", "--out", o, "--dagger-at", "x"], "--dagger-at"),
         (vec!["train", "--out", o, "--mix", "0.5,0.5"], "--mix"),

@@ -34,11 +34,11 @@ pub struct TrainArgs {
     pub routes: usize,
     /// Extra generated routes, each with a broken-down vehicle to pass (kerb and inner
     /// lane alternating), on top of --routes.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 40)]
     pub overtake_routes: usize,
     /// Driving batches draw samples whose label changes lanes (|shift| > 0.5 m) this many
     /// times as often as the others (1: uniform).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 3)]
     pub shift_repeat: usize,
     /// Also train on the full suite's routes that are not in the quick suite.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
@@ -177,6 +177,10 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         dagger_at.retain(|&a| a < args.steps);
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("--out: cannot create {}", args.out.display()))?;
+    let ck = args.out.join("checkpoint");
+    if args.resume && !ck.join("trainer.json").exists() {
+        bail!("--resume: no checkpoint in {}", ck.display());
+    }
     let map = load_map(None)?;
     let vocab = Vocab::new(&text::vocabulary()).map_err(anyhow::Error::msg)?;
 
@@ -222,16 +226,12 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     let lane_changes = |d: &[Sample]| d.iter().filter(|s| s.motion.shift_m.abs() > SHIFT_SAMPLE_M).count();
     eprintln!("{} training samples change lanes (|shift| > {SHIFT_SAMPLE_M} m; drawn {}x as often in driving batches)", lane_changes(&train), args.shift_repeat);
 
-    let ck = args.out.join("checkpoint");
     let tcfg = TrainConfig { steps: args.steps, batch: args.batch, lr: args.lr, warmup_steps: (args.steps / 20).clamp(1, 200), seed: args.seed, mix: [args.mix[0], args.mix[1], args.mix[2]], shift_repeat: args.shift_repeat, ..TrainConfig::default() };
     let mut trainer = if args.resume && ck.join("trainer.json").exists() {
         let t = Trainer::resume(&ck, Some(args.steps)).with_context(|| format!("--resume: {}", ck.display()))?;
         eprintln!("resuming at step {} of {}", t.step, t.config.steps);
         t
     } else {
-        if args.resume {
-            bail!("--resume: no checkpoint in {}", ck.display());
-        }
         let mut lm = ModelConfig::llama(0, args.hidden, args.mlp, args.layers, args.heads, args.kv_heads);
         lm.max_position_embeddings = 512;
         let vc = VlaConfig {
