@@ -260,9 +260,19 @@ pub enum WaitOutcome {
     Interrupted,
 }
 
+/// A wait ended by a signal: with signal handling on, every later wait of this process ends
+/// at once as well (see `run::TERMINATION_SEEN`).
+fn interrupted(signals: SignalHandlingMode) -> WaitOutcome {
+    if signals == SignalHandlingMode::HandleTerminationRequests {
+        crate::run::record_termination();
+    }
+    WaitOutcome::Interrupted
+}
+
 /// A wait set: sleeps until one of its attachments is signalled or a timeout passes.
 pub struct Waiter {
     waitset: WaitSet<ipc::Service>,
+    signals: SignalHandlingMode,
     what: String,
     run: String,
 }
@@ -276,11 +286,12 @@ impl Waiter {
     /// A wait set with the run's signal handling.
     pub fn new(node: &RunNode) -> Result<Waiter, BusError> {
         let what = format!("waiter of {}", node.name());
+        let signals = node.run().signal_handling();
         let waitset = WaitSetBuilder::new()
-            .signal_handling_mode(node.run().signal_handling())
+            .signal_handling_mode(signals)
             .create::<ipc::Service>()
             .map_err(|e| BusError::ipc(IpcOp::CreateWaitSet, &what, node.run().id(), e))?;
-        Ok(Waiter { waitset, what, run: node.run().id().to_string() })
+        Ok(Waiter { waitset, signals, what, run: node.run().id().to_string() })
     }
 
     /// Adds `w` to the set until the returned guard is dropped.
@@ -295,6 +306,9 @@ impl Waiter {
     /// Sleeps until an attachment is signalled or `timeout` passes. After `Ready`, drain every
     /// attached subscriber ([`SliceSubscriber::drain`] also consumes its wake-ups).
     pub fn wait(&self, timeout: Duration) -> Result<WaitOutcome, BusError> {
+        if crate::run::termination_seen(self.signals) {
+            return Ok(WaitOutcome::Interrupted);
+        }
         let mut fired = false;
         let res = self
             .waitset
@@ -307,7 +321,7 @@ impl Waiter {
             )
             .map_err(|e| BusError::ipc(IpcOp::Wait, &self.what, &self.run, e))?;
         Ok(match res {
-            WaitSetRunResult::Interrupt | WaitSetRunResult::TerminationRequest => WaitOutcome::Interrupted,
+            WaitSetRunResult::Interrupt | WaitSetRunResult::TerminationRequest => interrupted(self.signals),
             _ if fired => WaitOutcome::Ready,
             _ => WaitOutcome::TimedOut,
         })
@@ -450,7 +464,7 @@ impl<H: SliceHeader> SliceChannel<H> {
             .signal_handling_mode(self.signals)
             .create::<ipc::Service>()
             .map_err(|e| BusError::ipc(IpcOp::CreateWaitSet, &self.name, &self.run, e))?;
-        Ok(SliceSubscriber { name: self.name.clone(), run: self.run.clone(), subscriber, listener, waitset })
+        Ok(SliceSubscriber { name: self.name.clone(), run: self.run.clone(), subscriber, listener, waitset, signals: self.signals })
     }
 }
 
@@ -538,6 +552,7 @@ pub struct SliceSubscriber<H: SliceHeader> {
     subscriber: Subscriber<ipc::Service, [u8], H>,
     listener: Listener<ipc::Service>,
     waitset: WaitSet<ipc::Service>,
+    signals: SignalHandlingMode,
 }
 
 impl<H: SliceHeader> Wakeable for SliceSubscriber<H> {
@@ -575,6 +590,9 @@ impl<H: SliceHeader> SliceSubscriber<H> {
     pub fn wait(&self, timeout: Duration) -> Result<WaitOutcome, BusError> {
         let start = std::time::Instant::now();
         loop {
+            if crate::run::termination_seen(self.signals) {
+                return Ok(WaitOutcome::Interrupted);
+            }
             // Wake-ups first, then the queue: a sample sent in between leaves its wake-up
             // pending, so the next sleep returns at once; none is missed.
             self.clear_wakeups()?;
@@ -602,7 +620,7 @@ impl<H: SliceHeader> SliceSubscriber<H> {
                 .map_err(|e| BusError::ipc(IpcOp::Wait, &self.name, &self.run, e))?;
             drop(guard);
             match res {
-                WaitSetRunResult::Interrupt | WaitSetRunResult::TerminationRequest => return Ok(WaitOutcome::Interrupted),
+                WaitSetRunResult::Interrupt | WaitSetRunResult::TerminationRequest => return Ok(interrupted(self.signals)),
                 _ if fired => continue,
                 _ => return Ok(if self.has_samples()? { WaitOutcome::Ready } else { WaitOutcome::TimedOut }),
             }

@@ -19,7 +19,7 @@
 //! carries the prefix in those folders, and node folders it emptied.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
 use iceoryx2::config::Config;
@@ -27,6 +27,25 @@ use iceoryx2::node::{Node, NodeBuilder, NodeState};
 use iceoryx2::prelude::{CallbackProgression, FileName, NodeName, SemanticString, SignalHandlingMode, ipc};
 
 use crate::error::{BusError, IpcOp};
+
+/// Set once a wait of this process saw SIGINT or SIGTERM. iceoryx2 hands a termination
+/// request to the one wait that fetches it (fetching resets its flag), so of several
+/// threads waiting side by side (`laco bench suite` running routes in parallel) only one
+/// would stop and the others would drive on. Every wait with signal handling records the
+/// request here and checks it first, so all of them stop.
+static TERMINATION_SEEN: AtomicBool = AtomicBool::new(false);
+
+/// Whether a termination request reached a wait of this process with signal handling
+/// `mode` (always false with signal handling off).
+pub(crate) fn termination_seen(mode: SignalHandlingMode) -> bool {
+    mode == SignalHandlingMode::HandleTerminationRequests && TERMINATION_SEEN.load(Ordering::SeqCst)
+}
+
+/// Records that a wait saw a termination request; returns true (for use in conditions).
+pub(crate) fn record_termination() -> bool {
+    TERMINATION_SEEN.store(true, Ordering::SeqCst);
+    true
+}
 
 /// Longest run id accepted: the prefix is part of every file name (255 bytes at most) and
 /// iceoryx2 appends up to ~130 bytes of hashes and ids.
@@ -250,7 +269,8 @@ impl RunNode {
     /// True once SIGINT or SIGTERM was received (only with signal handling on). The first
     /// call installs iceoryx2's handler; call it early where no wait set waits.
     pub fn termination_requested(&self) -> bool {
-        self.node.wait(Duration::ZERO).is_err()
+        let mode = self.run.signal_handling();
+        termination_seen(mode) || (self.node.wait(Duration::ZERO).is_err() && mode == SignalHandlingMode::HandleTerminationRequests && record_termination())
     }
 }
 
