@@ -197,7 +197,15 @@ pub fn emit(text: &str) -> Result<ExitCode> {
 pub struct Progress {
     bar: Option<indicatif::ProgressBar>,
     what: &'static str,
+    /// Without a terminal: when counting started and when the last line was printed.
+    started: std::time::Instant,
+    printed: std::sync::Mutex<Option<std::time::Instant>>,
+    /// Items found already done (a resumed sweep's kept runs): left out of the rate.
+    kept: std::sync::atomic::AtomicU64,
 }
+
+/// Without a terminal (a sweep under nohup, CI), a progress line at most this often.
+const PLAIN_EVERY: std::time::Duration = std::time::Duration::from_secs(30);
 
 impl Progress {
     pub fn new(total: u64, what: &'static str) -> Self {
@@ -210,14 +218,31 @@ impl Progress {
             bar.set_message(what);
             bar
         });
-        Self { bar, what }
+        Self { bar, what, started: std::time::Instant::now(), printed: std::sync::Mutex::new(None), kept: std::sync::atomic::AtomicU64::new(0) }
     }
 
+    /// `done` of `total` finished. Without a terminal this prints a plain line to stderr
+    /// (done, elapsed, time remaining at the rate so far) at most every 30 s and at the end.
     pub fn set(&self, done: u64, total: u64) {
         match &self.bar {
             Some(b) => b.set_position(done),
-            None => tracing::info!("{done}/{total} {} done", self.what),
+            None => {
+                let Ok(mut last) = self.printed.lock() else { return };
+                if done < total && last.is_some_and(|t| t.elapsed() < PLAIN_EVERY) {
+                    return;
+                }
+                *last = Some(std::time::Instant::now());
+                let elapsed = self.started.elapsed().as_secs_f64();
+                let worked = done.saturating_sub(self.kept.load(std::sync::atomic::Ordering::SeqCst));
+                let eta = if done >= total { "0s".to_string() } else if worked == 0 { "unknown".to_string() } else { clock(elapsed / worked as f64 * total.saturating_sub(done) as f64) };
+                eprintln!("{done}/{total} {} done, {} elapsed, eta {eta}", self.what, clock(elapsed));
+            }
         }
+    }
+
+    /// One item was found already done (it counts as done, but not towards the rate).
+    pub fn kept(&self) {
+        self.kept.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
     }
 
     /// Replaces the message after the counts (e.g. the current loss).
@@ -232,6 +257,16 @@ impl Progress {
         if let Some(b) = &self.bar {
             b.finish_and_clear();
         }
+    }
+}
+
+/// `1h02m`, `3m05s` or `42s`.
+fn clock(s: f64) -> String {
+    let s = s.max(0.0).round() as u64;
+    match (s / 3600, s / 60 % 60, s % 60) {
+        (0, 0, sec) => format!("{sec}s"),
+        (0, m, sec) => format!("{m}m{sec:02}s"),
+        (h, m, _) => format!("{h}h{m:02}m"),
     }
 }
 
@@ -327,5 +362,19 @@ impl TickObserver for Renderer {
         if let Err(e) = render::save(&pix, &path) {
             self.error = Some(e);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::clock;
+
+    #[test]
+    fn durations_read_as_a_clock() {
+        assert_eq!(clock(0.2), "0s");
+        assert_eq!(clock(42.4), "42s");
+        assert_eq!(clock(185.0), "3m05s");
+        assert_eq!(clock(3725.0), "1h02m");
+        assert_eq!(clock(-3.0), "0s");
     }
 }

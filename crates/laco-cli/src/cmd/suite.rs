@@ -566,7 +566,10 @@ pub fn run(a: SuiteArgs) -> Result<ExitCode> {
                     let c = &configs[ci];
                     let file = run_file(&a.out, a.experiment, c, seed);
                     let res = Prepared::new(c, &a.suite, seed, a.model.as_deref()).and_then(|p| match kept_run(&file, c, &p.model()) {
-                        Some(r) => Ok(r),
+                        Some(r) => {
+                            progress.kept();
+                            Ok(r)
+                        }
                         None => {
                             let r = if c.runs_alone() {
                                 let _alone = machine.write();
