@@ -41,10 +41,9 @@ pub(crate) fn termination_seen(mode: SignalHandlingMode) -> bool {
     mode == SignalHandlingMode::HandleTerminationRequests && TERMINATION_SEEN.load(Ordering::SeqCst)
 }
 
-/// Records that a wait saw a termination request; returns true (for use in conditions).
-pub(crate) fn record_termination() -> bool {
+/// Records that a wait saw a termination request.
+pub(crate) fn record_termination() {
     TERMINATION_SEEN.store(true, Ordering::SeqCst);
-    true
 }
 
 /// Longest run id accepted: the prefix is part of every file name (255 bytes at most) and
@@ -270,7 +269,15 @@ impl RunNode {
     /// call installs iceoryx2's handler; call it early where no wait set waits.
     pub fn termination_requested(&self) -> bool {
         let mode = self.run.signal_handling();
-        termination_seen(mode) || (self.node.wait(Duration::ZERO).is_err() && mode == SignalHandlingMode::HandleTerminationRequests && record_termination())
+        if termination_seen(mode) {
+            return true;
+        }
+        // iceoryx2 resets its flag once a wait has reported it: keep it for the whole process.
+        let requested = self.node.wait(Duration::ZERO).is_err() && mode == SignalHandlingMode::HandleTerminationRequests;
+        if requested {
+            record_termination();
+        }
+        requested
     }
 }
 

@@ -222,20 +222,22 @@ impl Progress {
     }
 
     /// `done` of `total` finished. Without a terminal this prints a plain line to stderr
-    /// (done, elapsed, time remaining at the rate so far) at most every 30 s and at the end.
+    /// (done, elapsed, time remaining at the rate so far) at most every 30 s, for the first
+    /// item this process finished itself, and at the end; items found already done print
+    /// nothing on their own.
     pub fn set(&self, done: u64, total: u64) {
         match &self.bar {
             Some(b) => b.set_position(done),
             None => {
                 let Ok(mut last) = self.printed.lock() else { return };
-                if done < total && last.is_some_and(|t| t.elapsed() < PLAIN_EVERY) {
+                let kept = self.kept.load(std::sync::atomic::Ordering::SeqCst);
+                let worked = done.saturating_sub(kept);
+                let first = worked == 1;
+                if done < total && (worked == 0 || (!first && last.is_some_and(|t| t.elapsed() < PLAIN_EVERY))) {
                     return;
                 }
                 *last = Some(std::time::Instant::now());
-                let elapsed = self.started.elapsed().as_secs_f64();
-                let worked = done.saturating_sub(self.kept.load(std::sync::atomic::Ordering::SeqCst));
-                let eta = if done >= total { "0s".to_string() } else if worked == 0 { "unknown".to_string() } else { clock(elapsed / worked as f64 * total.saturating_sub(done) as f64) };
-                eprintln!("{done}/{total} {} done, {} elapsed, eta {eta}", self.what, clock(elapsed));
+                eprintln!("{}", plain_line(self.what, done, total, kept, self.started.elapsed().as_secs_f64()));
             }
         }
     }
@@ -258,6 +260,21 @@ impl Progress {
             b.finish_and_clear();
         }
     }
+}
+
+/// `25/132 runs done (24 kept from an earlier run), 9m12s elapsed, eta 3h10m`: the time
+/// remaining is the rate of the items finished here, `elapsed` seconds for `done - kept`.
+fn plain_line(what: &str, done: u64, total: u64, kept: u64, elapsed: f64) -> String {
+    let worked = done.saturating_sub(kept);
+    let eta = if done >= total {
+        "0s".to_string()
+    } else if worked == 0 {
+        "unknown".to_string()
+    } else {
+        clock(elapsed / worked as f64 * total.saturating_sub(done) as f64)
+    };
+    let kept = if kept > 0 { format!(" ({kept} kept from an earlier run)") } else { String::new() };
+    format!("{done}/{total} {what} done{kept}, {} elapsed, eta {eta}", clock(elapsed))
 }
 
 /// `1h02m`, `3m05s` or `42s`.
@@ -367,7 +384,7 @@ impl TickObserver for Renderer {
 
 #[cfg(test)]
 mod tests {
-    use super::clock;
+    use super::{clock, plain_line};
 
     #[test]
     fn durations_read_as_a_clock() {
@@ -376,5 +393,14 @@ mod tests {
         assert_eq!(clock(185.0), "3m05s");
         assert_eq!(clock(3725.0), "1h02m");
         assert_eq!(clock(-3.0), "0s");
+    }
+
+    #[test]
+    fn the_time_remaining_counts_only_items_finished_here() {
+        // 24 kept, 1 run of 600 s finished here: 107 left at 600 s each.
+        assert_eq!(plain_line("runs", 25, 132, 24, 600.0), "25/132 runs done (24 kept from an earlier run), 10m00s elapsed, eta 17h50m");
+        assert_eq!(plain_line("runs", 24, 132, 24, 3.0), "24/132 runs done (24 kept from an earlier run), 3s elapsed, eta unknown");
+        assert_eq!(plain_line("routes", 3, 12, 0, 90.0), "3/12 routes done, 1m30s elapsed, eta 4m30s");
+        assert_eq!(plain_line("runs", 132, 132, 132, 2.0), "132/132 runs done (132 kept from an earlier run), 2s elapsed, eta 0s");
     }
 }
