@@ -77,8 +77,9 @@ def summarise_channel(d, main=None):
         if worst is not None:
             gap = c["mean"] - worst["ds"]["mean"]
             spread = max(c["std"], worst["ds"]["std"])
-            line += (f"; the worst ({worst['label'].split(' / ')[1]} {worst['x']:g}) is {gap:.2f} below the clean channel, "
-                     + ("more than the spread over seeds." if gap > spread else f"within the spread over seeds (std up to {spread:.2f}).")
+            where = "below" if gap >= 0 else "above"
+            line += (f"; the worst ({worst['label'].split(' / ')[1]} {worst['x']:g}) is {abs(gap):.2f} {where} the clean channel, "
+                     + ("more than the spread over seeds." if abs(gap) > spread else f"within the spread over seeds (std up to {spread:.2f}).")
                      )
         # Anywhere in the sweep, not only at its harshest setting: a setting whose DS differs
         # from the clean channel's by more than the spread, and which way.
