@@ -12,7 +12,7 @@ use laco_sim::observation::Observation;
 use laco_sim::sensors::RigSpec;
 use serde::Serialize;
 
-use crate::comm::{CommAgent, CommOptions, codec};
+use crate::comm::{CommAgent, CommOptions, Outgoing, codec};
 use crate::drive::control_for;
 use crate::eval::Scene;
 use crate::features;
@@ -138,6 +138,12 @@ pub struct CommBench {
     pub modes: Vec<ModeBench>,
     /// p50 communication latency of language over LACO.
     pub language_over_laco: f64,
+    /// Words per language message, mean over the timed calls. A latent step costs about
+    /// what decoding a word costs, so `language_over_laco` follows this over
+    /// `latent_steps`: it is lower on scenes with less to describe.
+    pub language_words: f64,
+    /// LACO's latent steps per message (ILD's m; 0 without ILD).
+    pub latent_steps: usize,
 }
 
 /// Times every mode on `pairs` of two vehicles' observations of the same tick (cycled),
@@ -152,6 +158,7 @@ pub fn bench_comm(vla: &Arc<Vla>, pairs: &[(Observation, Observation)], rig: &Ri
         agents.push((CommAgent::new(vla.clone(), rig.clone(), m, opts.clone())?, CommAgent::new(vla.clone(), rig.clone(), m, opts.clone())?));
     }
     let mut samples: Vec<[Vec<f64>; 4]> = vec![Default::default(); modes.len()];
+    let mut words = Vec::new();
     let ms = |a: Instant| a.elapsed().as_secs_f64() * 1e3;
     for k in 0..=iters {
         let (a, b) = &pairs[k % pairs.len()];
@@ -192,6 +199,9 @@ pub fn bench_comm(vla: &Arc<Vla>, pairs: &[(Observation, Observation)], rig: &Ri
             rx.outgoing(&mut ta)?;
             let own_ms = ms(o0);
             if k > 0 {
+                if let Some(Outgoing::Text(ids)) = &out {
+                    words.push(ids.len() as f64);
+                }
                 let s = &mut samples[i];
                 s[0].push(if encoded.is_some() { gen_ms + decode_ms } else { 0.0 });
                 s[1].push(decision_ms);
@@ -207,5 +217,6 @@ pub fn bench_comm(vla: &Arc<Vla>, pairs: &[(Observation, Observation)], rig: &Ri
         .collect();
     let get = |m: CommMode| modes.iter().find(|x| x.mode == m).map_or(0.0, |x| x.comm_ms.p50);
     let language_over_laco = get(CommMode::Language) / get(CommMode::Laco).max(1e-9);
-    Ok(CommBench { calls: iters, options: opts.clone(), modes, language_over_laco })
+    let language_words = words.iter().sum::<f64>() / words.len().max(1) as f64;
+    Ok(CommBench { calls: iters, options: opts.clone(), modes, language_over_laco, language_words, latent_steps: opts.steps() })
 }

@@ -27,6 +27,17 @@ pub struct Scene {
     pub template: String,
 }
 
+/// Both vehicles' observations of the same tick, `(vehicle 0, vehicle 1)`, in the order of
+/// `scenes` (as [`scenes`] returns them): the receiver and the sender `laco bench comm`
+/// times.
+pub fn tick_pairs(scenes: &[Scene]) -> Vec<(Observation, Observation)> {
+    scenes
+        .windows(2)
+        .filter(|w| w[0].obs.tick == w[1].obs.tick && w[0].vehicle == 0 && w[1].vehicle == 1)
+        .map(|w| (w[0].obs.clone(), w[1].obs.clone()))
+        .collect()
+}
+
 /// Scenes of the privileged expert's drive (no perturbation) every `cfg.every` ticks.
 pub fn scenes(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &CollectConfig) -> Result<Vec<Scene>, laco_sim::episode::EpisodeError> {
     let mut out = Vec::new();

@@ -126,6 +126,9 @@ fn bench_comm_times_every_mode() {
         assert!(m["decision_ms"]["p50"].as_f64().unwrap() > 0.0);
     }
     assert!(v["language_over_laco"].as_f64().unwrap() > 0.0);
+    // The language text has its four headed parts (objects, scene, intent, action); LACO runs its default m.
+    assert!(v["language_words"].as_f64().unwrap() >= 5.0, "{}", v["language_words"]);
+    assert_eq!(v["latent_steps"].as_u64(), Some(10));
     let out = laco().args(["bench", "comm", "--iters", "0"]).output().unwrap();
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--iters"));
 }

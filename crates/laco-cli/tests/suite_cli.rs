@@ -140,6 +140,11 @@ fn speed_compares_every_mode_with_language_and_visual() {
         }
     }
     assert!((rows[1]["speedup_vs_language"]["mean"].as_f64().unwrap() - 1.0).abs() < 1e-9);
+    // Per seed, the latency ratio comes with the language text's length it follows.
+    let seed = &v["per_seed"][0];
+    assert!(seed["language_words"].as_f64().unwrap() >= 5.0 && seed["latent_steps"].as_u64() == Some(10), "{seed}");
+    let md = std::fs::read_to_string(dir.path().join("speed.md")).unwrap();
+    assert!(md.contains("per seed: ") && md.contains(" words)"), "{md}");
 }
 
 /// Every file of `names` exists in `dir`.

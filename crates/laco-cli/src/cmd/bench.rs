@@ -118,12 +118,7 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
             let suite = laco_sim::suite::Suite::load("quick", &map)?;
             let cfg = laco_agent::dataset::CollectConfig { every: 5, ..Default::default() };
             let scenes = laco_agent::eval::scenes(map, &suite.routes[0], 0, &cfg)?;
-            let mut pairs = Vec::new();
-            for w in scenes.windows(2) {
-                if w[0].obs.tick == w[1].obs.tick && w[0].vehicle == 0 && w[1].vehicle == 1 {
-                    pairs.push((w[0].obs.clone(), w[1].obs.clone()));
-                }
-            }
+            let pairs = laco_agent::eval::tick_pairs(&scenes);
             let r = laco_agent::bench::bench_comm(&vla, &pairs, &cfg.rig, a.iters, &opts)?;
             let text = if a.json {
                 serde_json::to_string_pretty(&r)? + "\n"
@@ -146,6 +141,7 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
                     );
                 }
                 let _ = writeln!(o, "language / laco communication latency (p50): {:.1}x", r.language_over_laco);
+                let _ = writeln!(o, "language sends {:.1} words per message (mean) against laco's {} latent steps; a latent step costs about a word's decoding, so the ratio follows words / latent steps", r.language_words, r.latent_steps);
                 o
             };
             super::sim::emit(&text)

@@ -449,12 +449,7 @@ fn scene_pairs(suite: &str, seed: u64, per_route: usize) -> Result<Vec<(laco_sim
     let mut out = Vec::new();
     for r in &suite.routes {
         let scenes = laco_agent::eval::scenes(map.clone(), r, seed, &cfg)?;
-        let mut mine = Vec::new();
-        for w in scenes.windows(2) {
-            if w[0].obs.tick == w[1].obs.tick && w[0].vehicle == 0 && w[1].vehicle == 1 {
-                mine.push((w[0].obs.clone(), w[1].obs.clone()));
-            }
-        }
+        let mine = laco_agent::eval::tick_pairs(&scenes);
         let step = (mine.len() / per_route.max(1)).max(1);
         out.extend(mine.into_iter().step_by(step).take(per_route));
     }
@@ -486,6 +481,13 @@ fn speed(a: &SuiteArgs) -> Result<(serde_json::Value, String)> {
         let _ = writeln!(md, "| {} | {} | {} | {} | {} | {} |", m.name(), pm(&t, 2), pm(&c, 2), pm(&kb, 2), pm(&vs_l, 2), pm(&vs_v, 2));
         rows.push(serde_json::json!({"mode": m, "tick_ms": t, "comm_ms": c, "payload_kb": kb, "speedup_vs_language": vs_l, "speedup_vs_visual": vs_v}));
     }
+    let per_seed_ratio: Vec<String> = per_seed.iter().map(|b| format!("{:.2}x ({:.1} words)", b.language_over_laco, b.language_words)).collect();
+    let _ = writeln!(
+        md,
+        "\nCommunication latency, language over LACO (p50), per seed: {}, for {} latent steps per LACO message; it follows the language text's mean length over the latent steps.",
+        per_seed_ratio.join(", "),
+        per_seed.first().map_or(0, |b| b.latent_steps)
+    );
     Ok((serde_json::json!({"experiment": "speed", "suite": a.suite, "seeds": a.seeds, "model": vla.fingerprint()?, "rows": rows, "per_seed": per_seed}), md))
 }
 
