@@ -49,7 +49,7 @@ pub fn scenes(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &CollectConfig)
                 vehicle: v.vehicle,
                 obs: v.obs.clone(),
                 memory: v.memory.clone(),
-                template: text::describe(v.obs, v.memory, text::action_for(v.reason)),
+                template: text::describe(v.obs, v.memory, v.reason),
             });
         }
     })?;
@@ -76,7 +76,7 @@ impl ClassRecall {
 pub fn generate(vla: &Vla, scene: &Scene, rig: &laco_sim::sensors::RigSpec) -> Result<String, laco_model::ModelError> {
     let frame = features::frame(&scene.obs, rig, &scene.memory);
     let inst = vla.vocab().encode(text::instruction(scene.obs.command));
-    vla.describe(&Prompt { frame: &frame, instruction: &inst, context: &[], visual: &[] }, 96)
+    vla.describe(&Prompt { frame: &frame, instruction: &inst, context: &[], visual: &[] }, crate::comm::options::CommOptions::default().max_words)
 }
 
 /// Counts one scene into `acc` (one entry per class of [`text::CLASS_WORDS`]).

@@ -8,8 +8,9 @@
 //!
 //! ```text
 //! objects : first pedestrian at 20 30 moving east 2 ; second vehicle at 52 -38 standing .
-//! scene : junction ahead , light red 12 m . intent : pedestrian crossing our path .
-//! action : stop for the light .
+//! scene : junction ahead , light red 12 m , traffic 3 vehicles 1 pedestrian , risk high .
+//! intent : first pedestrian crossing our path ; second vehicle clear of our path .
+//! action : stop for the light because light red 12 m .
 //! ```
 
 use laco_sim::actors::{ActorClass, ObjectState};
@@ -20,8 +21,7 @@ use laco_sim::observation::{Command, Observation};
 use crate::features::{EgoMemory, road_users, route_world};
 
 /// At most this many objects are described (the nearest ones).
-pub const MAX_OBJECTS: usize = 4;
-const _: () = assert!(MAX_OBJECTS <= crate::features::OBJECT_TOKENS, "the model sees every object a description mentions");
+pub const MAX_OBJECTS: usize = crate::features::OBJECT_TOKENS;
 /// Coordinates and distances are rounded to this many metres.
 const GRID_M: f64 = 2.0;
 /// The coordinate range the vocabulary covers, m.
@@ -29,7 +29,7 @@ const COORD_MAX: i32 = 240;
 
 /// Each mentioned object is introduced by its rank (nearest first), which is also its object
 /// token's rank (`features`): the word says which token the rest of the entry describes.
-pub const ORDINALS: [&str; MAX_OBJECTS] = ["first", "second", "third", "fourth"];
+pub const ORDINALS: [&str; MAX_OBJECTS] = ["first", "second", "third", "fourth", "fifth", "sixth"];
 
 /// The classes a description names.
 pub const CLASS_WORDS: [&str; 3] = ["vehicle", "pedestrian", "cyclist"];
@@ -111,8 +111,65 @@ pub fn action_for(reason: &str) -> &'static str {
     }
 }
 
-/// The templated description of what `obs` shows, ending in the expert's `action` phrase.
-pub fn describe(obs: &Observation, mem: &EgoMemory, action: &str) -> String {
+/// How risky the scene looks to the ego (the "potential risks" of the scene analysis).
+fn risk(intents: &[Option<&'static str>], light: Option<LightState>, stop_sign: bool) -> &'static str {
+    if intents.iter().any(|i| matches!(i, Some("crossing our path" | "blocking our path"))) {
+        "high"
+    } else if intents.iter().any(|i| i.is_some()) || matches!(light, Some(LightState::Red | LightState::Yellow)) || stop_sign {
+        "medium"
+    } else {
+        "low"
+    }
+}
+
+/// "3 vehicles 1 pedestrian": every detected road user by class (the traffic conditions).
+fn traffic(obs: &Observation) -> String {
+    let users = road_users(obs);
+    let mut parts = Vec::new();
+    for (class, word) in [(ActorClass::Vehicle, "vehicle"), (ActorClass::Pedestrian, "pedestrian"), (ActorClass::Cyclist, "cyclist")] {
+        let n = users.iter().filter(|o| o.class == class).count();
+        if n > 0 {
+            parts.push(format!("{} {word}{}", n.min(COORD_MAX as usize), if n == 1 { "" } else { "s" }));
+        }
+    }
+    if parts.is_empty() { "none".into() } else { parts.join(" ") }
+}
+
+/// Why the expert's `reason` calls for its action, naming the object behind it when one of
+/// the mentioned objects fits (by its ordinal, as in the object list).
+fn because(reason: &str, named: &[(usize, &'static str, Option<&'static str>)], light: Option<(LightState, f64)>, stop_sign_m: Option<f64>) -> String {
+    let object_with = |wanted: &[&str]| named.iter().find(|(_, _, i)| i.is_some_and(|i| wanted.contains(&i)));
+    let name = |&(k, class, intent): &(usize, &'static str, Option<&'static str>)| format!("{} {class} {}", ORDINALS[k], intent.unwrap_or("clear of our path"));
+    match reason {
+        "light" => match light {
+            Some((state, d)) => format!("light {} {} m", light_word(state), grid(d.clamp(0.0, 60.0))),
+            None => "the light".into(),
+        },
+        "stop_sign" => match stop_sign_m {
+            Some(d) => format!("stop sign {} m", grid(d.clamp(0.0, 60.0))),
+            None => "of the stop sign".into(),
+        },
+        "leader" => object_with(&["ahead in our lane", "blocking our path"]).map(name).unwrap_or_else(|| "a road user is ahead".into()),
+        "crossing" | "threat" => object_with(&["crossing our path"]).map(name).unwrap_or_else(|| "traffic may cross our path".into()),
+        "kerb" => named.iter().find(|(_, c, _)| *c == "pedestrian").map(|(k, _, _)| format!("{} pedestrian near our path", ORDINALS[*k])).unwrap_or_else(|| "pedestrians at the kerb".into()),
+        "yield" => object_with(&["oncoming"]).map(name).unwrap_or_else(|| "oncoming traffic has priority".into()),
+        "stop_priority" | "stop_busy" | "stop_exit" => "another road user has priority".into(),
+        _ => "our path is clear".into(),
+    }
+}
+
+fn light_word(state: LightState) -> &'static str {
+    match state {
+        LightState::Red => "red",
+        LightState::Yellow => "yellow",
+        LightState::Green => "green",
+    }
+}
+
+/// The templated description of what `obs` shows, after the paper's reasoning prompt: the
+/// objects (type, position, motion), the scene (road structure, traffic, risk), every
+/// mentioned object's intent, and the action with its reason (`reason` is the expert's).
+pub fn describe(obs: &Observation, mem: &EgoMemory, reason: &str) -> String {
     let route = route_world(obs);
     let objs = mentioned(obs);
     let mut s = String::from("objects :");
@@ -134,35 +191,36 @@ pub fn describe(obs: &Observation, mem: &EgoMemory, action: &str) -> String {
             s.push_str(" with hazard lights");
         }
     }
+    let intents: Vec<Option<&'static str>> = objs.iter().map(|o| intent(o, obs, &route)).collect();
+    let light = mem.light(obs);
     s.push_str(" . scene :");
     s.push_str(match obs.command {
         Command::Follow => " road ahead",
         _ => " junction ahead",
     });
-    if let Some((state, d)) = mem.light(obs) {
-        let w = match state {
-            LightState::Red => "red",
-            LightState::Yellow => "yellow",
-            LightState::Green => "green",
-        };
-        s.push_str(&format!(" , light {w} {} m", grid(d.clamp(0.0, 60.0))));
+    if let Some((state, d)) = light {
+        s.push_str(&format!(" , light {} {} m", light_word(state), grid(d.clamp(0.0, 60.0))));
     }
     if let Some(d) = obs.stop_sign_m {
         s.push_str(&format!(" , stop sign {} m", grid(d.clamp(0.0, 60.0))));
     }
+    s.push_str(&format!(" , traffic {} , risk {}", traffic(obs), risk(&intents, light.map(|l| l.0), obs.stop_sign_m.is_some())));
     s.push_str(" . intent :");
-    let intents: Vec<String> = objs
-        .iter()
-        .filter_map(|o| intent(o, obs, &route).map(|i| format!(" {} {i}", class_word(o.class).unwrap_or("object"))))
-        .take(2)
-        .collect();
-    if intents.is_empty() {
+    let named: Vec<(usize, &'static str, Option<&'static str>)> =
+        objs.iter().zip(&intents).enumerate().map(|(k, (o, &i))| (k, class_word(o.class).unwrap_or("object"), i)).collect();
+    if named.is_empty() {
         s.push_str(" none");
-    } else {
-        s.push_str(&intents.join(" ;"));
+    }
+    for (k, class, i) in &named {
+        if *k > 0 {
+            s.push_str(" ;");
+        }
+        s.push_str(&format!(" {} {class} {}", ORDINALS[*k], i.unwrap_or("clear of our path")));
     }
     s.push_str(" . action : ");
-    s.push_str(action);
+    s.push_str(action_for(reason));
+    s.push_str(" because ");
+    s.push_str(&because(reason, &named, light, obs.stop_sign_m));
     s.push_str(" .");
     s
 }
@@ -182,6 +240,7 @@ pub fn vocabulary() -> Vec<String> {
     }
     add("objects : none ; at standing moving with hazard lights . scene road junction ahead , light red yellow green m stop sign intent");
     add("crossing our path oncoming blocking ahead in lane action agent");
+    add("traffic vehicles pedestrians cyclists risk low medium high clear of near because the a is may cross another has priority");
     for c in ORDINALS.iter().chain(&CLASS_WORDS) {
         add(c);
     }
@@ -218,6 +277,28 @@ mod tests {
         assert!(vocab.len() < 600, "{}", vocab.len());
     }
 
+    #[test]
+    fn every_reason_explains_itself_in_vocabulary_words() {
+        use laco_sim::geom::Pose2;
+        let vocab = Vocab::new(&vocabulary()).unwrap();
+        let empty = crate::features::tests_support::observation(Pose2::new(0.0, 0.0, 0.0));
+        let reasons = ["leader", "crossing", "kerb", "threat", "light", "stop_sign", "stop_priority", "stop_busy", "stop_exit", "yield", "cruise"];
+        let mut seen = std::collections::HashSet::new();
+        for r in reasons {
+            let t = describe(&empty, &EgoMemory::default(), r);
+            let why = t.split(" because ").nth(1).unwrap_or_else(|| panic!("no reason in `{t}`"));
+            assert!(why.ends_with(" ."), "{t}");
+            assert!(why.split_whitespace().count() >= 2, "{t}");
+            seen.insert(why.to_string());
+            for w in t.split_whitespace() {
+                assert!(vocab.id(w).is_some(), "`{w}` of `{t}` is not in the vocabulary");
+            }
+        }
+        // Without objects each family of reasons has its own explanation.
+        assert!(seen.len() >= 7, "{seen:?}");
+        assert!(describe(&empty, &EgoMemory::default(), "cruise").contains("objects : none . scene : road ahead , traffic none , risk low . intent : none ."));
+    }
+
     fn describe_fixture() -> String {
         use laco_sim::actors::ActorRef;
         use laco_sim::geom::Pose2;
@@ -237,11 +318,13 @@ mod tests {
         let car = ObjectState { id: ActorRef::Vehicle(1), class: ActorClass::Vehicle, pose: Pose2::new(30.3, 3.5, std::f64::consts::PI), velocity: [-6.0, 0.0], size: [4.5, 1.9], ..walker };
         obs.sensor.detections = vec![car, walker];
         obs.stop_sign_m = Some(17.0);
-        let text = describe(&obs, &EgoMemory::default(), action_for("crossing"));
+        let text = describe(&obs, &EgoMemory::default(), "crossing");
         assert_eq!(
             text,
-            "objects : first pedestrian at 12 6 moving south 2 ; second vehicle at 30 4 moving west 6 . scene : road ahead , stop sign 18 m . \
-             intent : pedestrian crossing our path ; vehicle oncoming . action : yield to crossing traffic ."
+            "objects : first pedestrian at 12 6 moving south 2 ; second vehicle at 30 4 moving west 6 . \
+             scene : road ahead , stop sign 18 m , traffic 1 vehicle 1 pedestrian , risk high . \
+             intent : first pedestrian crossing our path ; second vehicle oncoming . \
+             action : yield to crossing traffic because first pedestrian crossing our path ."
         );
         text
     }

@@ -47,7 +47,7 @@ pub struct CommOptions {
 
 impl Default for CommOptions {
     fn default() -> Self {
-        CommOptions { latent_steps: 10, chsa_ratio: 0.3, sskd_depth: Depth::DEFAULT, ild: true, chsa: true, sskd: true, kv_dtype: WireDType::F32, max_words: 96 }
+        CommOptions { latent_steps: 10, chsa_ratio: 0.3, sskd_depth: Depth::DEFAULT, ild: true, chsa: true, sskd: true, kv_dtype: WireDType::F32, max_words: 160 }
     }
 }
 
