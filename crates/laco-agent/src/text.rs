@@ -139,7 +139,7 @@ fn traffic(obs: &Observation) -> String {
 /// the mentioned objects fits (by its ordinal, as in the object list).
 fn because(reason: &str, named: &[(usize, &'static str, Option<&'static str>)], light: Option<(LightState, f64)>, stop_sign_m: Option<f64>) -> String {
     let object_with = |wanted: &[&str]| named.iter().find(|(_, _, i)| i.is_some_and(|i| wanted.contains(&i)));
-    let name = |&(k, class, intent): &(usize, &'static str, Option<&'static str>)| format!("{} {class} {}", ORDINALS[k], intent.unwrap_or("clear of our path"));
+    let name = |&(k, class, intent): &(usize, &'static str, Option<&'static str>)| object_intent(k, class, intent);
     match reason {
         "light" => match light {
             Some((state, d)) => format!("light {} {} m", light_word(state), grid(d.clamp(0.0, 60.0))),
@@ -156,6 +156,11 @@ fn because(reason: &str, named: &[(usize, &'static str, Option<&'static str>)], 
         "stop_priority" | "stop_busy" | "stop_exit" => "another road user has priority".into(),
         _ => "our path is clear".into(),
     }
+}
+
+/// "second vehicle oncoming": a mentioned object by its rank and class, with its intent.
+fn object_intent(rank: usize, class: &str, intent: Option<&str>) -> String {
+    format!("{} {class} {}", ORDINALS[rank], intent.unwrap_or("clear of our path"))
 }
 
 fn light_word(state: LightState) -> &'static str {
@@ -215,7 +220,7 @@ pub fn describe(obs: &Observation, mem: &EgoMemory, reason: &str) -> String {
         if *k > 0 {
             s.push_str(" ;");
         }
-        s.push_str(&format!(" {} {class} {}", ORDINALS[*k], i.unwrap_or("clear of our path")));
+        s.push_str(&format!(" {}", object_intent(*k, class, *i)));
     }
     s.push_str(" . action : ");
     s.push_str(action_for(reason));
