@@ -233,7 +233,8 @@ def main():
         sys.exit(f"--stale names {', '.join(unknown)}, which --experiments does not list")
     sh(["cargo", "build", "--release", "-p", "laco-cli"])
     laco = os.path.join(ROOT, "target", "release", "laco")
-    fingerprint = next(l.split()[1] for l in sh([laco, "model", "info"]).splitlines() if l.startswith("fingerprint"))
+    info = sh([laco, "model", "info"])
+    fingerprint = next(l.split()[1] for l in info.splitlines() if l.startswith("fingerprint"))
     results = {}
     shared = []
     stale_models = {}
@@ -244,6 +245,8 @@ def main():
         jobs = int(jobs) if jobs else a.jobs
         threads = ["--threads", "1"] if jobs > 1 else []
         cmd = [laco] + threads + ["bench", "suite", "--experiment", exp, "--suite", a.suite, "--seeds", str(a.seeds), "--out", out, "--jobs", str(jobs), "--json"]
+        if jobs > 1:
+            shared.append(exp)
         if exp in stale:
             path = os.path.join(ROOT, out, f"{exp}.json")
             try:
@@ -256,18 +259,13 @@ def main():
                 sys.exit(f"--stale {exp}: its runs are already the shipped model's ({fingerprint}); run it instead")
             stale_models[exp] = models
             results[exp] = (d, " ".join(["laco"] + cmd[1:]))
-            if jobs > 1:
-                shared.append(exp)
             continue
         results[exp] = (json.loads(sh(cmd)), " ".join(["laco"] + cmd[1:]))
-        if jobs > 1:
-            shared.append(exp)
     figs = os.path.join(ROOT, "docs", "results")
     os.makedirs(figs, exist_ok=True)
     for f in os.listdir(os.path.join(ROOT, out)):
         if f.endswith(".png"):
             shutil.copy(os.path.join(ROOT, out, f), os.path.join(figs, f))
-    info = sh([laco, "model", "info"])
     commit = sh(["git", "rev-parse", "HEAD"]).strip()
     lines = [
         "# Results: the paper's experiments on this runtime",
