@@ -10,7 +10,7 @@ use std::sync::Arc;
 
 use laco_model::vla::{Motion, Vla};
 use laco_sim::actors::vehicle::{lookahead, pedals_for, pure_pursuit};
-use laco_sim::actors::{Control, VehicleParams, VehicleState};
+use laco_sim::actors::{ActorRef, Control, ObjectState, VehicleParams, VehicleState};
 use laco_sim::driver::{Driver, DriverInput};
 use laco_sim::geom::Vec2;
 use laco_sim::observation::Observation;
@@ -78,8 +78,10 @@ pub fn pursuit_point(obs: &Observation, ahead: f64, shift: f64) -> Vec2 {
     p + normal * shift
 }
 
-/// A connected vehicle driven by the VLA, ego only (the `noncollab` path of
-/// [`CommAgent`]: the ego prefix, then the `<act>` step).
+/// A connected vehicle driven by the VLA without a model payload: ego only (the
+/// `noncollab` path of [`CommAgent`]: the ego prefix, then the `<act>` step), or with the
+/// collaborators' detections of late fusion (`--comm perception --driver model`) merged
+/// into its own object tokens ([`crate::late_fusion::merge`]).
 pub struct ModelDriver {
     agent: CommAgent,
     /// The last decision (for logs and renders).
@@ -97,6 +99,18 @@ impl ModelDriver {
         let mut tick = self.agent.prefill(obs)?;
         self.agent.decide(&mut tick, &[])
     }
+
+    /// One decision from an observation and the detections collaborators shared this tick
+    /// (late fusion): the object tokens list the merged objects; the patches stay the
+    /// ego's own rays.
+    pub fn decide_with_shared(&mut self, obs: &Observation, shared: &[ObjectState]) -> Result<Motion, laco_model::ModelError> {
+        if shared.is_empty() {
+            return self.decide(obs);
+        }
+        let mut fused = obs.clone();
+        fused.sensor.detections = crate::late_fusion::merge(&obs.sensor.detections, shared, ActorRef::Cav(obs.vehicle), obs.pose.pos());
+        self.decide(&fused)
+    }
 }
 
 /// The reason string of a decision, as the expert's are shown.
@@ -109,7 +123,7 @@ pub fn reason_of(m: &Motion) -> String {
 
 impl Driver for ModelDriver {
     fn drive(&mut self, input: &DriverInput) -> Control {
-        match self.decide(input.obs) {
+        match self.decide_with_shared(input.obs, input.shared) {
             Ok(m) => {
                 self.last = m;
                 self.reason = reason_of(&m);

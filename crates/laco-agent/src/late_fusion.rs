@@ -20,6 +20,13 @@
 //! | 52..56 | waiting since, seconds (f32; used when flag bit 1 is set) |
 //!
 //! Positions are in the world frame, so they mean the same thing to every receiver.
+//!
+//! A receiver turns what arrived into its own object list with [`merge`]: itself dropped
+//! (a collaborator detects the receiver too), duplicates merged (its own detection of an
+//! object wins over a collaborator's, the first collaborator's over later ones), nearest
+//! first from the receiver. The rule-based expert tracks that list; the driving model
+//! (`laco run --comm perception --driver model`) reads it as its own object tokens, so
+//! every field a token measures from the ego (distance, rank) is computed by the receiver.
 
 use laco_bus::payload::{CommMode, DType, PayloadHeader};
 use laco_sim::actors::{ActorClass, ActorRef, ObjectState};
@@ -76,6 +83,17 @@ pub fn encode(objects: &[ObjectState], out: &mut [u8]) {
         rec[48..52].copy_from_slice(&s.to_le_bytes());
         rec[52..56].copy_from_slice(&(o.waiting_since.unwrap_or(0.0) as f32).to_le_bytes());
     }
+}
+
+/// The receiver `me` at `ego`'s object list: its `own` detections and the `shared` ones of
+/// its collaborators, without itself, each object once (own first, then in `shared`'s
+/// order), nearest first from `ego` (ties: own before shared, then the order above).
+pub fn merge(own: &[ObjectState], shared: &[ObjectState], me: ActorRef, ego: laco_sim::geom::Vec2) -> Vec<ObjectState> {
+    let mut seen = std::collections::BTreeSet::new();
+    let mut out: Vec<ObjectState> = own.iter().chain(shared).filter(|o| o.id != me && seen.insert(o.id)).copied().collect();
+    // A stable sort keeps "own before shared" among equal distances.
+    out.sort_by(|a, b| (a.pos() - ego).norm().total_cmp(&(b.pos() - ego).norm()));
+    out
 }
 
 /// A header for a late-fusion payload of `n` records.
@@ -233,6 +251,32 @@ mod tests {
         let mut h2 = h;
         h2.tokens = 3;
         assert!(matches!(decode(&h2, &body, 100), Err(DecodeError::Count { .. })));
+    }
+
+    fn at(id: ActorRef, x: f64, y: f64) -> ObjectState {
+        ObjectState { id, pose: Pose2::new(x, y, 0.0), ..sample()[1] }
+    }
+
+    #[test]
+    fn merge_drops_the_receiver_and_merges_duplicates_nearest_first() {
+        use laco_sim::geom::Vec2;
+        let me = ActorRef::Cav(0);
+        let own = [at(ActorRef::Vehicle(1), 30.0, 0.0), at(ActorRef::Walker(2), 10.0, 0.0)];
+        // Collaborator 1 sees the receiver, the same vehicle 1 (slightly elsewhere: its
+        // own measurement), and a walker hidden from the receiver.
+        let from_1 = [at(me, 0.0, 0.0), at(ActorRef::Vehicle(1), 30.5, 0.2), at(ActorRef::Walker(7), 20.0, 5.0)];
+        // Collaborator 2 sees walker 7 too, and collaborator 1 itself.
+        let from_2 = [at(ActorRef::Walker(7), 20.2, 5.1), at(ActorRef::Cav(1), 50.0, 0.0)];
+        let shared: Vec<ObjectState> = from_1.iter().chain(&from_2).copied().collect();
+        let merged = merge(&own, &shared, me, Vec2::new(0.0, 0.0));
+        let ids: Vec<ActorRef> = merged.iter().map(|o| o.id).collect();
+        assert_eq!(ids, [ActorRef::Walker(2), ActorRef::Walker(7), ActorRef::Vehicle(1), ActorRef::Cav(1)], "nearest first, self dropped, each once");
+        assert_eq!(merged[2].pose.x, 30.0, "the receiver's own detection of a shared object wins");
+        assert_eq!(merged[1].pose.x, 20.0, "the first collaborator's detection wins over a later one");
+        // Seen from elsewhere, the order follows the receiver.
+        let far = merge(&own, &shared, me, Vec2::new(60.0, 0.0));
+        assert_eq!(far[0].id, ActorRef::Cav(1));
+        assert!(merge(&[], &[at(me, 1.0, 1.0)], me, Vec2::zeros()).is_empty());
     }
 
     #[test]

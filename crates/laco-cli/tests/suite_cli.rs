@@ -44,7 +44,7 @@ fn check_rows_with(v: &Value, labels: &[&str], vehicles: &[usize]) {
 fn main_experiment_has_every_paradigm() {
     let dir = tempfile::tempdir().unwrap();
     let v = suite("main", dir.path());
-    check_rows(&v, &["noncollab", "language", "visual", "naive-kv", "laco", "late fusion (sensor expert)"]);
+    check_rows(&v, &["noncollab", "language", "visual", "naive-kv", "laco", "late fusion (model)", "late fusion (sensor expert)"]);
     let rows = v["rows"].as_array().unwrap();
     let kb = |i: usize| rows[i]["payload_kb"]["mean"].as_f64().unwrap();
     assert_eq!(kb(0), 0.0, "noncollab sends nothing");

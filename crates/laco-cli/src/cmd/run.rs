@@ -22,14 +22,15 @@ pub struct RunArgs {
     /// A scenario: a suite .toml file, or the name of a route of the full suite (e.g. r03).
     #[arg(long, value_name = "FILE|NAME", conflicts_with = "suite")]
     pub scenario: Option<String>,
-    /// A route suite: full, quick, smoke, or a suite file (default: the smoke suite's route).
+    /// A route suite: full, quick, smoke, a suite file, or generated:N:SEED (N routes of the
+    /// training routes' generator; default: the smoke suite's route).
     #[arg(long)]
     pub suite: Option<String>,
     /// Connected vehicles per route.
     #[arg(long, default_value_t = 2)]
     pub vehicles: usize,
     /// Communication mode: noncollab (ego only), perception (late fusion of detections,
-    /// rule-based expert), language (reasoning text), visual (projected observation
+    /// rule-based expert or, with --driver model, the model's object tokens), language (reasoning text), visual (projected observation
     /// tokens), naive-kv (full KV cache, every layer), laco (ILD + CHSA + SSKD).
     #[arg(long, default_value = "perception")]
     pub comm: CommMode,
@@ -37,7 +38,8 @@ pub struct RunArgs {
     pub laco: LacoArgs,
     /// Who drives each vehicle: model (the driving model) or sensor (the rule-based expert
     /// on its own sensor). Default: sensor for --comm perception (late fusion feeds the
-    /// expert's object list), model otherwise.
+    /// expert's object list; with --driver model it feeds the model's object tokens), model
+    /// otherwise.
     #[arg(long)]
     pub driver: Option<DriverKind>,
     /// The driving model's folder (default: the model built into the binary).
@@ -150,9 +152,6 @@ pub(crate) fn options(args: &RunArgs) -> Result<(RunOptions, Suite)> {
         (None, CommMode::Perception) => DriverKind::Sensor,
         (None, _) => DriverKind::Model,
         (Some(DriverKind::Privileged), _) => bail!("--driver privileged: agents see only their own sensor (use sensor or model)"),
-        (Some(DriverKind::Model), CommMode::Perception) => {
-            bail!("--driver model with --comm perception: shared detections feed the rule-based expert; use --driver sensor")
-        }
         (Some(DriverKind::Sensor), m) if is_model_mode(m) => {
             bail!("--driver sensor with --comm {m}: this mode exchanges the driving model's payloads; use --driver model")
         }
@@ -174,7 +173,7 @@ pub(crate) fn options(args: &RunArgs) -> Result<(RunOptions, Suite)> {
             }
             full
         }
-        (None, Some(s)) => Suite::load(s, &map)?,
+        (None, Some(s)) => super::sim::load_suite(s, &map)?,
         (None, None) => Suite::load("smoke", &map)?,
     };
     if !args.route.is_empty() {

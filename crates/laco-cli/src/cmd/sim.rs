@@ -17,7 +17,8 @@ use laco_sim::world::World;
 /// Arguments of `laco sim`.
 #[derive(clap::Args, Debug)]
 pub struct SimArgs {
-    /// Route suite: full, quick, smoke, or a suite .toml file.
+    /// Route suite: full, quick, smoke, a suite .toml file, or generated:N:SEED (N routes
+    /// of the training routes' generator).
     #[arg(long, default_value = "quick", conflicts_with = "scenario")]
     pub suite: String,
     /// A scenario file (a suite file, usually with one route).
@@ -80,8 +81,8 @@ pub struct SimArgs {
     pub run_id: Option<String>,
     #[arg(long, hide = true)]
     pub session: Option<PathBuf>,
-    /// Sensor drivers also get the other vehicles' detections of the same tick (ideal
-    /// perception sharing in one process; `laco run` does it over a real channel).
+    /// Sensor and model drivers also get the other vehicles' detections of the same tick
+    /// (ideal perception sharing in one process; `laco run` does it over a real channel).
     #[arg(long)]
     pub share_perception: bool,
 }
@@ -96,6 +97,23 @@ pub fn load_vla(dir: Option<&std::path::Path>) -> Result<laco_model::vla::Vla> {
     let vla = laco_model::vla::Vla::load(dir).with_context(|| format!("--model {}", dir.display()))?;
     laco_agent::drive::check_model(&vla).map_err(|e| anyhow::anyhow!("--model {}: {e}", dir.display()))?;
     Ok(vla)
+}
+
+/// A route suite by name (`full`, `quick`, `smoke`), file, or `generated:N:SEED`: `N`
+/// routes drawn by the training routes' generator from `SEED` (hidden hazards, junctions
+/// and traffic layouts as in training, but other routes for any seed but the training
+/// run's own): for decisions made outside the built-in suites.
+pub fn load_suite(spec: &str, map: &Map) -> Result<Suite> {
+    let Some(rest) = spec.strip_prefix("generated:") else { return Ok(Suite::load(spec, map)?) };
+    let parsed = rest.split_once(':').and_then(|(n, seed)| Some((n.parse::<usize>().ok()?, seed.parse::<u64>().ok()?)));
+    let Some((n, seed)) = parsed.filter(|&(n, _)| (1..=1000).contains(&n)) else {
+        bail!("suite `{spec}`: expected generated:N:SEED with N in 1..=1000 routes and an integer seed")
+    };
+    let routes = laco_agent::dataset::random_routes(map, n, seed);
+    if routes.len() < n {
+        bail!("suite `{spec}`: the generator found only {} routes that fit the map", routes.len());
+    }
+    Ok(Suite { name: spec.to_string(), description: format!("{n} generated routes (seed {seed})"), routes })
 }
 
 pub fn load_map(path: Option<&PathBuf>) -> Result<Arc<Map>> {
@@ -122,7 +140,7 @@ pub fn run(args: SimArgs) -> Result<ExitCode> {
         Some(p) => p.display().to_string(),
         None => args.suite.clone(),
     };
-    let mut suite = Suite::load(&source, &map)?;
+    let mut suite = load_suite(&source, &map)?;
     if !args.route.is_empty() {
         for name in &args.route {
             if !suite.routes.iter().any(|r| &r.name == name) {

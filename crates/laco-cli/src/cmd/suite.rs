@@ -118,6 +118,9 @@ pub fn configs(exp: Experiment, smoke: bool) -> Vec<Config> {
     match exp {
         Experiment::Main => {
             let mut v: Vec<Config> = modes.iter().map(|m| cfg(m, None, &["--comm", m])).collect();
+            // The upper bound of what collaboration can give the model: the collaborators'
+            // detections in its own object tokens.
+            v.push(cfg("late fusion (model)", None, &["--comm", "perception", "--driver", "model"]));
             v.push(cfg("late fusion (sensor expert)", None, &["--comm", "perception"]));
             v
         }
