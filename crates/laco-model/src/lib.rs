@@ -34,7 +34,7 @@ pub use cache::{ForeignKv, KvCache, LayerKv};
 pub use config::{Architecture, ModelConfig, RopeScaling};
 pub use error::{ModelError, Result};
 pub use io::LoadOptions;
-pub use model::{AttentionMaps, Exec, ForwardOptions, ForwardOutput, Input, Model};
+pub use model::{AttentionMaps, BatchForeign, Exec, ForwardOptions, ForwardOutput, Input, Model};
 
 /// Re-exported so that callers use the same candle version as this crate.
 pub use candle_core;

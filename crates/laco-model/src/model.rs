@@ -49,6 +49,16 @@ pub struct ForwardOptions<'a> {
     pub exec: Exec,
 }
 
+/// What a batch of training sequences attends to beside itself, per layer (see
+/// [`Model::forward_batch_foreign`]).
+#[derive(Clone, Debug)]
+pub struct BatchForeign {
+    /// Foreign K and V `[B·kv_heads, F_l, head_dim]` (rotated), or none at that layer.
+    pub per_layer: Vec<Option<LayerKv>>,
+    /// Additive attention masks `[B, T, T + F_l]`.
+    pub mask: Vec<Tensor>,
+}
+
 /// Attention weights of one forward step, per layer `[num_attention_heads, T, S_l]` in f32.
 ///
 /// Columns `0 .. ego_keys` are the ego cache in cache order (entries cached before this
@@ -582,6 +592,37 @@ impl Model {
         self.forward_embeds(&e, cache, opts)
     }
 
+    /// [`Model::forward_batch`] with per-sample attention masks and foreign keys/values:
+    /// the training path of fusion (collaboration-aware training). `foreign.mask[l]`
+    /// (additive, `[B, T, T + F_l]`) replaces the causal mask at layer `l`, where `F_l`
+    /// foreign tokens (`foreign.per_layer[l]`: K and V `[B·kv_heads, F_l, head_dim]`, already
+    /// rotated to their positions, as [`ForeignKv`] holds them) follow the `T` ego keys.
+    /// A layer without foreign tokens takes `mask[l]` of `[B, T, T]`.
+    pub fn forward_batch_foreign(&self, embeds: &Tensor, foreign: &BatchForeign, exec: Exec) -> Result<Tensor> {
+        let (b, t, d) = embeds.dims3()?;
+        if d != self.cfg.hidden_size || b == 0 || t == 0 {
+            return Err(ModelError::Input(format!("batched input embeddings must be [B > 0, T > 0, {}]; got {:?}", self.cfg.hidden_size, embeds.dims())));
+        }
+        let layers = self.cfg.num_hidden_layers;
+        if foreign.mask.len() != layers || foreign.per_layer.len() != layers {
+            return Err(ModelError::Input(format!("batch foreign KV for {} / {} layers, the model has {layers}", foreign.mask.len(), foreign.per_layer.len())));
+        }
+        let offsets: Vec<i64> = (0..t as i64).collect();
+        let rope = self.rope.tables(&offsets, self.dtype, &self.device)?;
+        let mut x = embeds.to_dtype(self.dtype)?.reshape((b * t, d))?;
+        for (l, block) in self.blocks.iter().enumerate() {
+            let f = foreign.per_layer[l].as_ref();
+            let keys = t + f.map_or(0, |f| f.len());
+            if foreign.mask[l].dims() != [b, t, keys] {
+                return Err(ModelError::Input(format!("layer {l}: mask {:?}, expected [{b}, {t}, {keys}]", foreign.mask[l].dims())));
+            }
+            let mask = foreign.mask[l].unsqueeze(1)?;
+            x = self.block_forward_batch_with(block, &x, b, t, &rope, Some(&mask), f, exec)?;
+        }
+        let hidden = self.rms_norm(&x, &self.norm, exec)?;
+        Ok(hidden.reshape((b, t, d))?)
+    }
+
     /// A batch of independent sequences from empty caches, for training: `embeds` is
     /// `[B, T, hidden_size]`, every sequence at positions `0..T` with causal attention;
     /// returns the final hidden states `[B, T, hidden_size]`. Shorter sequences may be
@@ -905,6 +946,23 @@ impl Model {
         mask: Option<&Tensor>,
         exec: Exec,
     ) -> Result<Tensor> {
+        self.block_forward_batch_with(blk, x, b, t, rope, mask, None, exec)
+    }
+
+    /// One block over a batch; `mask` is `[T, S]` (every sample) or `[B, 1, T, S]` (per
+    /// sample), `S` = T plus the foreign tokens of `foreign` (`[B·kv_heads, F, hd]`).
+    #[allow(clippy::too_many_arguments)]
+    fn block_forward_batch_with(
+        &self,
+        blk: &Block,
+        x: &Tensor,
+        b: usize,
+        t: usize,
+        rope: &RopeTables,
+        mask: Option<&Tensor>,
+        foreign: Option<&LayerKv>,
+        exec: Exec,
+    ) -> Result<Tensor> {
         let cfg = &self.cfg;
         let (nh, nkv, hd) = (
             cfg.num_attention_heads,
@@ -927,12 +985,19 @@ impl Model {
             Exec::Differentiable => (rope.apply_slow(&q)?, rope.apply_slow(&k)?),
             Exec::Fused => (rope.apply_fused(&q)?, rope.apply_fused(&k)?),
         };
+        let (k, v) = match foreign {
+            Some(f) => (Tensor::cat(&[&k, &f.k], 1)?, Tensor::cat(&[&v, &f.v], 1)?),
+            None => (k, v),
+        };
+        let s = k.dims()[1];
         // Query heads of one KV group stacked along the rows: [B·nkv, group·T, hd].
         let qg = q.contiguous()?.reshape((b * nkv, group * t, hd))?;
         let scores = (qg.matmul(&k.t()?)? * (1.0 / (hd as f64).sqrt()))?;
-        let mut scores = scores.reshape((b * nh, t, t))?.to_dtype(DType::F32)?;
-        if let Some(m) = mask {
-            scores = scores.broadcast_add(m)?;
+        let mut scores = scores.reshape((b * nh, t, s))?.to_dtype(DType::F32)?;
+        match mask {
+            Some(m) if m.rank() == 4 => scores = scores.reshape((b, nh, t, s))?.broadcast_add(m)?.reshape((b * nh, t, s))?,
+            Some(m) => scores = scores.broadcast_add(m)?,
+            None => {}
         }
         let probs = match exec {
             Exec::Differentiable => softmax_last_dim_diff(&scores)?,
@@ -940,7 +1005,7 @@ impl Model {
         };
         let attn = probs
             .to_dtype(self.dtype)?
-            .reshape((b * nkv, group * t, t))?
+            .reshape((b * nkv, group * t, s))?
             .matmul(&v)?
             .reshape((b, nh, t, hd))?
             .transpose(1, 2)?

@@ -28,6 +28,7 @@ fn sample(k: usize, n_obs: usize) -> Sample {
         context: if k % 2 == 0 { vec![9, 21, 14] } else { vec![] },
         description: if near { vec![13, 15, 18] } else { vec![14, 16] },
         motion: Motion { v_des: if near { 2.0 } else { 8.0 }, stop_m: near.then_some(6.0), lead_mps: 0.0, shift_m: 0.2, acc: if near { -2.0 } else { 0.5 } },
+        ..Sample::default()
     }
 }
 

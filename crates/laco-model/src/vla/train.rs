@@ -25,11 +25,53 @@ pub enum Task {
     Describe,
     /// Motion with a text context from another vehicle.
     DriveWithContext,
+    /// Late fusion: motion from the ego's frame with its collaborators' detections merged
+    /// into its object tokens ([`Sample::shared_frame`]), labelled by what the vehicles
+    /// observe together ([`Sample::shared_motion`]).
+    DriveShared,
+    /// Motion from the ego's own frame and a collaborator's KV payload of the previous tick
+    /// ([`Sample::collab`]), produced by the model being trained and fused as at run time
+    /// ([`PayloadFn`]), labelled by [`Sample::shared_motion`].
+    DriveWithPayload,
 }
 
 impl Task {
+    /// The tasks every dataset can train.
     pub const ALL: [Task; 3] = [Task::Drive, Task::Describe, Task::DriveWithContext];
+    /// The collaboration tasks (samples recorded with a collaborator).
+    pub const COLLAB: [Task; 2] = [Task::DriveShared, Task::DriveWithPayload];
+
+    /// Whether a sample can train this task.
+    pub fn accepts(self, s: &Sample) -> bool {
+        match self {
+            Task::Drive | Task::Describe => true,
+            Task::DriveWithContext => !s.context.is_empty(),
+            Task::DriveShared => s.shared_frame.is_some() && s.shared_motion.is_some(),
+            Task::DriveWithPayload => s.collab.is_some() && s.shared_motion.is_some(),
+        }
+    }
 }
+
+/// A collaborator's view of the previous tick: what its payload is made from.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct CollabView {
+    pub sender: u32,
+    pub frame: Frame,
+    pub instruction: Vec<u32>,
+}
+
+/// A collaborator's payload fused for one training sample: what the ego's `<act>` query
+/// attends to beside its own prefix, and the query's position after the band of received
+/// tokens (see laco-agent's `laco::fusion`).
+#[derive(Clone, Debug)]
+pub struct TrainPayload {
+    pub foreign: crate::cache::ForeignKv,
+    pub query_pos: usize,
+}
+
+/// Produces the fused payload of a [`Task::DriveWithPayload`] sample with the model as it
+/// is now, given the sample and its prefix length (`None`: nothing to fuse).
+pub type PayloadFn<'a> = dyn Fn(&Vla, &Sample, usize) -> Result<Option<TrainPayload>> + 'a;
 
 /// One recorded moment: the ego's features, its prompt text and the labels.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -41,12 +83,59 @@ pub struct Sample {
     /// The templated description (without `<eos>`).
     pub description: Vec<u32>,
     pub motion: Motion,
+    /// The frame with the collaborators' detections (of the previous tick) merged into the
+    /// object tokens, when they add anything.
+    #[serde(default)]
+    pub shared_frame: Option<Frame>,
+    /// The label given what the ego and its collaborators observe together.
+    #[serde(default)]
+    pub shared_motion: Option<Motion>,
+    /// A collaborator's view of the previous tick.
+    #[serde(default)]
+    pub collab: Option<CollabView>,
+    /// The decision of the same sensor expert as [`Sample::shared_motion`] on the ego's
+    /// sensor alone: where the two differ, collaboration changes what to do.
+    #[serde(default)]
+    pub alone_motion: Option<Motion>,
 }
 
 /// A batch: samples and the task they train.
 pub struct Batch<'a> {
     pub samples: Vec<&'a Sample>,
     pub task: Task,
+}
+
+impl Sample {
+    /// The frame `task` reads.
+    fn frame_for(&self, task: Task) -> &Frame {
+        match (task, &self.shared_frame) {
+            (Task::DriveShared, Some(f)) => f,
+            _ => &self.frame,
+        }
+    }
+
+    /// Whether what the collaborators share changes the decision: the shared and the
+    /// ego-alone labels differ in stopping, in desired speed by more than 1.5 m/s or in
+    /// acceleration by more than 1 m/s².
+    pub fn collaboration_matters(&self) -> bool {
+        match (self.shared_motion, self.alone_motion) {
+            (Some(a), Some(b)) => a.stop_m.is_some() != b.stop_m.is_some() || (a.v_des - b.v_des).abs() > 1.5 || (a.acc - b.acc).abs() > 1.0,
+            _ => false,
+        }
+    }
+
+    /// The motion label of `task`.
+    fn motion_for(&self, task: Task) -> Motion {
+        match (task, self.shared_motion) {
+            (Task::DriveShared | Task::DriveWithPayload, Some(m)) => m,
+            _ => self.motion,
+        }
+    }
+
+    /// The ego-only label from the sensor expert on the ego's own sensor, where recorded.
+    fn relabelled(&self) -> Sample {
+        Sample { motion: self.alone_motion.unwrap_or(self.motion), ..self.clone() }
+    }
 }
 
 /// The parts of one batch's loss.
@@ -63,16 +152,42 @@ pub struct LossParts {
 const MOTION_WEIGHTS: [f32; MOTION_OUT] = [1.0, 0.5, 2.0, 0.5, 2.0, 0.5];
 
 impl Vla {
-    /// The loss of one batch (differentiable) and its parts.
+    /// The loss of one batch (differentiable) and its parts (no payload tasks).
     pub fn batch_loss(&self, batch: &Batch) -> Result<(Tensor, LossParts)> {
+        self.batch_loss_with(batch, &|_: &Vla, _: &Sample, _: usize| Ok(None))
+    }
+
+    /// [`Vla::batch_loss`], with `payloads` producing the fused payloads of a
+    /// [`Task::DriveWithPayload`] batch.
+    pub fn batch_loss_with(&self, batch: &Batch, payloads: &PayloadFn) -> Result<(Tensor, LossParts)> {
+        self.batch_loss_impl(batch, payloads, None)
+    }
+
+    /// The decisions a driving batch's training forward makes, one per sample (what the
+    /// loss compares with the labels): a check that training sees what run time sees.
+    pub fn batch_motions(&self, batch: &Batch, payloads: &PayloadFn) -> Result<Vec<Motion>> {
+        if batch.task == Task::Describe {
+            return Err(ModelError::Input("a description batch makes no decisions".into()));
+        }
+        let mut raw = None;
+        self.batch_loss_impl(batch, payloads, Some(&mut raw))?;
+        let raw = raw.ok_or_else(|| ModelError::Input("no decisions".into()))?.to_vec2::<f32>()?;
+        Ok(raw.iter().map(|r| Motion::from_raw(r)).collect())
+    }
+
+    fn batch_loss_impl(&self, batch: &Batch, payloads: &PayloadFn, raw_out: Option<&mut Option<Tensor>>) -> Result<(Tensor, LossParts)> {
         let n = batch.samples.len();
         if n == 0 {
             return Err(ModelError::Input("empty batch".into()));
         }
         let dev = Device::Cpu;
         let c = self.config();
+        let task = batch.task;
+        if let Some(s) = batch.samples.iter().find(|s| !task.accepts(s)) {
+            return Err(ModelError::Input(format!("a {task:?} batch holds a sample without what the task needs ({} context words, shared frame {}, collaborator {})", s.context.len(), s.shared_frame.is_some(), s.collab.is_some())));
+        }
         for s in &batch.samples {
-            self.check_frame(&s.frame)?;
+            self.check_frame(s.frame_for(task))?;
         }
         // Project every sample's features at once.
         let cat_rows = |get: &dyn Fn(&Sample) -> &[f32], width: usize| -> Result<Tensor> {
@@ -80,18 +195,21 @@ impl Vla {
             let rows = data.len() / width;
             Ok(Tensor::from_vec(data, (rows, width), &dev)?)
         };
-        let obs = self.obs_proj.forward(&cat_rows(&|s| &s.frame.obs, c.obs_dim)?)?;
-        let state = self.state_proj.forward(&cat_rows(&|s| &s.frame.state, c.state_dim)?)?;
-        let route = self.route_proj.forward(&cat_rows(&|s| &s.frame.route, c.route_dim)?)?;
+        let obs = self.obs_proj.forward(&cat_rows(&|s| &s.frame_for(task).obs, c.obs_dim)?)?;
+        let state = self.state_proj.forward(&cat_rows(&|s| &s.frame_for(task).state, c.state_dim)?)?;
+        let route = self.route_proj.forward(&cat_rows(&|s| &s.frame_for(task).route, c.route_dim)?)?;
 
         let with_context = batch.task == Task::DriveWithContext;
         let describe = batch.task == Task::Describe;
         let tail = if describe { special::DESC } else { special::ACT };
         let mut seqs = Vec::with_capacity(n);
         let mut tails = Vec::with_capacity(n);
+        // Per sample of a payload batch: its fused payload and where its band of
+        // placeholder rows (which no query attends to) lies.
+        let mut fused: Vec<Option<(TrainPayload, std::ops::Range<usize>)>> = Vec::with_capacity(n);
         let (mut oi, mut ri) = (0usize, 0usize);
         for (i, s) in batch.samples.iter().enumerate() {
-            let f = &s.frame;
+            let f = s.frame_for(task);
             let prompt = Prompt {
                 frame: f,
                 instruction: &s.instruction,
@@ -104,7 +222,23 @@ impl Vla {
             if describe && !s.description.is_empty() {
                 e = Tensor::cat(&[&e, &self.lm.embed_tokens(&s.description)?], 0)?;
             }
-            tails.push(layout.tail);
+            let mut tail_at = layout.tail;
+            if task == Task::DriveWithPayload {
+                let p = payloads(self, s, layout.prefix)?;
+                let band = match &p {
+                    Some(p) if p.query_pos < layout.prefix => return Err(ModelError::Input(format!("payload query position {} inside the prefix of {}", p.query_pos, layout.prefix))),
+                    Some(p) => layout.prefix..p.query_pos,
+                    None => layout.prefix..layout.prefix,
+                };
+                if !band.is_empty() {
+                    // The prefix, one placeholder row per received position, then `<act>`.
+                    let d = self.hidden_size();
+                    e = Tensor::cat(&[&e.narrow(0, 0, layout.prefix)?, &Tensor::zeros((band.len(), d), DType::F32, &dev)?, &e.narrow(0, layout.tail, 1)?], 0)?;
+                    tail_at = band.end;
+                }
+                fused.push(p.map(|p| (p, band)));
+            }
+            tails.push(tail_at);
             seqs.push(e);
         }
         let t_max = seqs.iter().map(|e| e.dims()[0]).max().unwrap_or(1);
@@ -117,7 +251,13 @@ impl Vla {
             })
             .collect::<Result<Vec<_>>>()?;
         let x = Tensor::stack(&padded, 0)?;
-        let hidden = self.lm.forward_batch(&x, Exec::Differentiable)?.reshape((n * t_max, d))?;
+        let hidden = if task == Task::DriveWithPayload {
+            let foreign = self.batch_foreign(&fused, &tails, t_max)?;
+            self.lm.forward_batch_foreign(&x, &foreign, Exec::Differentiable)?
+        } else {
+            self.lm.forward_batch(&x, Exec::Differentiable)?
+        };
+        let hidden = hidden.reshape((n * t_max, d))?;
 
         if describe {
             let mut rows = Vec::new();
@@ -139,11 +279,68 @@ impl Vla {
 
         let idx = Tensor::from_vec(tails.iter().enumerate().map(|(i, &t)| (i * t_max + t) as u32).collect::<Vec<_>>(), n, &dev)?;
         let raw = self.motion_raw(&hidden.index_select(&idx, 0)?)?; // [n, MOTION_OUT]
-        let tg: Vec<f32> = batch.samples.iter().flat_map(|s| s.motion.targets()).collect();
+        if let Some(out) = raw_out {
+            *out = Some(raw.detach());
+        }
+        let tg: Vec<f32> = batch.samples.iter().flat_map(|s| s.motion_for(task).targets()).collect();
         let tg = Tensor::from_vec(tg, (n, MOTION_OUT), &dev)?;
         let loss = motion_loss(&raw, &tg)?;
         let v = loss.to_scalar::<f32>()?;
         Ok((loss, LossParts { total: v, motion: v, text: 0.0 }))
+    }
+}
+
+impl Vla {
+    /// The per-layer foreign K/V and masks of a payload batch: sample i's `<act>` row (at
+    /// `tails[i]`) sees its prefix, itself and its own payload's tokens at the layers the
+    /// payload covers; every row sees causally what came before it except the band's
+    /// placeholder rows; padding of foreign tokens is masked.
+    fn batch_foreign(&self, fused: &[Option<(TrainPayload, std::ops::Range<usize>)>], tails: &[usize], t: usize) -> Result<crate::model::BatchForeign> {
+        let lc = self.lm.config();
+        let (layers, nkv, hd) = (lc.num_hidden_layers, lc.num_key_value_heads, lc.head_dim);
+        let b = fused.len();
+        let dev = Device::Cpu;
+        let mut per_layer = Vec::with_capacity(layers);
+        let mut masks = Vec::with_capacity(layers);
+        for l in 0..layers {
+            let counts: Vec<usize> = fused.iter().map(|f| f.as_ref().map_or(0, |(p, _)| p.foreign.tokens_at(l))).collect();
+            let f_max = counts.iter().copied().max().unwrap_or(0);
+            let mut mask = vec![0f32; b * t * (t + f_max)];
+            for (i, f) in fused.iter().enumerate() {
+                let band = f.as_ref().map_or(0..0, |(_, band)| band.clone());
+                for r in 0..t {
+                    for c in 0..t + f_max {
+                        let open = if c < t { c <= r && !band.contains(&c) } else { r == tails[i] && c - t < counts[i] };
+                        if !open {
+                            mask[(i * t + r) * (t + f_max) + c] = f32::NEG_INFINITY;
+                        }
+                    }
+                }
+            }
+            masks.push(Tensor::from_vec(mask, (b, t, t + f_max), &dev)?);
+            if f_max == 0 {
+                per_layer.push(None);
+                continue;
+            }
+            let pad = |x: Option<&Tensor>, n: usize| -> Result<Tensor> {
+                let zeros = || Tensor::zeros((nkv, f_max - n, hd), DType::F32, &dev);
+                Ok(match x {
+                    Some(x) if n == f_max => x.to_dtype(DType::F32)?.detach(),
+                    Some(x) => Tensor::cat(&[&x.to_dtype(DType::F32)?.detach(), &zeros()?], 1)?,
+                    None => Tensor::zeros((nkv, f_max, hd), DType::F32, &dev)?,
+                })
+            };
+            let (mut ks, mut vs) = (Vec::with_capacity(b), Vec::with_capacity(b));
+            for (i, f) in fused.iter().enumerate() {
+                let kv = f.as_ref().and_then(|(p, _)| p.foreign.layer(l));
+                ks.push(pad(kv.map(|kv| &kv.k), counts[i])?);
+                vs.push(pad(kv.map(|kv| &kv.v), counts[i])?);
+            }
+            let k = Tensor::stack(&ks, 0)?.reshape((b * nkv, f_max, hd))?;
+            let v = Tensor::stack(&vs, 0)?.reshape((b * nkv, f_max, hd))?;
+            per_layer.push(Some(crate::cache::LayerKv::new(k, v)?));
+        }
+        Ok(crate::model::BatchForeign { per_layer, mask: masks })
     }
 }
 
@@ -263,18 +460,22 @@ impl AdamW {
 /// The indices a batch of `task` draws from (empty: every sample, uniformly): driving
 /// with a context needs a context; driving tasks repeat lane-change samples
 /// `shift_repeat` times ([`TrainConfig::shift_repeat`]).
-fn batch_pool(data: &[Sample], task: Task, shift_repeat: usize) -> Vec<usize> {
+fn batch_pool(data: &[Sample], task: Task, shift_repeat: usize, collab_repeat: usize) -> Vec<usize> {
     let repeat = if task == Task::Describe { 1 } else { shift_repeat.max(1) };
-    let needs_ctx = task == Task::DriveWithContext;
-    if repeat == 1 && !needs_ctx {
+    let selective = !matches!(task, Task::Drive | Task::Describe);
+    if repeat == 1 && !selective {
         return Vec::new();
     }
+    let collab = Task::COLLAB.contains(&task);
     let mut pool = Vec::with_capacity(data.len());
     for (i, s) in data.iter().enumerate() {
-        if needs_ctx && s.context.is_empty() {
+        if !task.accepts(s) {
             continue;
         }
-        let n = if s.motion.shift_m.abs() > SHIFT_SAMPLE_M { repeat } else { 1 };
+        let mut n = if s.motion_for(task).shift_m.abs() > SHIFT_SAMPLE_M { repeat } else { 1 };
+        if collab && s.collaboration_matters() {
+            n *= collab_repeat.max(1);
+        }
         pool.extend(std::iter::repeat_n(i, n));
     }
     pool
@@ -299,6 +500,19 @@ pub struct TrainConfig {
     /// reweighting. Such samples are rare, so without it the shift output stays near 0.
     #[serde(default = "one")]
     pub shift_repeat: usize,
+    /// Relative frequency (beside `mix`) of the collaboration tasks: late fusion
+    /// ([`Task::DriveShared`]) and a collaborator's KV payload ([`Task::DriveWithPayload`]).
+    #[serde(default)]
+    pub collab_mix: [f64; 2],
+    /// Collaboration batches draw a sample where collaboration changes the decision
+    /// ([`Sample::collaboration_matters`]) this many times as often as the others.
+    #[serde(default = "one")]
+    pub collab_repeat: usize,
+    /// Label ego-only driving batches with the sensor expert on the ego's own sensor
+    /// ([`Sample::alone_motion`], where recorded) instead of the privileged expert: labels
+    /// that depend only on what the ego observes, like the collaboration tasks' labels.
+    #[serde(default)]
+    pub sensor_labels: bool,
 }
 
 /// A driving label whose lateral shift exceeds this (metres) counts as a lane change.
@@ -310,7 +524,7 @@ fn one() -> usize {
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        TrainConfig { steps: 3000, batch: 24, lr: 1e-3, warmup_steps: 100, final_lr_frac: 0.05, weight_decay: 0.01, seed: 0, mix: [0.45, 0.35, 0.2], shift_repeat: 1 }
+        TrainConfig { steps: 3000, batch: 24, lr: 1e-3, warmup_steps: 100, final_lr_frac: 0.05, weight_decay: 0.01, seed: 0, mix: [0.45, 0.35, 0.2], shift_repeat: 1, collab_mix: [0.0, 0.0], collab_repeat: 1, sensor_labels: false }
     }
 }
 
@@ -369,24 +583,46 @@ impl Trainer {
 
     /// Picks this step's task and samples (seeded), then takes one optimiser step.
     pub fn train_step(&mut self, data: &[Sample]) -> Result<StepRecord> {
+        self.train_step_with(data, &|_: &Vla, _: &Sample, _: usize| Ok(None))
+    }
+
+    /// [`Trainer::train_step`] with `payloads` making the payloads of
+    /// [`Task::DriveWithPayload`] batches (see [`PayloadFn`]).
+    pub fn train_step_with(&mut self, data: &[Sample], payloads: &PayloadFn) -> Result<StepRecord> {
         if data.is_empty() {
             return Err(ModelError::Input("no training samples".into()));
         }
-        let mix = self.config.mix;
-        let total: f64 = mix.iter().sum::<f64>().max(1e-9);
-        let u = self.rng.uniform() * total;
-        let mut task = if u < mix[0] { Task::Drive } else if u < mix[0] + mix[1] { Task::Describe } else { Task::DriveWithContext };
-        if task == Task::DriveWithContext && !data.iter().any(|s| !s.context.is_empty()) {
+        let weights = [self.config.mix[0], self.config.mix[1], self.config.mix[2], self.config.collab_mix[0], self.config.collab_mix[1]];
+        let tasks = [Task::Drive, Task::Describe, Task::DriveWithContext, Task::DriveShared, Task::DriveWithPayload];
+        let total: f64 = weights.iter().sum::<f64>().max(1e-9);
+        let mut u = self.rng.uniform() * total;
+        // (The last task with any weight takes what rounding leaves past the others.)
+        let mut task = tasks.iter().zip(weights).rev().find(|(_, w)| *w > 0.0).map_or(Task::Drive, |(t, _)| *t);
+        for (w, t) in weights.iter().zip(tasks) {
+            if u < *w {
+                task = t;
+                break;
+            }
+            u -= w;
+        }
+        if !data.iter().any(|s| task.accepts(s)) {
             task = Task::Drive;
         }
-        let pool = batch_pool(data, task, self.config.shift_repeat);
+        let pool = batch_pool(data, task, self.config.shift_repeat, self.config.collab_repeat);
         let samples: Vec<&Sample> = (0..self.config.batch.max(1))
             .map(|_| {
                 let r = self.rng.next_u64() as usize;
                 if pool.is_empty() { &data[r % data.len()] } else { &data[pool[r % pool.len()]] }
             })
             .collect();
-        let (loss, parts) = self.vla.batch_loss(&Batch { samples, task })?;
+        let relabelled: Vec<Sample>;
+        let samples = if self.config.sensor_labels && task == Task::Drive {
+            relabelled = samples.iter().map(|s| s.relabelled()).collect();
+            relabelled.iter().collect()
+        } else {
+            samples
+        };
+        let (loss, parts) = self.vla.batch_loss_with(&Batch { samples, task }, payloads)?;
         if !parts.total.is_finite() {
             return Err(ModelError::Input(format!("loss became {} at step {}", parts.total, self.step)));
         }
@@ -462,6 +698,7 @@ mod tests {
             context: if context { vec![2] } else { Vec::new() },
             description: vec![3],
             motion: Motion { v_des: 5.0, stop_m: None, lead_mps: 0.0, shift_m, acc: 0.0 },
+            ..Sample::default()
         }
     }
 
@@ -469,12 +706,29 @@ mod tests {
     fn lane_change_samples_are_repeated_in_driving_batches_only() {
         let data = vec![sample(0.0, true), sample(-2.5, false), sample(0.4, true), sample(3.0, true)];
         // Uniform draws: no pool, except that a context is required.
-        assert!(batch_pool(&data, Task::Drive, 1).is_empty());
-        assert_eq!(batch_pool(&data, Task::DriveWithContext, 1), vec![0, 2, 3]);
+        assert!(batch_pool(&data, Task::Drive, 1, 1).is_empty());
+        assert_eq!(batch_pool(&data, Task::DriveWithContext, 1, 1), vec![0, 2, 3]);
         // Samples shifting by more than SHIFT_SAMPLE_M (1 and 3; not 0.4 m) come `repeat` times.
-        assert_eq!(batch_pool(&data, Task::Drive, 3), vec![0, 1, 1, 1, 2, 3, 3, 3]);
-        assert_eq!(batch_pool(&data, Task::DriveWithContext, 3), vec![0, 2, 3, 3, 3]);
+        assert_eq!(batch_pool(&data, Task::Drive, 3, 1), vec![0, 1, 1, 1, 2, 3, 3, 3]);
+        assert_eq!(batch_pool(&data, Task::DriveWithContext, 3, 1), vec![0, 2, 3, 3, 3]);
         // Descriptions are not reweighted.
-        assert!(batch_pool(&data, Task::Describe, 3).is_empty());
+        assert!(batch_pool(&data, Task::Describe, 3, 1).is_empty());
+    }
+
+    #[test]
+    fn collaboration_tasks_draw_the_samples_recorded_with_a_collaborator() {
+        let mut data = vec![sample(0.0, false), sample(-2.5, false), sample(0.0, false)];
+        let stop = Motion { v_des: 0.0, stop_m: Some(3.0), ..Motion::default() };
+        data[1].shared_frame = Some(data[1].frame.clone());
+        data[1].shared_motion = Some(stop);
+        data[2].collab = Some(CollabView { sender: 1, frame: data[2].frame.clone(), instruction: vec![1] });
+        data[2].shared_motion = Some(stop);
+        assert_eq!(batch_pool(&data, Task::DriveShared, 1, 1), vec![1]);
+        assert_eq!(batch_pool(&data, Task::DriveShared, 3, 1), vec![1], "its shared label (not its ego label) decides: no lane change");
+        assert_eq!(batch_pool(&data, Task::DriveWithPayload, 1, 1), vec![2]);
+        // They read the shared frame and label; the ego-only tasks never do.
+        assert_eq!(data[1].motion_for(Task::DriveShared), stop);
+        assert_eq!(data[1].motion_for(Task::Drive), data[1].motion);
+        assert!(!Task::DriveWithPayload.accepts(&data[1]) && !Task::DriveShared.accepts(&data[2]));
     }
 }
