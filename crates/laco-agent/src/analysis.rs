@@ -14,7 +14,7 @@ use std::sync::Arc;
 use laco_bus::payload::CommMode;
 use laco_model::candle_core::{DType, Tensor};
 use laco_model::vla::{Prompt, Vla, special};
-use laco_model::{Exec, ForeignKv, ForwardOptions, ModelError};
+use laco_model::{Exec, ForwardOptions, ModelError};
 use laco_sim::observation::Observation;
 use laco_sim::sensors::RigSpec;
 use serde::Serialize;
@@ -49,14 +49,17 @@ pub struct AttentionStudy {
 type ActAttention = (Vec<Vec<Vec<f32>>>, std::ops::Range<usize>, usize, Vec<usize>);
 
 /// Per layer `[heads, keys]` attention of the `<act>` query after the ego prefix, with `foreign`.
-fn act_attention(vla: &Vla, obs: &Observation, rig: &RigSpec, foreign: Option<&ForeignKv>) -> Result<ActAttention> {
+fn act_attention(vla: &Vla, obs: &Observation, rig: &RigSpec, fused: Option<&fusion::Fusion>) -> Result<ActAttention> {
     let mut mem = EgoMemory::default();
     mem.update(obs);
     let frame = features::frame(obs, rig, &mem);
     let inst = vla.vocab().encode(text::instruction(obs.command));
     let pre = vla.prefill_prefix(&frame, &inst)?;
     let (mut cache, prefix) = (pre.cache, pre.layout);
-    let opts = ForwardOptions { exec: Exec::Fused, foreign, capture_attention: true, ..Default::default() };
+    if let Some(f) = fused {
+        cache.set_next_position(f.query_pos);
+    }
+    let opts = ForwardOptions { exec: Exec::Fused, foreign: fused.map(|f| &f.foreign), capture_attention: true, ..Default::default() };
     let p = Prompt { frame: &frame, instruction: &[], context: &[], visual: &[] };
     let (out, _) = vla.run_suffix(&p, special::ACT, &mut cache, &prefix, &opts)?;
     let maps = out.attention.ok_or_else(|| ModelError::Input("no attention captured".into()))?;
@@ -106,8 +109,8 @@ pub fn attention_study(vla: &Arc<Vla>, pairs: &[(Observation, Observation)], rig
         let mut ego_only = CommAgent::new(vla.clone(), rig.clone(), CommMode::Noncollab, opts.clone())?;
         let q = ego_only.prefill(a)?.prefix_len() as u32;
         for (depth, share) in [(None, &mut fs_full), (Some(l_comm), &mut fs_sskd)] {
-            let foreign = fusion::fuse(&vla.lm, std::slice::from_ref(&p), depth, q)?;
-            let (att, _, ego_keys, foreign_keys) = act_attention(vla, a, rig, Some(&foreign))?;
+            let fused = fusion::fuse(&vla.lm, std::slice::from_ref(&p), depth, q)?;
+            let (att, _, ego_keys, foreign_keys) = act_attention(vla, a, rig, Some(&fused))?;
             for l in 0..layers {
                 let mass: f64 = att[l].iter().map(|h| h[ego_keys..ego_keys + foreign_keys[l]].iter().map(|&x| x as f64).sum::<f64>()).sum::<f64>() / att[l].len() as f64;
                 share[l] += mass * 100.0;

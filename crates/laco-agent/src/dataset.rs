@@ -15,7 +15,7 @@
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use laco_model::vla::{Motion, Sample, Vla, Vocab, special};
+use laco_model::vla::{CollabView, Motion, Sample, Vla, Vocab, special};
 use laco_sim::actors::Control;
 use laco_sim::driver::DriverInput;
 use laco_sim::episode::{EpisodeConfig, EpisodeError, build_world, route_seed};
@@ -47,11 +47,16 @@ pub struct CollectConfig {
     pub density: Density,
     /// At most this many ticks per episode (0: the route's own timeout).
     pub max_ticks: u64,
+    /// Also record what collaboration needs: the collaborators' detections and a
+    /// collaborator's view of the previous tick, and the decision of a sensor expert given
+    /// those detections (the label of what the vehicles observe together).
+    #[serde(default)]
+    pub collab: bool,
 }
 
 impl Default for CollectConfig {
     fn default() -> Self {
-        Self { seeds: vec![1000], every: 2, noise_share: 0.25, rig: RigSpec::front(), vehicles: 2, density: Density::default(), max_ticks: 0 }
+        Self { seeds: vec![1000], every: 2, noise_share: 0.25, rig: RigSpec::front(), vehicles: 2, density: Density::default(), max_ticks: 0, collab: false }
     }
 }
 
@@ -126,6 +131,26 @@ pub struct TickView<'a> {
     pub trace: PlanTrace,
     /// The expert's reason for its decision.
     pub reason: &'static str,
+    /// With [`CollectConfig::collab`]: what the collaborators share with this vehicle.
+    pub collab: Option<CollabTick<'a>>,
+}
+
+/// What the collaborators of one vehicle share at one recorded tick (their messages of the
+/// previous tick, as the runtime delivers them one tick later).
+pub struct CollabTick<'a> {
+    /// Every active collaborator's detections of the previous tick.
+    pub shared: &'a [laco_sim::actors::ObjectState],
+    /// The decision of the sensor expert that drives on this vehicle's sensor plus
+    /// `shared` (it runs beside the privileged expert every tick, without driving).
+    pub trace: PlanTrace,
+    /// The decision of a sensor expert on this vehicle's sensor alone (likewise): where
+    /// the two differ, collaboration changes what to do.
+    pub alone: PlanTrace,
+    /// The nearest active collaborator's observation and memory of the previous tick.
+    pub sender: Option<(usize, &'a laco_sim::observation::Observation, &'a EgoMemory)>,
+    /// The scenarios' hazards at this tick (ground truth: actors scripted to cross a
+    /// vehicle's path; for benchmarks, never for the model).
+    pub hazards: &'a [laco_sim::actors::ActorRef],
 }
 
 /// Drives one route and shows `record` every active vehicle every `cfg.every` ticks (all
@@ -153,10 +178,18 @@ pub fn rollout(
     let max_ticks = if cfg.max_ticks > 0 { (cfg.max_ticks as f64).min(timeout) } else { timeout };
     let mut controls = vec![Control::STOP; n];
     let mut models: Vec<ModelDriver> = policy.map(|vla| (0..n).map(|_| ModelDriver::new(vla.clone(), cfg.rig.clone())).collect()).unwrap_or_default();
+    // Collaboration: a sensor expert per vehicle that sees the collaborators' detections,
+    // and every vehicle's observation and memory of the previous tick.
+    let mut shared_experts: Vec<Expert> = if cfg.collab { (0..n).map(|_| Expert::new(DriverKind::Sensor)).collect() } else { Vec::new() };
+    let mut alone_experts: Vec<Expert> = if cfg.collab { (0..n).map(|_| Expert::new(DriverKind::Sensor)).collect() } else { Vec::new() };
+    let mut previous: Vec<Option<(laco_sim::observation::Observation, EgoMemory)>> = vec![None; n];
     while !world.done() && (world.tick as f64) < max_ticks {
         let recording = world.tick % cfg.every.max(1) == 0;
         let obs: Vec<_> = (0..n).map(|i| world.observe(i, &cfg.rig)).collect();
-        let mut shown: Vec<(usize, PlanTrace, &'static str)> = Vec::new();
+        let mut shown: Vec<(usize, PlanTrace, &'static str, Option<(PlanTrace, PlanTrace)>)> = Vec::new();
+        let shared_with: Vec<Vec<laco_sim::actors::ObjectState>> = (0..n)
+            .map(|i| previous.iter().enumerate().filter(|&(j, p)| j != i && p.is_some() && world.cavs[j].active()).flat_map(|(_, p)| p.iter().flat_map(|(o, _)| o.sensor.detections.iter().copied())).collect())
+            .collect();
         for i in 0..n {
             if !world.cavs[i].active() {
                 controls[i] = Control::STOP;
@@ -166,8 +199,13 @@ pub fn rollout(
             let input = DriverInput { obs: &obs[i], map: &map, route: &world.cavs[i].route, truth: Some(world.objects()), shared: &[] };
             let c = experts[i].drive(&input);
             let trace = experts[i].trace;
+            let shared_trace = shared_experts.get_mut(i).zip(alone_experts.get_mut(i)).map(|(e, a)| {
+                e.drive(&DriverInput { obs: &obs[i], map: &map, route: &world.cavs[i].route, truth: None, shared: &shared_with[i] });
+                a.drive(&DriverInput { obs: &obs[i], map: &map, route: &world.cavs[i].route, truth: None, shared: &[] });
+                (e.trace, a.trace)
+            });
             if recording {
-                shown.push((i, trace, experts[i].reason));
+                shown.push((i, trace, experts[i].reason, shared_trace));
             }
             let executed = match models.get_mut(i) {
                 Some(m) => m.decide(&obs[i]).map(|motion| control_for(&obs[i], &motion)).unwrap_or(c),
@@ -175,13 +213,43 @@ pub fn rollout(
             };
             controls[i] = noise[i].apply(&mut rng, world.time, cfg.noise_share, &trace, executed);
         }
+        let hazards: Vec<laco_sim::actors::ActorRef> = if cfg.collab && !shown.is_empty() { world.objects().iter().filter(|o| o.threat.is_some()).map(|o| o.id).collect() } else { Vec::new() };
         if !shown.is_empty() {
-            let views: Vec<TickView> = shown.iter().map(|&(i, trace, reason)| TickView { vehicle: i, obs: &obs[i], memory: &memories[i], trace, reason }).collect();
+            let views: Vec<TickView> = shown
+                .iter()
+                .map(|&(i, trace, reason, shared_trace)| {
+                    let collab = shared_trace.map(|(trace, alone)| {
+                        let me = obs[i].pose.pos();
+                        let sender = (0..n)
+                            .filter(|&j| j != i && world.cavs[j].active())
+                            .filter_map(|j| previous[j].as_ref().map(|(o, m)| (j, o, m)))
+                            .min_by(|a, b| (a.1.pose.pos() - me).norm().total_cmp(&(b.1.pose.pos() - me).norm()));
+                        CollabTick { shared: &shared_with[i], trace, alone, sender, hazards: &hazards }
+                    });
+                    TickView { vehicle: i, obs: &obs[i], memory: &memories[i], trace, reason, collab }
+                })
+                .collect();
             record(&views);
+        }
+        if cfg.collab {
+            for i in 0..n {
+                previous[i] = world.cavs[i].active().then(|| (obs[i].clone(), memories[i].clone()));
+            }
         }
         world.step(&controls);
     }
     Ok(())
+}
+
+/// The ego's frame with `shared` detections merged into its object tokens (late fusion,
+/// [`crate::late_fusion::merge`]), when they change them.
+fn shared_frame(obs: &laco_sim::observation::Observation, shared: &[laco_sim::actors::ObjectState], rig: &RigSpec, memory: &EgoMemory) -> Option<laco_model::vla::Frame> {
+    let me = laco_sim::actors::ActorRef::Cav(obs.vehicle);
+    let mut fused = obs.clone();
+    fused.sensor.detections = crate::late_fusion::merge(&obs.sensor.detections, shared, me, obs.pose.pos());
+    let own: Vec<_> = features::road_users(obs).iter().take(features::OBJECT_TOKENS).map(|o| o.id).collect();
+    let merged: Vec<_> = features::road_users(&fused).iter().take(features::OBJECT_TOKENS).map(|o| o.id).collect();
+    (own != merged).then(|| features::frame(&fused, rig, memory))
 }
 
 /// One episode's samples, or why it could not be driven.
@@ -203,13 +271,21 @@ pub fn collect_episode(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &Colle
                 .find(|(o, _)| o.vehicle != v.vehicle)
                 .map(|(o, d)| context_ids(vocab, o.vehicle as u32, d))
                 .unwrap_or_default();
-            out.push(Sample {
+            let mut sample = Sample {
                 frame: features::frame(v.obs, &cfg.rig, v.memory),
                 instruction: vocab.encode(text::instruction(v.obs.command)),
                 context,
                 description: vocab.encode(&descs[k]),
                 motion: motion_label(&v.trace),
-            });
+                ..Sample::default()
+            };
+            if let Some(c) = &v.collab {
+                sample.shared_motion = Some(motion_label(&c.trace));
+                sample.alone_motion = Some(motion_label(&c.alone));
+                sample.shared_frame = shared_frame(v.obs, c.shared, &cfg.rig, v.memory);
+                sample.collab = c.sender.map(|(j, o, m)| CollabView { sender: j as u32, frame: features::frame(o, &cfg.rig, m), instruction: vocab.encode(text::instruction(o.command)) });
+            }
+            out.push(sample);
         }
     })?;
     Ok(out)

@@ -99,22 +99,31 @@ fn fusion_reaches_only_the_layers_below_l_comm_and_leaves_the_ego_cache_alone() 
     assert_eq!(p.num_layers(), 6, "--no-sskd sends every layer");
     let mut ta = ego.prefill(&a).unwrap();
     let q = ta.prefix_len() as u32;
-    let foreign = fusion::fuse(&ego.vla().lm, std::slice::from_ref(&p), Some(ego.l_comm()), q).unwrap();
+    let fused = fusion::fuse(&ego.vla().lm, std::slice::from_ref(&p), Some(ego.l_comm()), q).unwrap();
+    let foreign = &fused.foreign;
     assert_eq!(ego.l_comm(), 2);
     for l in 0..6 {
         assert_eq!(foreign.tokens_at(l), if l < 2 { p.len() } else { 0 }, "layer {l}");
     }
-    // Every moved position is before the ego's query; prefill tokens keep theirs.
-    let moved = fusion::receiver_positions(p.positions(), q);
-    assert!(moved.iter().all(|&x| x < q));
-    assert_eq!(&moved[..3], &p.positions()[..3]);
+    // The payload lies in one band after the ego's prefix, the query after it.
+    assert_eq!(fused.positions, (q..q + p.len() as u32).collect::<Vec<_>>());
+    assert_eq!(fused.query_pos, q + p.len() as u32);
+    // Two senders of unequal length (the second's payload cut short, as from a shorter
+    // prefix): one band, the first sender's tokens then the second's, none at a position
+    // of the ego's prefix, all before the query.
+    let short = p.narrow_tokens(0, 5).unwrap();
+    let two = fusion::fuse(&ego.vla().lm, &[p.clone(), short], Some(ego.l_comm()), q).unwrap();
+    assert_eq!(two.foreign.tokens_at(0), p.len() + 5);
+    assert!(two.positions.windows(2).all(|w| w[0] < w[1]) && two.positions[0] == q);
+    assert_eq!(two.query_pos, q + p.len() as u32 + 5);
 
     // A decision with the fused payload: layers ≥ L_comm attend to the ego's keys only.
     let pre = ego.vla().prefill_prefix(&laco_agent::features::frame(&a, &RigSpec::front(), &Default::default()), &[]).unwrap();
     let (prefix, layout) = (pre.cache, pre.layout);
     let before: Vec<(Vec<u32>, Vec<u32>)> = prefix.layers().iter().map(|l| (bits(&l.k), bits(&l.v))).collect();
     let mut cache = prefix.clone();
-    let opts = ForwardOptions { exec: Exec::Fused, foreign: Some(&foreign), capture_attention: true, ..Default::default() };
+    cache.set_next_position(fused.query_pos);
+    let opts = ForwardOptions { exec: Exec::Fused, foreign: Some(foreign), capture_attention: true, ..Default::default() };
     let act = ego.vla().lm.embed_tokens(&[laco_model::vla::special::ACT]).unwrap();
     let out = ego.vla().lm.forward_embeds(&act, &mut cache, &opts).unwrap();
     let maps = out.attention.unwrap();
@@ -132,7 +141,7 @@ fn fusion_reaches_only_the_layers_below_l_comm_and_leaves_the_ego_cache_alone() 
     }
     // Nothing received: the decision is the ego's, bit for bit.
     let none = fusion::fuse(&ego.vla().lm, &[], Some(2), q).unwrap();
-    assert!(none.is_empty());
+    assert!(none.foreign.is_empty() && none.query_pos == q);
     let m0 = ego.decide(&mut ta, &[]).unwrap();
     let m1 = ego.ego_decision(&mut ta).unwrap();
     assert_eq!(m0, m1);
@@ -222,27 +231,28 @@ fn laco_payloads_follow_their_options_and_undercut_the_visual_payload() {
         let mut t = s.prefill(&b).unwrap();
         let out = s.outgoing(&mut t).unwrap().unwrap();
         let (h, len) = codec::header_for(&out, mode, dtype, 1, 0, 0, [0.0; 3]).unwrap();
-        (h, len, t.prefix_len())
+        (h, len, t.prefix_len(), t.obs_range().len())
     };
     let d = CommOptions::default();
-    let (h, laco, t) = size(CommMode::Laco, d.clone());
-    let keep = (0.3 * t as f64).ceil() as u32;
-    assert_eq!((h.layers, h.tokens), (1, keep + 10), "1 layer (10 % of 6), ⌈ρT⌉ + m tokens");
-    let (hv, visual, _) = size(CommMode::Visual, d.clone());
-    let (_, laco16, _) = size(CommMode::Laco, CommOptions { kv_dtype: WireDType::F16, ..d.clone() });
-    let (_, visual16, _) = size(CommMode::Visual, CommOptions { kv_dtype: WireDType::F16, ..d.clone() });
+    let (h, laco, t, n_obs) = size(CommMode::Laco, d.clone());
+    assert_eq!(n_obs, 38, "32 patches, 6 object tokens");
+    let keep = (0.3 * n_obs as f64).ceil() as u32;
+    assert_eq!((h.layers, h.tokens), (1, keep + 10), "1 layer (10 % of 6), ⌈ρ·N_obs⌉ observation tokens + m latent steps");
+    let (hv, visual, _, _) = size(CommMode::Visual, d.clone());
+    let (_, laco16, _, _) = size(CommMode::Laco, CommOptions { kv_dtype: WireDType::F16, ..d.clone() });
+    let (_, visual16, _, _) = size(CommMode::Visual, CommOptions { kv_dtype: WireDType::F16, ..d.clone() });
     println!("payload bytes, shipped model: laco f32 {laco} f16 {laco16}; visual f32 {visual} f16 {visual16} ({} tokens)", hv.tokens);
     assert!(laco < visual && laco16 < visual16);
-    let (h, _, _) = size(CommMode::Laco, CommOptions { chsa: false, ..d.clone() });
+    let (h, _, _, _) = size(CommMode::Laco, CommOptions { chsa: false, ..d.clone() });
     assert_eq!(h.tokens as usize, t + 10, "--no-chsa: every prefill token");
-    let (h, _, _) = size(CommMode::Laco, CommOptions { sskd: false, ..d.clone() });
+    let (h, _, _, _) = size(CommMode::Laco, CommOptions { sskd: false, ..d.clone() });
     assert_eq!(h.layers, 6, "--no-sskd: every layer");
-    let (h, _, _) = size(CommMode::Laco, CommOptions { ild: false, ..d.clone() });
+    let (h, _, _, _) = size(CommMode::Laco, CommOptions { ild: false, ..d.clone() });
     assert_eq!(h.tokens, keep, "--no-ild: no latent tokens");
-    let (h, _, _) = size(CommMode::Laco, CommOptions { chsa_ratio: 1.0, latent_steps: 3, sskd_depth: sskd::Depth::Fraction(0.5), ..d.clone() });
-    assert_eq!((h.layers, h.tokens as usize), (3, t + 3));
-    let (h, naive, _) = size(CommMode::NaiveKv, d);
-    assert_eq!((h.layers, h.tokens as usize), (6, t + 10), "naive: the whole cache");
+    let (h, _, _, _) = size(CommMode::Laco, CommOptions { chsa_ratio: 1.0, latent_steps: 3, sskd_depth: sskd::Depth::Fraction(0.5), ..d.clone() });
+    assert_eq!((h.layers, h.tokens as usize), (3, n_obs + 3), "ρ = 1: every observation token");
+    let (h, naive, _, _) = size(CommMode::NaiveKv, d);
+    assert_eq!((h.layers, h.tokens as usize), (6, t + 1 + 10), "naive: the whole cache (prefix, <act>, latent steps)");
     assert!(naive > visual);
 }
 
@@ -371,33 +381,72 @@ fn the_decoder_survives_100k_random_and_mutated_payloads() {
 }
 
 #[test]
-fn latent_steps_continue_the_prefill_from_its_last_hidden_state() {
+fn latent_steps_continue_the_ego_act_step_from_its_hidden_state() {
     let (_, b) = two_views();
     let m = 3;
     let mut s = agent(CommMode::NaiveKv, CommOptions { latent_steps: m, ..CommOptions::default() });
     let mut t = s.prefill(&b).unwrap();
     let Some(Outgoing::Kv(p)) = s.outgoing(&mut t).unwrap() else { panic!("naive-kv sends KV") };
-    assert_eq!(p.len(), t.prefix_len() + m, "the prefill and the latent steps, no <act> token");
+    assert_eq!(p.len(), t.prefix_len() + 1 + m, "the prefill, <act> and the latent steps");
 
-    // By hand: the same prefix, h^(0) = the final hidden state of its last token, then m
-    // latent steps through W_a.
+    // By hand: the same prefix, then `<act>` (whose hidden state the driving loss trains)
+    // as h^(0), then m latent steps through W_a.
     let vla = s.vla();
     let mut mem = laco_agent::features::EgoMemory::default();
     mem.update(&b);
     let frame = laco_agent::features::frame(&b, &RigSpec::front(), &mem);
     let inst = vla.vocab().encode(laco_agent::text::instruction(b.command));
-    let pre = vla.prefill_prefix(&frame, &inst).unwrap();
     let prompt = laco_model::vla::Prompt { frame: &frame, instruction: &inst, context: &[], visual: &[] };
-    let (out, _) = vla.prefill(&prompt, &mut vla.lm.new_cache(), &ForwardOptions::default()).unwrap();
-    let full = out.hidden.narrow(0, pre.layout.prefix - 1, 1).unwrap();
-    assert!(max_diff(&full, &pre.last_hidden) < 1e-4, "h^(0) is the prefix's last row of a full prefill");
+    let mut cache = vla.lm.new_cache();
+    let (out, layout) = vla.prefill(&prompt, &mut cache, &ForwardOptions::default()).unwrap();
+    assert_eq!(layout.tail, t.prefix_len(), "<act> right after the prefix");
+    let act = out.hidden.narrow(0, layout.tail, 1).unwrap();
     let realign = laco_agent::laco::ild::Realignment::compute(&vla.lm, laco_agent::laco::ild::DEFAULT_RIDGE).unwrap();
-    let mut cache = pre.cache;
-    laco_agent::laco::ild::latent_steps(&vla.lm, &realign, &mut cache, &pre.last_hidden, m, false).unwrap();
+    laco_agent::laco::ild::latent_steps(&vla.lm, &realign, &mut cache, &act, m, false).unwrap();
     assert_eq!(cache.positions(), p.positions());
     for l in 0..p.num_layers() {
         let (x, y) = (cache.layer(l).unwrap(), p.layer(l).unwrap());
-        assert_eq!(bits(&x.k), bits(&y.k), "layer {l} K");
-        assert_eq!(bits(&x.v), bits(&y.v), "layer {l} V");
+        assert!(max_diff(&x.k, &y.k) < 1e-4, "layer {l} K");
+        assert!(max_diff(&x.v, &y.v) < 1e-4, "layer {l} V");
+    }
+}
+
+#[test]
+fn training_fuses_a_payload_as_run_time_does() {
+    use laco_agent::features::{self, EgoMemory};
+    use laco_model::vla::{Batch, CollabView, Motion, Sample, Task};
+    let (a, b) = two_views();
+    let model = vla();
+    let view = |o: &Observation| {
+        let mut m = EgoMemory::default();
+        m.update(o);
+        (features::frame(o, &RigSpec::front(), &m), model.vocab().encode(laco_agent::text::instruction(o.command)))
+    };
+    let ((fa, ia), (fb, ib)) = (view(&a), view(&b));
+    // Each vehicle receives the other's payload; both in one batch (unequal lengths pad).
+    let samples = [
+        Sample { frame: fa.clone(), instruction: ia.clone(), shared_motion: Some(Motion::default()), collab: Some(CollabView { sender: 1, frame: fb.clone(), instruction: ib.clone() }), ..Sample::default() },
+        Sample { frame: fb, instruction: ib, shared_motion: Some(Motion::default()), collab: Some(CollabView { sender: 0, frame: fa, instruction: ia }), ..Sample::default() },
+    ];
+    for depth in [1, 2, 6] {
+        let opts = CommOptions { sskd_depth: sskd::Depth::Layers(depth), ..CommOptions::default() };
+        let run_time = |rx_obs: &Observation, tx_obs: &Observation| {
+            let mut tx = agent(CommMode::Laco, opts.clone());
+            let mut tt = tx.prefill(tx_obs).unwrap();
+            let Some(Outgoing::Kv(p)) = tx.outgoing(&mut tt).unwrap() else { panic!("laco sends KV") };
+            let mut rx = agent(CommMode::Laco, opts.clone());
+            let mut tr = rx.prefill(rx_obs).unwrap();
+            (rx.decide(&mut tr, &[(9, Received::Kv(p))]).unwrap(), rx.ego_decision(&mut tr).unwrap())
+        };
+        let payloads = |v: &Vla, s: &Sample, prefix: usize| laco_agent::comm::training_payload(v, s.collab.as_ref().unwrap(), &opts, prefix);
+        let trained = model.batch_motions(&Batch { samples: samples.iter().collect(), task: Task::DriveWithPayload }, &payloads).unwrap();
+        for (k, (rx, tx)) in [(&a, &b), (&b, &a)].into_iter().enumerate() {
+            let (fused, alone) = run_time(rx, tx);
+            let (x, y, z) = (trained[k].targets(), fused.targets(), alone.targets());
+            let diff = x.iter().zip(&y).map(|(p, q)| (p - q).abs()).fold(0.0f32, f32::max);
+            assert!(diff < 1e-3, "depth {depth}, vehicle {k}: training {x:?} vs run time {y:?}");
+            let moved = y.iter().zip(&z).map(|(p, q)| (p - q).abs()).fold(0.0f32, f32::max);
+            assert!(moved > 1e-4, "depth {depth}, vehicle {k}: the payload changes the decision at all");
+        }
     }
 }

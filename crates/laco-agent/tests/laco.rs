@@ -154,5 +154,12 @@ fn chsa_keeps_the_most_attended_prefill_tokens_in_order() {
     assert_eq!(c.positions(), pos.as_slice(), "salient prefill then the latent trace, positions kept");
     assert_eq!(select(&s, 1.0).unwrap(), (0..20).collect::<Vec<_>>());
     assert!(select(&s, 0.0).is_err() && select(&[f32::NAN], 0.5).is_err());
+    // Among candidates only (the observation tokens of a prefix): ⌈0.3 · 10⌉ of 5..15.
+    let among = laco_agent::laco::chsa::select_among(&s, 5..15, 0.3).unwrap();
+    assert_eq!(among.len(), 3);
+    assert!(among.iter().all(|j| (5..15).contains(j)) && among.windows(2).all(|w| w[0] < w[1]));
+    let min_among = among.iter().map(|&j| s[j]).fold(f32::MAX, f32::min);
+    assert!((5..15).filter(|j| !among.contains(j)).all(|j| s[j] <= min_among));
+    assert!(laco_agent::laco::chsa::select_among(&s, 15..25, 0.3).is_err());
     assert!(compress(&cache, 20, &[21]).is_err() && saliency(&[], 3).is_err());
 }

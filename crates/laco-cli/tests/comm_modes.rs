@@ -82,10 +82,10 @@ fn laco_in_f16_with_ablation_switches_runs() {
     let o = &v["comm_options"];
     assert_eq!((o["kv_dtype"].as_str(), o["ild"].as_bool(), o["chsa_ratio"].as_f64()), (Some("f16"), Some(false), Some(0.5)));
     for p in v["per_vehicle"].as_array().unwrap() {
-        // ⌈0.5 · T⌉ ≈ 27 tokens (T ≈ 54), no latent tokens, 2 layers × K and V × 2 heads ×
-        // 32 dims × 2 bytes, plus 4 bytes of position per token: ≈ 13.9 KB.
+        // ⌈0.5 · 38⌉ = 19 of the 38 observation tokens, no latent tokens, 2 layers × K and
+        // V × 2 heads × 32 dims × 2 bytes, plus 4 bytes of position per token: 9.8 KB.
         let b = p["mean_payload_bytes"].as_f64().unwrap();
-        assert!((12_000.0..16_000.0).contains(&b), "{b}");
+        assert!((9_000.0..11_000.0).contains(&b), "{b}");
     }
 }
 

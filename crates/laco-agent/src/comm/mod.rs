@@ -13,16 +13,18 @@
 //!    * `language`: the reasoning text decoded after `<desc>` (objects, scene, intent,
 //!      action), word ids;
 //!    * `visual`: the projected observation tokens of the prefix;
-//!    * `naive-kv`: the whole cache after the prefix and m ILD latent steps, every layer;
-//!    * `laco`: ILD (m latent steps through W_a, starting from the prefix's last hidden
-//!      state `h^(0)` as in the paper's Sec. 4.2) → CHSA (the top ⌈ρT⌉ of the T prefix
-//!      tokens by the latent queries' attention, `[KV_salient ‖ KV_latent]`) → SSKD (layers
+//!    * `naive-kv`: the whole cache after the prefix, the ego's `<act>` step and m ILD
+//!      latent steps, every layer;
+//!    * `laco`: ILD (m latent steps through W_a, starting from the hidden state of the
+//!      ego's `<act>` step, which the driving loss trains: the paper's `h^(0)`, Sec. 4.2)
+//!      → CHSA (the top ⌈ρ·N_obs⌉ of the N_obs observation tokens, patches and objects, by
+//!      the latent queries' attention: `[KV_salient ‖ KV_latent]`) → SSKD (layers
 //!      `0 .. L_comm`). `--no-ild`: no latent steps, CHSA scores the ego `<act>` query's
 //!      attention instead; `--no-chsa`: every prefix token; `--no-sskd`: every layer.
 //!
-//!    The latent steps continue the prefill directly: no ego `<act>` step is run for the
-//!    payload, so a vehicle that fused something for its own decision does not pay for a
-//!    second, ego-only decision step before its latent steps.
+//!    The ego-only `<act>` step runs once per tick whatever was received (one token on
+//!    the prefix's cache); a vehicle that fused something for its own decision runs it in
+//!    addition, for its payload.
 //!
 //! [`codec`] puts these on the wire and checks what comes off it.
 
@@ -53,6 +55,10 @@ struct EgoStep {
     /// needs it).
     attention: Option<Vec<Tensor>>,
     motion: Motion,
+    /// The prefix's cache with `<act>` appended (T + 1 entries): where ILD continues.
+    cache: KvCache,
+    /// `<act>`'s final hidden state `[1, d]`, which the driving loss trains: ILD's `h^(0)`.
+    hidden: Tensor,
 }
 
 /// One tick's prefilled ego state.
@@ -63,8 +69,6 @@ pub struct Tick {
     prefix_cache: KvCache,
     prefix: PromptLayout,
     obs_tokens: Tensor,
-    /// The prefix's last final hidden state `h^(0)`, `[1, d]`.
-    prefix_hidden: Tensor,
     ego: Option<EgoStep>,
 }
 
@@ -72,6 +76,12 @@ impl Tick {
     /// Tokens of the ego prefix.
     pub fn prefix_len(&self) -> usize {
         self.prefix.prefix
+    }
+
+    /// Where the observation tokens (patches, then objects) sit in the prefix: CHSA's
+    /// candidates.
+    pub fn obs_range(&self) -> std::ops::Range<usize> {
+        self.prefix.obs.clone()
     }
 }
 
@@ -139,7 +149,14 @@ impl CommAgent {
         let frame = features::frame(obs, &self.rig, &self.memory);
         let inst = self.vla.vocab().encode(text::instruction(obs.command));
         let p = self.vla.prefill_prefix(&frame, &inst)?;
-        Ok(Tick { frame, prefix_cache: p.cache, prefix: p.layout, obs_tokens: p.obs_tokens, prefix_hidden: p.last_hidden, ego: None })
+        Ok(Tick { frame, prefix_cache: p.cache, prefix: p.layout, obs_tokens: p.obs_tokens, ego: None })
+    }
+
+    /// Step 1 from a frame and instruction already computed (a recorded training sample):
+    /// the ego prefix, without touching the agent's memory.
+    pub fn prefill_frame(&self, frame: &Frame, instruction: &[u32]) -> Result<Tick> {
+        let p = self.vla.prefill_prefix(frame, instruction)?;
+        Ok(Tick { frame: frame.clone(), prefix_cache: p.cache, prefix: p.layout, obs_tokens: p.obs_tokens, ego: None })
     }
 
     fn ego_step(&self, tick: &mut Tick) -> Result<EgoStep> {
@@ -151,8 +168,10 @@ impl CommAgent {
         let opts = ForwardOptions { exec: Exec::Fused, capture_attention: capture, ..Default::default() };
         let p = Prompt { frame: &tick.frame, instruction: &[], context: &[], visual: &[] };
         let (out, _) = self.vla.run_suffix(&p, special::ACT, &mut cache, &tick.prefix, &opts)?;
-        let motion = self.vla.motion_at(&out.hidden, out.hidden.dims()[0] - 1)?;
-        let step = EgoStep { attention: out.attention.map(|a| a.per_layer), motion };
+        let last = out.hidden.dims()[0] - 1;
+        let motion = self.vla.motion_at(&out.hidden, last)?;
+        let hidden = out.hidden.narrow(0, last, 1)?;
+        let step = EgoStep { attention: out.attention.map(|a| a.per_layer), motion, cache, hidden };
         tick.ego = Some(step.clone());
         Ok(step)
     }
@@ -178,13 +197,17 @@ impl CommAgent {
                 (m, _) => return Err(ModelError::Input(format!("vehicle {s}'s payload does not belong to a {m} run"))),
             }
         }
-        let foreign = match self.mode {
+        let fused = match self.mode {
             CommMode::Laco => Some(fusion::fuse(&self.vla.lm, &caches, self.opts.sskd.then_some(self.l_comm), tick.prefix.prefix as u32)?),
             CommMode::NaiveKv => Some(fusion::fuse(&self.vla.lm, &caches, None, tick.prefix.prefix as u32)?),
             _ => None,
         };
         let mut cache = tick.prefix_cache.clone();
-        let opts = ForwardOptions { exec: Exec::Fused, foreign: foreign.as_ref(), ..Default::default() };
+        if let Some(f) = &fused {
+            // The query after the band of received tokens (see `fusion`).
+            cache.set_next_position(f.query_pos);
+        }
+        let opts = ForwardOptions { exec: Exec::Fused, foreign: fused.as_ref().map(|f| &f.foreign), ..Default::default() };
         let p = Prompt { frame: &tick.frame, instruction: &[], context: &context, visual: &visual };
         let (out, _) = self.vla.run_suffix(&p, special::ACT, &mut cache, &tick.prefix, &opts)?;
         self.vla.motion_at(&out.hidden, out.hidden.dims()[0] - 1)
@@ -206,33 +229,38 @@ impl CommAgent {
                 Ok(Some(Outgoing::Text(ids)))
             }
             CommMode::NaiveKv => {
-                let mut cache = tick.prefix_cache.clone();
+                let ego = self.ego_step(tick)?;
+                let mut cache = ego.cache;
                 if let Some(r) = &self.realign {
-                    ild::latent_steps(&self.vla.lm, r, &mut cache, &tick.prefix_hidden, self.opts.steps(), false)?;
+                    ild::latent_steps(&self.vla.lm, r, &mut cache, &ego.hidden, self.opts.steps(), false)?;
                 }
                 Ok(Some(Outgoing::Kv(cache)))
             }
             CommMode::Laco => {
+                // ILD continues the ego's `<act>` step (prefix, `<act>`, then the latent steps).
+                let ego = self.ego_step(tick)?;
                 let t = tick.prefix_cache.len();
-                let mut cache = tick.prefix_cache.clone();
+                let mut cache = ego.cache;
                 let m = self.opts.steps();
                 let trace = match &self.realign {
-                    Some(r) if m > 0 => Some(ild::latent_steps(&self.vla.lm, r, &mut cache, &tick.prefix_hidden, m, self.opts.chsa)?),
+                    Some(r) if m > 0 => Some(ild::latent_steps(&self.vla.lm, r, &mut cache, &ego.hidden, m, self.opts.chsa)?),
                     _ => None,
                 };
+                // CHSA picks among the observation tokens (patches and objects), as the
+                // paper's visual tokens; --no-chsa sends the whole prefix.
                 let kept: Vec<usize> = if self.opts.chsa {
-                    let saliency = match &trace {
-                        Some(tr) => chsa::saliency(&tr.attention, t)?,
-                        None => match self.ego_step(tick)?.attention {
-                            Some(a) => chsa::saliency(std::slice::from_ref(&a), t)?,
-                            None => return Err(ModelError::Input("CHSA without latent steps needs the <act> step's attention".into())),
-                        },
+                    let saliency = match (&trace, &ego.attention) {
+                        (Some(tr), _) => chsa::saliency(&tr.attention, t)?,
+                        (None, Some(a)) => chsa::saliency(std::slice::from_ref(a), t)?,
+                        (None, None) => return Err(ModelError::Input("CHSA without latent steps needs the <act> step's attention".into())),
                     };
-                    chsa::select(&saliency, self.opts.chsa_ratio)?
+                    chsa::select_among(&saliency, tick.prefix.obs.clone(), self.opts.chsa_ratio)?
                 } else {
                     (0..t).collect()
                 };
-                let p = chsa::compress(&cache, t, &kept)?;
+                // The payload: [KV_salient ‖ KV_latent] (the ego's `<act>` entry stays home:
+                // its layer-0 key is the same in every scene).
+                let p = chsa::compress(&cache, t + 1, &kept)?;
                 let p = if self.opts.sskd { sskd::distill(&p, self.l_comm)? } else { p };
                 Ok(Some(Outgoing::Kv(p)))
             }
@@ -243,4 +271,20 @@ impl CommAgent {
     pub fn decode(&self, header: &laco_bus::payload::PayloadHeader, body: &[u8]) -> std::result::Result<Received, laco_bus::payload::PayloadError> {
         codec::decode(header, body, self.mode, &self.shape, self.vla.lm.device())
     }
+}
+
+/// The fused payload of a collaboration training sample: `view`'s LACO payload as `vla`
+/// makes it now (ILD, CHSA and SSKD at `opts`, by [`CommAgent::outgoing`]), fused by
+/// [`fusion::fuse`] for a receiver whose prefix has `receiver_prefix` tokens, exactly as
+/// at run time. `None` when the payload is empty.
+pub fn training_payload(vla: &Vla, view: &laco_model::vla::CollabView, opts: &CommOptions, receiver_prefix: usize) -> Result<Option<laco_model::vla::TrainPayload>> {
+    let agent = CommAgent::new(Arc::new(vla.clone()), RigSpec::front(), CommMode::Laco, opts.clone())?;
+    let mut tick = agent.prefill_frame(&view.frame, &view.instruction)?;
+    let Some(Outgoing::Kv(p)) = agent.outgoing(&mut tick)? else { return Ok(None) };
+    let p = p.detach();
+    let fused = fusion::fuse(&vla.lm, std::slice::from_ref(&p), opts.sskd.then_some(agent.l_comm), receiver_prefix as u32)?;
+    if fused.foreign.is_empty() {
+        return Ok(None);
+    }
+    Ok(Some(laco_model::vla::TrainPayload { foreign: fused.foreign, query_pos: fused.query_pos as usize }))
 }

@@ -59,6 +59,15 @@ pub fn select(saliency: &[f32], ratio: f64) -> Result<Vec<usize>> {
     Ok(kept)
 }
 
+/// [`select`] restricted to the candidates `among` (e.g. the prefix's observation tokens):
+/// the ⌈ratio·|among|⌉ most salient of them, as indices into `saliency`, ascending.
+pub fn select_among(saliency: &[f32], among: std::ops::Range<usize>, ratio: f64) -> Result<Vec<usize>> {
+    if among.end > saliency.len() {
+        return Err(ModelError::Input(format!("candidates {among:?} outside the {} scored tokens", saliency.len())));
+    }
+    Ok(select(&saliency[among.clone()], ratio)?.into_iter().map(|j| j + among.start).collect())
+}
+
 /// `[KV_salient ‖ KV_latent]`: the kept prefill entries of `cache` (its first `prefill`
 /// entries are the prefill) followed by every entry after the prefill (the latent trace),
 /// with their original positions.

@@ -2,36 +2,52 @@
 //! received `P^(l)` to its own cache at the layers `l < L_comm` only; deeper layers see the
 //! ego's own states alone. Several senders are fused side by side (sender order).
 //!
-//! # Positions
-//! Received keys keep the rotary phase the sender computed them with (see
-//! [`laco_model::ForeignKv`]): with the same prompt layout on both vehicles a
-//! collaborator's observation token j lands at the same relative distance from the ego's
-//! query as the ego's own token j. The sender's latent tokens, however, sit at or
-//! after the ego's query position `q` (they were computed after the sender's prefill), so
-//! they would look like "future" tokens, which a causally trained model never saw. The
-//! receiver therefore re-rotates every received token at position ≥ `q` by one common
-//! shift so that the last of them sits at `q − 1` (their spacing and order are kept); tokens
-//! before `q` are left as they are.
+//! # Positions: one band between the ego's prefix and its query
+//! Every received token is moved (one rotary re-rotation per token, [`Model::reposition`])
+//! into one band of consecutive positions right after the receiver's own prefix: the
+//! first sender's tokens in their order, then the next sender's, and so on. The receiver's
+//! query (`<act>`) then takes the first position after the band. So, whatever the
+//! senders' and the receiver's prefix lengths, the fused positions are strictly
+//! increasing, none of them is a position of the receiver's own tokens, and every received
+//! token sits before the query, as a block of foreign context does in a prompt
+//! (`tests::the_band_is_strictly_increasing_and_collides_with_nothing`). What a received
+//! token means therefore comes from its content (world-frame observation features, the
+//! sender's latent steps), not from a position it shares with one of the receiver's tokens.
 
 use laco_model::{ForeignKv, KvCache, Model, ModelError};
 
 type Result<T> = std::result::Result<T, ModelError>;
 
-/// The positions a received cache takes in front of an ego query at `query_pos`.
-pub fn receiver_positions(positions: &[u32], query_pos: u32) -> Vec<u32> {
-    let Some(&last) = positions.iter().max() else { return Vec::new() };
-    if last < query_pos {
-        return positions.to_vec();
+/// The band's positions for payloads of `lens` tokens (in sender order) after a receiver
+/// prefix ending at `start` (its first free position), and the query's position after it.
+pub fn band_positions(lens: &[usize], start: u32) -> Result<(Vec<Vec<u32>>, u32)> {
+    let mut next = start;
+    let mut out = Vec::with_capacity(lens.len());
+    for &n in lens {
+        let end = u32::try_from(n).ok().and_then(|n| next.checked_add(n)).ok_or_else(|| ModelError::Input("fused positions overflow u32".into()))?;
+        out.push((next..end).collect());
+        next = end;
     }
-    let shift = last - query_pos.saturating_sub(1);
-    positions.iter().map(|&p| if p >= query_pos { p.saturating_sub(shift) } else { p }).collect()
+    Ok((out, next))
+}
+
+/// Received caches fused for one decision.
+#[derive(Clone, Debug, Default)]
+pub struct Fusion {
+    /// What the ego's query attends to beside its own cache.
+    pub foreign: ForeignKv,
+    /// The band: every fused token's position, in the order fused.
+    pub positions: Vec<u32>,
+    /// The position of the ego's query (`<act>`): the first after the band.
+    pub query_pos: u32,
 }
 
 /// The foreign KV the ego attends to: each received cache cut to its layers `< depth`
-/// (`None`: every layer it carries, naive fusion), moved in front of `query_pos`, merged
-/// side by side in the given order.
-pub fn fuse(model: &Model, received: &[KvCache], depth: Option<usize>, query_pos: u32) -> Result<ForeignKv> {
-    let mut out = ForeignKv::none();
+/// (`None`: every layer it carries, naive fusion), moved into the band after the
+/// receiver's prefix (which ends at `prefix_end`, its first free position), side by side
+/// in the given order.
+pub fn fuse(model: &Model, received: &[KvCache], depth: Option<usize>, prefix_end: u32) -> Result<Fusion> {
+    let mut kept = Vec::with_capacity(received.len());
     for (i, p) in received.iter().enumerate() {
         if p.is_empty() {
             continue;
@@ -43,11 +59,15 @@ pub fn fuse(model: &Model, received: &[KvCache], depth: Option<usize>, query_pos
         if keep == 0 {
             continue;
         }
-        let shallow = if keep < p.num_layers() { p.layer_range(0..keep)? } else { p.clone() };
-        let moved = model.reposition(&shallow, &receiver_positions(shallow.positions(), query_pos))?;
-        out.merge(&ForeignKv::from_cache(&moved))?;
+        kept.push(if keep < p.num_layers() { p.layer_range(0..keep)? } else { p.clone() });
     }
-    Ok(out)
+    let lens: Vec<usize> = kept.iter().map(KvCache::len).collect();
+    let (bands, query_pos) = band_positions(&lens, prefix_end)?;
+    let mut foreign = ForeignKv::none();
+    for (shallow, band) in kept.iter().zip(&bands) {
+        foreign.merge(&ForeignKv::from_cache(&model.reposition(shallow, band)?))?;
+    }
+    Ok(Fusion { foreign, positions: bands.concat(), query_pos })
 }
 
 #[cfg(test)]
@@ -55,11 +75,21 @@ mod tests {
     use super::*;
 
     #[test]
-    fn only_tokens_at_or_after_the_query_move() {
-        assert_eq!(receiver_positions(&[0, 3, 7], 10), vec![0, 3, 7]);
-        // Prefill 0..=9 kept in part, tail at 10, latent 11..=13; ego query at 10.
-        assert_eq!(receiver_positions(&[2, 5, 10, 11, 12, 13], 10), vec![2, 5, 6, 7, 8, 9]);
-        assert_eq!(receiver_positions(&[], 10), Vec::<u32>::new());
-        assert_eq!(receiver_positions(&[0, 1], 0), vec![0, 0], "no position below 0");
+    fn the_band_is_strictly_increasing_and_collides_with_nothing() {
+        // A receiver prefix of 59 tokens (positions 0..=58); senders whose payloads came
+        // from prefixes of 57 and 61 tokens, cut by CHSA to 12 + 10 and 14 + 10 tokens,
+        // and a third sending nothing.
+        let receiver_prefix = 59u32;
+        let (bands, query) = band_positions(&[22, 24, 0], receiver_prefix).unwrap();
+        let all: Vec<u32> = bands.concat();
+        assert_eq!(all.len(), 46);
+        assert!(all.windows(2).all(|w| w[0] < w[1]), "strictly increasing across senders");
+        assert!(all.iter().all(|&p| p >= receiver_prefix), "no position of the receiver's prefix");
+        assert!(all.iter().all(|&p| p < query), "every fused token before the query");
+        assert_eq!((bands[0][0], bands[1][0], query), (59, 81, 105));
+        assert!(bands[2].is_empty());
+        // Nothing received: the query stays where the ego-only step puts it.
+        assert_eq!(band_positions(&[], 59).unwrap().1, 59);
+        assert!(band_positions(&[10], u32::MAX - 3).is_err());
     }
 }

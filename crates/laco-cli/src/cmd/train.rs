@@ -96,6 +96,29 @@ pub struct TrainArgs {
     /// Background traffic per class (vehicles, pedestrians, cyclists each).
     #[arg(long, default_value_t = 60)]
     pub traffic: usize,
+    /// Start from this trained model's weights (a folder with config.json and
+    /// model.safetensors, e.g. crates/laco-model/weights) instead of a fresh initialisation:
+    /// fine-tuning. Its features and backbone are kept (--hidden etc. are ignored).
+    #[arg(long, value_name = "DIR", conflicts_with = "resume")]
+    pub init: Option<PathBuf>,
+    /// Relative frequency, beside --mix, of the collaboration tasks: late fusion (the
+    /// collaborators' detections in the ego's object tokens) and a collaborator's LACO
+    /// payload of the previous tick, made by the model being trained; both labelled by a
+    /// sensor expert given the collaborators' detections. 0,0: ego-only training.
+    #[arg(long, value_delimiter = ',', value_name = "SHARED,PAYLOAD", default_values_t = [0.0, 0.0])]
+    pub collab_mix: Vec<f64>,
+    /// SSKD depths (layers) the payloads of collaboration batches are cut to, one per
+    /// sample, drawn evenly.
+    #[arg(long, value_delimiter = ',', value_name = "LAYERS", default_values_t = [1, 2, 3, 6])]
+    pub collab_depths: Vec<usize>,
+    /// Collaboration batches draw a sample where the collaborators' detections change the
+    /// sensor expert's decision this many times as often as the others.
+    #[arg(long, default_value_t = 4)]
+    pub collab_repeat: usize,
+    /// Label ego-only driving with a sensor expert on the ego's own sensor instead of the
+    /// privileged expert (needs --collab-mix, whose rollouts record it).
+    #[arg(long)]
+    pub sensor_labels: bool,
 }
 
 #[derive(Serialize)]
@@ -121,9 +144,26 @@ struct Validation {
     drive: f32,
     describe: f32,
     drive_with_context: f32,
+    /// Late fusion and LACO payload tasks (0 without collaboration samples).
+    drive_shared: f32,
+    drive_with_payload: f32,
 }
 
-fn validate(vla: &Vla, data: &[Sample], step: usize) -> Result<Validation> {
+/// The payloads of collaboration batches: each sample's collaborator view turned into its
+/// LACO payload by the model as it is, through the run-time code
+/// ([`laco_agent::comm::training_payload`]), cut to one of `depths` (picked by a hash of
+/// the sample, so a resumed run picks the same).
+fn payload_maker(depths: Vec<usize>) -> impl Fn(&Vla, &Sample, usize) -> laco_model::Result<Option<laco_model::vla::TrainPayload>> {
+    move |vla, s, prefix| {
+        let Some(view) = &s.collab else { return Ok(None) };
+        let h = s.frame.state.iter().chain(&view.frame.state).fold(0xcbf2_9ce4_8422_2325u64, |h, x| (h ^ u64::from(x.to_bits())).wrapping_mul(0x100_0000_01b3));
+        let depth = depths[(h % depths.len() as u64) as usize].min(vla.lm.num_layers());
+        let opts = laco_agent::comm::CommOptions { sskd_depth: laco_agent::laco::sskd::Depth::Layers(depth), ..Default::default() };
+        laco_agent::comm::training_payload(vla, view, &opts, prefix)
+    }
+}
+
+fn validate(vla: &Vla, data: &[Sample], step: usize, payloads: &laco_model::vla::PayloadFn) -> Result<Validation> {
     let n = data.len().min(96);
     if n == 0 {
         return Ok(Validation { step, ..Validation::default() });
@@ -131,15 +171,15 @@ fn validate(vla: &Vla, data: &[Sample], step: usize) -> Result<Validation> {
     // An even spread over the held-out samples.
     let pick: Vec<&Sample> = (0..n).map(|k| &data[k * data.len() / n]).collect();
     let mut v = Validation { step, ..Validation::default() };
-    for task in Task::ALL {
+    for task in Task::ALL.into_iter().chain(Task::COLLAB) {
         let mut sum = 0.0;
         let mut count = 0;
         for chunk in pick.chunks(32) {
-            let samples: Vec<&Sample> = chunk.iter().copied().filter(|s| task != Task::DriveWithContext || !s.context.is_empty()).collect();
+            let samples: Vec<&Sample> = chunk.iter().copied().filter(|s| task.accepts(s)).collect();
             if samples.is_empty() {
                 continue;
             }
-            let (_, parts) = vla.batch_loss(&Batch { samples, task })?;
+            let (_, parts) = vla.batch_loss_with(&Batch { samples, task }, payloads)?;
             sum += parts.total;
             count += 1;
         }
@@ -148,6 +188,8 @@ fn validate(vla: &Vla, data: &[Sample], step: usize) -> Result<Validation> {
             Task::Drive => v.drive = mean,
             Task::Describe => v.describe = mean,
             Task::DriveWithContext => v.drive_with_context = mean,
+            Task::DriveShared => v.drive_shared = mean,
+            Task::DriveWithPayload => v.drive_with_payload = mean,
         }
     }
     Ok(v)
@@ -166,6 +208,17 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     if args.seeds == 0 {
         bail!("--seeds must be at least 1");
     }
+    if args.collab_mix.len() != 2 || args.collab_mix.iter().any(|m| !m.is_finite() || *m < 0.0) {
+        bail!("--collab-mix: give two shares, shared,payload, each at least 0 (got {:?})", args.collab_mix);
+    }
+    if args.collab_depths.is_empty() || args.collab_depths.contains(&0) {
+        bail!("--collab-depths: give one or more layer counts, each at least 1 (got {:?})", args.collab_depths);
+    }
+    let collab = args.collab_mix.iter().any(|m| *m > 0.0);
+    if args.sensor_labels && !collab {
+        bail!("--sensor-labels: the sensor expert's labels are recorded by collaboration rollouts; give --collab-mix too");
+    }
+    let payloads = payload_maker(args.collab_depths.clone());
     let mut dagger_at: Vec<usize> = if args.no_dagger { Vec::new() } else { args.dagger_at.clone() };
     if dagger_at.contains(&0) {
         bail!("--dagger-at: a round needs a model that has trained, so step 0 is not allowed");
@@ -205,6 +258,7 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         vehicles: 2,
         density: laco_sim::world::Density { vehicles: args.traffic, pedestrians: args.traffic, cyclists: args.traffic, ..Default::default() },
         max_ticks: args.max_ticks,
+        collab,
     };
     let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     let t0 = Instant::now();
@@ -226,11 +280,38 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     let lane_changes = |d: &[Sample]| d.iter().filter(|s| s.motion.shift_m.abs() > SHIFT_SAMPLE_M).count();
     eprintln!("{} training samples change lanes (|shift| > {SHIFT_SAMPLE_M} m; drawn {}x as often in driving batches)", lane_changes(&train), args.shift_repeat);
 
-    let tcfg = TrainConfig { steps: args.steps, batch: args.batch, lr: args.lr, warmup_steps: (args.steps / 20).clamp(1, 200), seed: args.seed, mix: [args.mix[0], args.mix[1], args.mix[2]], shift_repeat: args.shift_repeat, ..TrainConfig::default() };
+    if collab {
+        let count = |t: Task| train.iter().filter(|s| t.accepts(s)).count();
+        eprintln!(
+            "collaboration samples: {} with the collaborators' detections in the object tokens, {} with a collaborator's view; collaboration changes the decision in {} (drawn {}x as often)",
+            count(Task::DriveShared),
+            count(Task::DriveWithPayload),
+            train.iter().filter(|s| s.collaboration_matters()).count(),
+            args.collab_repeat
+        );
+    }
+    let tcfg = TrainConfig {
+        steps: args.steps,
+        batch: args.batch,
+        lr: args.lr,
+        warmup_steps: (args.steps / 20).clamp(1, 200),
+        seed: args.seed,
+        mix: [args.mix[0], args.mix[1], args.mix[2]],
+        shift_repeat: args.shift_repeat,
+        collab_mix: [args.collab_mix[0], args.collab_mix[1]],
+        collab_repeat: args.collab_repeat.max(1),
+        sensor_labels: args.sensor_labels,
+        ..TrainConfig::default()
+    };
     let mut trainer = if args.resume && ck.join("trainer.json").exists() {
         let t = Trainer::resume(&ck, Some(args.steps)).with_context(|| format!("--resume: {}", ck.display()))?;
         eprintln!("resuming at step {} of {}", t.step, t.config.steps);
         t
+    } else if let Some(dir) = &args.init {
+        let (vla, varmap) = Vla::load_trainable(dir).with_context(|| format!("--init {}", dir.display()))?;
+        laco_agent::drive::check_model(&vla).map_err(|e| anyhow::anyhow!("--init {}: {e}", dir.display()))?;
+        eprintln!("fine-tuning {} (fingerprint {})", dir.display(), vla.fingerprint()?);
+        Trainer::new(vla, varmap, tcfg)?
     } else {
         let mut lm = ModelConfig::llama(0, args.hidden, args.mlp, args.layers, args.heads, args.kv_heads);
         lm.max_position_embeddings = 512;
@@ -267,7 +348,7 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
             dagger_rounds.push((trainer.step, more.len()));
             train.extend(more);
         }
-        let rec = trainer.train_step(&train)?;
+        let rec = trainer.train_step_with(&train, &payloads)?;
         bar.set(trainer.step as u64, trainer.config.steps as u64);
         if trainer.step % 10 == 0 {
             let recent = &trainer.history[trainer.history.len().saturating_sub(30)..];
@@ -275,11 +356,12 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
                 let v: Vec<f32> = recent.iter().filter(|h| h.task == t).map(|h| h.loss.total).collect();
                 v.iter().sum::<f32>() / v.len().max(1) as f32
             };
-            bar.message(format!("drive {:.3} text {:.3} lr {:.1e}", mean(Task::Drive), mean(Task::Describe), rec.lr));
+            let collab = if collab { format!(" shared {:.3} payload {:.3}", mean(Task::DriveShared), mean(Task::DriveWithPayload)) } else { String::new() };
+            bar.message(format!("drive {:.3} text {:.3}{collab} lr {:.1e}", mean(Task::Drive), mean(Task::Describe), rec.lr));
         }
         let last = trainer.step == trainer.config.steps;
         if trainer.step % args.checkpoint_every.max(1) == 0 || last {
-            let v = validate(&trainer.vla, &val, trainer.step)?;
+            let v = validate(&trainer.vla, &val, trainer.step, &payloads)?;
             tracing::info!(?v, "validation");
             vals.push(v);
             trainer.save_checkpoint(&ck)?;
@@ -290,7 +372,7 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     let train_s = t1.elapsed().as_secs_f64();
     let model_dir = args.out.join("model");
     trainer.vla.save(&model_dir)?;
-    let final_validation = validate(&trainer.vla, &val, trainer.step)?;
+    let final_validation = validate(&trainer.vla, &val, trainer.step, &payloads)?;
     let report = TrainReport {
         command: &args,
         samples_train: train.len(),
@@ -306,10 +388,12 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     };
     std::fs::write(args.out.join("train.json"), serde_json::to_string_pretty(&report)? + "\n")?;
     eprintln!(
-        "trained in {train_s:.0} s; validation drive {:.4} describe {:.4} drive-with-context {:.4}; model in {}",
+        "trained in {train_s:.0} s; validation drive {:.4} describe {:.4} drive-with-context {:.4} drive-shared {:.4} drive-with-payload {:.4}; model in {}",
         final_validation.drive,
         final_validation.describe,
         final_validation.drive_with_context,
+        final_validation.drive_shared,
+        final_validation.drive_with_payload,
         model_dir.display()
     );
     Ok(ExitCode::SUCCESS)
@@ -324,6 +408,8 @@ fn write_plot(out: &std::path::Path, t: &Trainer, vals: &[Validation]) -> Result
         plot::Series { label: "drive (train)", rgb: (31, 119, 180), points: curve(Task::Drive), dots: false, spread: Vec::new() },
         plot::Series { label: "describe (train)", rgb: (214, 39, 40), points: curve(Task::Describe), dots: false, spread: Vec::new() },
         plot::Series { label: "context drive (train)", rgb: (44, 160, 44), points: curve(Task::DriveWithContext), dots: false, spread: Vec::new() },
+        plot::Series { label: "late fusion drive (train)", rgb: (148, 103, 189), points: curve(Task::DriveShared), dots: false, spread: Vec::new() },
+        plot::Series { label: "payload drive (train)", rgb: (255, 127, 14), points: curve(Task::DriveWithPayload), dots: false, spread: Vec::new() },
         plot::Series { label: "drive (val)", rgb: (23, 60, 120), points: vals.iter().map(|v| (v.step as f64, v.drive as f64)).collect(), dots: true, spread: Vec::new() },
         plot::Series { label: "describe (val)", rgb: (140, 20, 20), points: vals.iter().map(|v| (v.step as f64, v.describe as f64)).collect(), dots: true, spread: Vec::new() },
     ];
