@@ -3,6 +3,7 @@
 
 pub mod analysis;
 pub mod bench;
+pub mod collab_bench;
 pub mod comm;
 pub mod dataset;
 pub mod drive;

@@ -16,6 +16,10 @@ pub enum BenchCommand {
     /// Every communication mode per decision: communication latency, the receiver's
     /// decision with the payload fused, per-tick cost and payload size (p50/p95).
     Comm(CommBenchArgs),
+    /// Open-loop collaboration check: at moments where only a collaborator sees a
+    /// scenario's hazard, every mode's decision against the privileged expert's and
+    /// against driving alone (brake recall, false brakes, pedal error, caution).
+    Collab(CollabBenchArgs),
     /// The paper's experiments as sweeps of `laco run` over seeds (JSON, Markdown, PNG).
     Suite(super::suite::SuiteArgs),
     /// The peer process of `bench throughput` (started by it, not by hand).
@@ -105,8 +109,74 @@ pub struct CommBenchArgs {
     pub json: bool,
 }
 
+#[derive(clap::Args, Debug)]
+pub struct CollabBenchArgs {
+    /// The driving model's folder (default: the built-in model).
+    #[arg(long, value_name = "DIR")]
+    pub model: Option<std::path::PathBuf>,
+    /// Route suite whose routes are driven for moments (full, quick, smoke, a file, or
+    /// generated:N:SEED).
+    #[arg(long, default_value = "quick")]
+    pub suite: String,
+    /// World seeds, comma-separated.
+    #[arg(long, value_delimiter = ',', default_values_t = [0, 1, 2])]
+    pub seeds: Vec<u64>,
+    #[command(flatten)]
+    pub laco: super::run::LacoArgs,
+    /// Print the numbers as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn bench_collab(a: CollabBenchArgs) -> Result<ExitCode> {
+    if a.seeds.is_empty() {
+        bail!("--seeds: give at least one seed");
+    }
+    let opts = a.laco.options()?;
+    let vla = std::sync::Arc::new(super::sim::load_vla(a.model.as_deref())?);
+    let map = super::sim::load_map(None)?;
+    let suite = super::sim::load_suite(&a.suite, &map)?;
+    let rig = laco_sim::sensors::RigSpec::front();
+    let mut moments = Vec::new();
+    let progress = super::sim::Progress::new((suite.routes.len() * a.seeds.len()) as u64, "routes driven for moments");
+    for (k, (r, &seed)) in suite.routes.iter().flat_map(|r| a.seeds.iter().map(move |s| (r, s))).enumerate() {
+        moments.extend(laco_agent::collab_bench::moments(map.clone(), r, seed, &rig).with_context(|| format!("route {} seed {seed}", r.name))?);
+        progress.set(k as u64 + 1, (suite.routes.len() * a.seeds.len()) as u64);
+    }
+    progress.finish();
+    let routes: std::collections::BTreeSet<&str> = moments.iter().map(|m| m.route.as_str()).collect();
+    let r = laco_agent::collab_bench::bench_collab(&vla, &moments, &rig, &opts)?;
+    let text = if a.json {
+        let mut v = serde_json::to_value(&r)?;
+        v["model"] = serde_json::Value::String(vla.fingerprint()?);
+        v["suite"] = serde_json::Value::String(suite.name.clone());
+        v["seeds"] = serde_json::to_value(&a.seeds)?;
+        v["routes_with_moments"] = serde_json::to_value(&routes)?;
+        serde_json::to_string_pretty(&v)? + "
+"
+    } else {
+        use std::fmt::Write;
+        let mut o = format!(
+            "{} moments where only a collaborator sees a hazard ({} routes of {}, seeds {:?}; the label brakes at {}), model {}\n",
+            r.moments,
+            routes.len(),
+            suite.name,
+            a.seeds,
+            r.label_brakes,
+            vla.fingerprint()?
+        );
+        let _ = writeln!(o, "{:<11} {:>12} {:>12} {:>12} {:>18}", "mode", "brake recall", "false brakes", "pedal error", "caution vs alone");
+        for m in &r.modes {
+            let _ = writeln!(o, "{:<11} {:>12.3} {:>12.3} {:>12.3} {:>18.3}", m.mode.name(), m.brake_recall, m.false_brakes, m.pedal_error, m.caution);
+        }
+        o
+    };
+    super::sim::emit(&text)
+}
+
 pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
     match cmd {
+        BenchCommand::Collab(a) => bench_collab(a),
         BenchCommand::Suite(a) => super::suite::run(a),
         BenchCommand::Comm(a) => {
             if a.iters == 0 {

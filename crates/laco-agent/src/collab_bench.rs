@@ -1,0 +1,207 @@
+//! `laco bench collab`: an open-loop check of collaboration, in minutes instead of a
+//! closed-loop suite.
+//!
+//! **Moments.** The privileged expert drives a suite's routes (no perturbation); a moment
+//! is a recorded tick at which a scenario's hazard (an actor scripted to cross a
+//! vehicle's path) is within [`HAZARD_RANGE_M`] of a vehicle, one of its collaborators
+//! detected it at the previous tick, and the vehicle's own sensor does not see it: what
+//! only collaboration can tell.
+//!
+//! **Decisions.** At each moment the vehicle decides in every mode from its own
+//! observation and what its collaborator sent at the previous tick (as the runtime
+//! delivers it one tick later): `noncollab` (alone), `perception` (the collaborator's
+//! detections merged into its object tokens, late fusion), and the model's paradigms
+//! (`language`, `visual`, `naive-kv`, `laco`) through [`CommAgent`], exactly as an agent
+//! process does. Each decision is turned into pedals by the controller the agents use.
+//!
+//! **Scores**, per mode, against the privileged expert's decision at that moment (the
+//! label) and against the vehicle's decision alone:
+//! * `brake_recall`: of the moments where the label brakes, the share where the mode
+//!   brakes too;
+//! * `false_brakes`: of the moments where the label does not brake, the share where the
+//!   mode does;
+//! * `pedal_error`: mean |(throttle − brake) − label's (throttle − brake)|;
+//! * `caution`: mean (throttle − brake) of the mode minus that of the vehicle alone
+//!   (negative: more cautious than alone).
+
+use std::sync::Arc;
+
+use laco_bus::payload::CommMode;
+use laco_model::ModelError;
+use laco_model::vla::{Motion, Vla};
+use laco_sim::actors::{ActorRef, ObjectState};
+use laco_sim::episode::EpisodeError;
+use laco_sim::map::Map;
+use laco_sim::observation::Observation;
+use laco_sim::sensors::RigSpec;
+use laco_sim::suite::RouteEntry;
+use serde::Serialize;
+
+use crate::comm::{CommAgent, CommOptions, Outgoing, Received};
+use crate::dataset::{self, CollectConfig, motion_label};
+use crate::drive::control_for;
+use crate::features::{self, EgoMemory};
+use crate::text;
+
+/// A hazard farther than this from the vehicle does not make a moment (the sensor
+/// expert's own horizon for shared objects).
+pub const HAZARD_RANGE_M: f64 = 80.0;
+
+/// A brake command above this counts as braking.
+const BRAKING: f64 = 0.05;
+
+/// One moment where only a collaborator sees a hazard.
+#[derive(Clone, Debug)]
+pub struct Moment {
+    pub route: String,
+    pub seed: u64,
+    pub vehicle: usize,
+    pub obs: Observation,
+    pub memory: EgoMemory,
+    /// The collaborator's observation and memory of the previous tick.
+    pub sender: (usize, Observation, EgoMemory),
+    /// The collaborators' detections of the previous tick.
+    pub shared: Vec<ObjectState>,
+    /// The privileged expert's decision.
+    pub label: Motion,
+}
+
+/// The moments of one route driven with `seed`.
+pub fn moments(map: Arc<Map>, entry: &RouteEntry, seed: u64, rig: &RigSpec) -> Result<Vec<Moment>, EpisodeError> {
+    let cfg = CollectConfig { seeds: vec![seed], every: 1, noise_share: 0.0, rig: rig.clone(), collab: true, ..CollectConfig::default() };
+    let mut out = Vec::new();
+    dataset::rollout(map, entry, seed, &cfg, None, &mut |views| {
+        for v in views {
+            let Some(c) = &v.collab else { continue };
+            let Some((j, so, sm)) = c.sender else { continue };
+            let ego = v.obs.pose.pos();
+            let hidden = c.hazards.iter().any(|&h| {
+                let seen_by_ego = v.obs.sensor.detections.iter().any(|d| d.id == h);
+                let shared = c.shared.iter().find(|d| d.id == h);
+                !seen_by_ego && h != ActorRef::Cav(v.vehicle as u32) && shared.is_some_and(|d| (d.pos() - ego).norm() <= HAZARD_RANGE_M)
+            });
+            if hidden {
+                out.push(Moment {
+                    route: entry.name.clone(),
+                    seed,
+                    vehicle: v.vehicle,
+                    obs: v.obs.clone(),
+                    memory: v.memory.clone(),
+                    sender: (j, so.clone(), sm.clone()),
+                    shared: c.shared.to_vec(),
+                    label: motion_label(&v.trace),
+                });
+            }
+        }
+    })?;
+    Ok(out)
+}
+
+/// One mode's scores over the moments (see the module docs).
+#[derive(Clone, Debug, Serialize)]
+pub struct ModeScore {
+    pub mode: CommMode,
+    pub moments: usize,
+    pub brake_recall: f64,
+    pub false_brakes: f64,
+    pub pedal_error: f64,
+    pub caution: f64,
+}
+
+/// `laco bench collab`'s result.
+#[derive(Clone, Debug, Serialize)]
+pub struct CollabBench {
+    pub moments: usize,
+    /// Moments where the label brakes.
+    pub label_brakes: usize,
+    pub modes: Vec<ModeScore>,
+}
+
+/// The modes compared, in table order.
+pub const MODES: [CommMode; 6] = [CommMode::Noncollab, CommMode::Perception, CommMode::Language, CommMode::Visual, CommMode::NaiveKv, CommMode::Laco];
+
+/// The vehicle's decision at `m` in `mode`.
+fn decide(vla: &Arc<Vla>, rig: &RigSpec, mode: CommMode, opts: &CommOptions, m: &Moment) -> Result<Motion, ModelError> {
+    let inst = |o: &Observation| vla.vocab().encode(text::instruction(o.command));
+    if matches!(mode, CommMode::Noncollab | CommMode::Perception) {
+        let agent = CommAgent::ego_only(vla.clone(), rig.clone());
+        let mut obs = m.obs.clone();
+        if mode == CommMode::Perception {
+            obs.sensor.detections = crate::late_fusion::merge(&m.obs.sensor.detections, &m.shared, ActorRef::Cav(m.vehicle as u32), m.obs.pose.pos());
+        }
+        let mut tick = agent.prefill_frame(&features::frame(&obs, rig, &m.memory), &inst(&obs))?;
+        return agent.ego_decision(&mut tick);
+    }
+    let (j, so, sm) = &m.sender;
+    let tx = CommAgent::new(vla.clone(), rig.clone(), mode, opts.clone())?;
+    let mut tt = tx.prefill_frame(&features::frame(so, rig, sm), &inst(so))?;
+    let received = match tx.outgoing(&mut tt)? {
+        Some(Outgoing::Kv(c)) => Received::Kv(c),
+        Some(Outgoing::Visual(t)) => Received::Visual(t),
+        Some(Outgoing::Text(ids)) => Received::Text(ids),
+        None => return Err(ModelError::Input(format!("{mode} sends nothing"))),
+    };
+    let rx = CommAgent::new(vla.clone(), rig.clone(), mode, opts.clone())?;
+    let mut tick = rx.prefill_frame(&features::frame(&m.obs, rig, &m.memory), &inst(&m.obs))?;
+    rx.decide(&mut tick, &[(*j as u32, received)])
+}
+
+/// Scores every mode of [`MODES`] on `moments` (LACO's knobs and the other modes' options
+/// from `opts`).
+pub fn bench_collab(vla: &Arc<Vla>, moments: &[Moment], rig: &RigSpec, opts: &CommOptions) -> Result<CollabBench, ModelError> {
+    if moments.is_empty() {
+        return Err(ModelError::Input("no moment where only a collaborator sees a hazard".into()));
+    }
+    // (throttle − brake, brakes) per moment: the label's, then each mode's.
+    let pedals = |m: &Moment, motion: &Motion| {
+        let c = control_for(&m.obs, motion);
+        (c.throttle - c.brake, c.brake > BRAKING)
+    };
+    let labels: Vec<(f64, bool)> = moments.iter().map(|m| pedals(m, &m.label)).collect();
+    let mut per_mode = Vec::with_capacity(MODES.len());
+    for mode in MODES {
+        let got = moments.iter().map(|m| decide(vla, rig, mode, opts, m).map(|d| pedals(m, &d))).collect::<Result<Vec<_>, _>>()?;
+        per_mode.push(got);
+    }
+    let n = moments.len() as f64;
+    let label_brakes = labels.iter().filter(|l| l.1).count();
+    let alone = &per_mode[0];
+    let modes = MODES
+        .iter()
+        .zip(&per_mode)
+        .map(|(&mode, got)| {
+            let both = got.iter().zip(&labels);
+            let hits = both.clone().filter(|(g, l)| l.1 && g.1).count();
+            let false_hits = both.clone().filter(|(g, l)| !l.1 && g.1).count();
+            ModeScore {
+                mode,
+                moments: moments.len(),
+                brake_recall: hits as f64 / label_brakes.max(1) as f64,
+                false_brakes: false_hits as f64 / (moments.len() - label_brakes).max(1) as f64,
+                pedal_error: both.map(|(g, l)| (g.0 - l.0).abs()).sum::<f64>() / n,
+                caution: got.iter().zip(alone).map(|(g, a)| g.0 - a.0).sum::<f64>() / n,
+            }
+        })
+        .collect();
+    Ok(CollabBench { moments: moments.len(), label_brakes, modes })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn r00_has_moments_only_the_collaborator_sees() {
+        // Route r00 of the suite: a pedestrian behind a kiosk after a crossing, which the
+        // oncoming collaborator sees.
+        let map = Arc::new(Map::default_map().unwrap());
+        let suite = laco_sim::suite::Suite::load("full", &map).unwrap();
+        let entry = suite.routes.iter().find(|r| r.name == "r00").unwrap();
+        let ms = moments(map, entry, 0, &RigSpec::front()).unwrap();
+        assert!(!ms.is_empty(), "r00 hides its walker from the vehicle it threatens");
+        for m in &ms {
+            assert!(m.sender.0 != m.vehicle && m.sender.1.tick + 1 == m.obs.tick, "the collaborator's view of the previous tick");
+            assert!(!m.shared.is_empty());
+        }
+    }
+}
