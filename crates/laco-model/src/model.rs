@@ -617,7 +617,7 @@ impl Model {
                 return Err(ModelError::Input(format!("layer {l}: mask {:?}, expected [{b}, {t}, {keys}]", foreign.mask[l].dims())));
             }
             let mask = foreign.mask[l].unsqueeze(1)?;
-            x = self.block_forward_batch_with(block, &x, b, t, &rope, Some(&mask), f, exec)?;
+            x = self.block_forward_batch(block, &x, b, t, &rope, Some(&mask), f, exec)?;
         }
         let hidden = self.rms_norm(&x, &self.norm, exec)?;
         Ok(hidden.reshape((b, t, d))?)
@@ -650,7 +650,7 @@ impl Model {
         };
         let mut x = embeds.to_dtype(self.dtype)?.reshape((b * t, d))?;
         for block in &self.blocks {
-            x = self.block_forward_batch(block, &x, b, t, &rope, mask.as_ref(), exec)?;
+            x = self.block_forward_batch(block, &x, b, t, &rope, mask.as_ref(), None, exec)?;
         }
         let hidden = self.rms_norm(&x, &self.norm, exec)?;
         Ok(hidden.reshape((b, t, d))?)
@@ -934,25 +934,11 @@ struct BlockStep {
 }
 
 impl Model {
-    /// One layer over a flattened batch `x [B·T, d]` (see [`Model::forward_batch`]).
+    /// One layer over a flattened batch `x [B·T, d]` (see [`Model::forward_batch`]);
+    /// `mask` is `[T, S]` (every sample) or `[B, 1, T, S]` (per sample), `S` = T plus the
+    /// foreign tokens of `foreign` (`[B·kv_heads, F, hd]`).
     #[allow(clippy::too_many_arguments)]
     fn block_forward_batch(
-        &self,
-        blk: &Block,
-        x: &Tensor,
-        b: usize,
-        t: usize,
-        rope: &RopeTables,
-        mask: Option<&Tensor>,
-        exec: Exec,
-    ) -> Result<Tensor> {
-        self.block_forward_batch_with(blk, x, b, t, rope, mask, None, exec)
-    }
-
-    /// One block over a batch; `mask` is `[T, S]` (every sample) or `[B, 1, T, S]` (per
-    /// sample), `S` = T plus the foreign tokens of `foreign` (`[B·kv_heads, F, hd]`).
-    #[allow(clippy::too_many_arguments)]
-    fn block_forward_batch_with(
         &self,
         blk: &Block,
         x: &Tensor,

@@ -183,7 +183,8 @@ impl Vla {
         let dev = Device::Cpu;
         let c = self.config();
         let task = batch.task;
-        if let Some(s) = batch.samples.iter().find(|s| !task.accepts(s)) {
+        // (A driving-with-context sample without a context just drives.)
+        if let Some(s) = batch.samples.iter().find(|s| task != Task::DriveWithContext && !task.accepts(s)) {
             return Err(ModelError::Input(format!("a {task:?} batch holds a sample without what the task needs ({} context words, shared frame {}, collaborator {})", s.context.len(), s.shared_frame.is_some(), s.collab.is_some())));
         }
         for s in &batch.samples {
