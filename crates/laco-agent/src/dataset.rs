@@ -188,6 +188,7 @@ pub fn rollout(
         let obs: Vec<_> = (0..n).map(|i| world.observe(i, &cfg.rig)).collect();
         let mut shown: Vec<(usize, PlanTrace, &'static str, Option<(PlanTrace, PlanTrace)>)> = Vec::new();
         let shared_with: Vec<Vec<laco_sim::actors::ObjectState>> = (0..n)
+            .filter(|_| cfg.collab)
             .map(|i| previous.iter().enumerate().filter(|&(j, p)| j != i && p.is_some() && world.cavs[j].active()).flat_map(|(_, p)| p.iter().flat_map(|(o, _)| o.sensor.detections.iter().copied())).collect())
             .collect();
         for i in 0..n {

@@ -302,23 +302,21 @@ impl Vla {
         let b = fused.len();
         let dev = Device::Cpu;
         let mut per_layer = Vec::with_capacity(layers);
-        let mut masks = Vec::with_capacity(layers);
+        let mut masks: Vec<Tensor> = Vec::with_capacity(layers);
+        // Layers that receive the same tokens share one mask (a payload covers layers 0..L).
+        let mut last: Option<(Vec<usize>, Tensor)> = None;
         for l in 0..layers {
             let counts: Vec<usize> = fused.iter().map(|f| f.as_ref().map_or(0, |(p, _)| p.foreign.tokens_at(l))).collect();
             let f_max = counts.iter().copied().max().unwrap_or(0);
-            let mut mask = vec![0f32; b * t * (t + f_max)];
-            for (i, f) in fused.iter().enumerate() {
-                let band = f.as_ref().map_or(0..0, |(_, band)| band.clone());
-                for r in 0..t {
-                    for c in 0..t + f_max {
-                        let open = if c < t { c <= r && !band.contains(&c) } else { r == tails[i] && c - t < counts[i] };
-                        if !open {
-                            mask[(i * t + r) * (t + f_max) + c] = f32::NEG_INFINITY;
-                        }
-                    }
-                }
+            if let Some((c, m)) = &last
+                && *c == counts
+            {
+                masks.push(m.clone());
+            } else {
+                let m = self.payload_mask(fused, tails, t, &counts, f_max)?;
+                last = Some((counts.clone(), m.clone()));
+                masks.push(m);
             }
-            masks.push(Tensor::from_vec(mask, (b, t, t + f_max), &dev)?);
             if f_max == 0 {
                 per_layer.push(None);
                 continue;
@@ -342,6 +340,25 @@ impl Vla {
             per_layer.push(Some(crate::cache::LayerKv::new(k, v)?));
         }
         Ok(crate::model::BatchForeign { per_layer, mask: masks })
+    }
+
+    /// The additive mask `[B, T, T + f_max]` of one layer of a payload batch whose sample
+    /// i receives `counts[i]` foreign tokens (see [`Vla::batch_foreign`]).
+    fn payload_mask(&self, fused: &[Option<(TrainPayload, std::ops::Range<usize>)>], tails: &[usize], t: usize, counts: &[usize], f_max: usize) -> Result<Tensor> {
+        let b = fused.len();
+        let mut mask = vec![0f32; b * t * (t + f_max)];
+        for (i, f) in fused.iter().enumerate() {
+            let band = f.as_ref().map_or(0..0, |(_, band)| band.clone());
+            for r in 0..t {
+                for c in 0..t + f_max {
+                    let open = if c < t { c <= r && !band.contains(&c) } else { r == tails[i] && c - t < counts[i] };
+                    if !open {
+                        mask[(i * t + r) * (t + f_max) + c] = f32::NEG_INFINITY;
+                    }
+                }
+            }
+        }
+        Ok(Tensor::from_vec(mask, (b, t, t + f_max), &Device::Cpu)?)
     }
 }
 
