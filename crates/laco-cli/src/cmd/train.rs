@@ -115,8 +115,9 @@ pub struct TrainArgs {
     /// sensor expert's decision this many times as often as the others.
     #[arg(long, default_value_t = 4)]
     pub collab_repeat: usize,
-    /// Label ego-only driving with a sensor expert on the ego's own sensor instead of the
-    /// privileged expert (needs --collab-mix, whose rollouts record it).
+    /// Label ego-only driving with a sensor expert on the ego's own sensor, and driving with
+    /// a text context with the sensor expert given the shared detections, instead of the
+    /// privileged expert (needs --collab-mix, whose rollouts record both).
     #[arg(long)]
     pub sensor_labels: bool,
 }

@@ -132,9 +132,15 @@ impl Sample {
         }
     }
 
-    /// The ego-only label from the sensor expert on the ego's own sensor, where recorded.
-    fn relabelled(&self) -> Sample {
-        Sample { motion: self.alone_motion.unwrap_or(self.motion), ..self.clone() }
+    /// The observable label of `task` for `--sensor-labels`, where recorded: driving alone
+    /// takes the sensor expert on the ego's own sensor; driving with another vehicle's
+    /// description takes the sensor expert given what the vehicles see together.
+    fn relabelled(&self, task: Task) -> Sample {
+        let label = match task {
+            Task::DriveWithContext => self.shared_motion.or(self.alone_motion),
+            _ => self.alone_motion,
+        };
+        Sample { motion: label.unwrap_or(self.motion), ..self.clone() }
     }
 }
 
@@ -527,8 +533,10 @@ pub struct TrainConfig {
     #[serde(default = "one")]
     pub collab_repeat: usize,
     /// Label ego-only driving batches with the sensor expert on the ego's own sensor
-    /// ([`Sample::alone_motion`], where recorded) instead of the privileged expert: labels
-    /// that depend only on what the ego observes, like the collaboration tasks' labels.
+    /// ([`Sample::alone_motion`], where recorded) instead of the privileged expert, and
+    /// driving with a text context with the sensor expert given the shared detections
+    /// ([`Sample::shared_motion`]): labels that depend only on what the vehicles observe,
+    /// like the collaboration tasks' labels.
     #[serde(default)]
     pub sensor_labels: bool,
 }
@@ -634,8 +642,8 @@ impl Trainer {
             })
             .collect();
         let relabelled: Vec<Sample>;
-        let samples = if self.config.sensor_labels && task == Task::Drive {
-            relabelled = samples.iter().map(|s| s.relabelled()).collect();
+        let samples = if self.config.sensor_labels && matches!(task, Task::Drive | Task::DriveWithContext) {
+            relabelled = samples.iter().map(|s| s.relabelled(task)).collect();
             relabelled.iter().collect()
         } else {
             samples
