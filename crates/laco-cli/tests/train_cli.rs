@@ -49,6 +49,10 @@ fn a_tiny_model_trains_resumes_and_drives() {
     assert_eq!(rounds.len(), 1, "one DAgger round: {rounds:?}");
     assert_eq!(rounds[0][0], 100);
     assert!(rounds[0][1].as_u64().unwrap() > 50, "the model's own drives were recorded: {rounds:?}");
+    let time = &report["time"];
+    let steps_timed = |t: &serde_json::Value| t["steps"].as_array().expect("time.steps").iter().map(|x| x["steps"].as_u64().unwrap()).sum::<u64>();
+    assert_eq!(steps_timed(time), 150, "every step is timed under its task: {time}");
+    assert_eq!(time["dagger_s"].as_array().map(Vec::len), Some(1), "{time}");
 
     // Resume to 170 steps: the history continues.
     let mut args = vec!["train", "--out", o, "--steps", "170", "--resume", "--max-ticks", "200", "--traffic", "10", "--dagger-at", "100"];
@@ -59,6 +63,8 @@ fn a_tiny_model_trains_resumes_and_drives() {
     let h2 = history(&out);
     assert_eq!(h2.len(), 170);
     assert_eq!(&h2[..150], &h[..], "resuming keeps the history");
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("train.json")).unwrap()).unwrap();
+    assert_eq!((report["time"]["from_step"].as_u64(), steps_timed(&report["time"])), (Some(150), 20), "the resumed part is timed");
 
     // The trained folder loads and drives a route (badly: it trained for seconds).
     let model = out.join("model");

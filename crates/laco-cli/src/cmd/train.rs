@@ -136,6 +136,51 @@ struct TrainReport<'a> {
     /// (step, samples added) per DAgger round.
     dagger_rounds: Vec<(usize, usize)>,
     final_validation: Validation,
+    /// Where `train_s` went (this process's part of the run, from `time.from_step`).
+    time: TimeReport,
+}
+
+/// Where the training time goes: optimiser steps per task, DAgger rounds, validation
+/// and checkpoints (wall-clock seconds; `train_s` is their sum plus bookkeeping).
+#[derive(Serialize, Default)]
+struct TimeReport {
+    /// The step this process started at (0, or the step a `--resume` continued from).
+    from_step: usize,
+    steps: Vec<TaskTime>,
+    /// Seconds per DAgger round, in order.
+    dagger_s: Vec<f64>,
+    /// Validation, checkpoints and the loss plot.
+    validation_s: f64,
+}
+
+/// The optimiser steps of one task.
+#[derive(Serialize)]
+struct TaskTime {
+    task: Task,
+    steps: usize,
+    seconds: f64,
+    seconds_per_step: f64,
+    samples_per_s: f64,
+}
+
+impl TimeReport {
+    fn add_step(&mut self, task: Task, seconds: f64) {
+        match self.steps.iter_mut().find(|t| t.task == task) {
+            Some(t) => {
+                t.steps += 1;
+                t.seconds += seconds;
+            }
+            None => self.steps.push(TaskTime { task, steps: 1, seconds, seconds_per_step: 0.0, samples_per_s: 0.0 }),
+        }
+    }
+
+    /// Fills in the rates, once the run is over.
+    fn finish(&mut self, batch: usize) {
+        for t in &mut self.steps {
+            t.seconds_per_step = t.seconds / t.steps.max(1) as f64;
+            t.samples_per_s = (t.steps * batch) as f64 / t.seconds.max(1e-9);
+        }
+    }
 }
 
 /// Losses on held-out routes.
@@ -334,10 +379,12 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     let mut dagger_done = 0usize;
     let mut dagger_rounds: Vec<(usize, usize)> = Vec::new();
     let mut vals: Vec<Validation> = Vec::new();
+    let mut time = TimeReport { from_step: trainer.step, ..TimeReport::default() };
     let bar = Progress::new(trainer.config.steps as u64, "steps");
     while trainer.step < trainer.config.steps {
         if let Some(&at) = dagger_at.iter().filter(|&&a| a <= trainer.step).nth(dagger_done) {
             dagger_done += 1;
+            let t_dagger = Instant::now();
             let policy = std::sync::Arc::new(trainer.vla.clone());
             let dcfg = CollectConfig { seeds: vec![2000 + dagger_done as u64], noise_share: 0.0, ..cfg.clone() };
             let n_ep = routes.len() as u64;
@@ -348,8 +395,11 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
             eprintln!("DAgger round {dagger_done} (step {at}): {} samples from the model's own drives", more.len());
             dagger_rounds.push((trainer.step, more.len()));
             train.extend(more);
+            time.dagger_s.push(t_dagger.elapsed().as_secs_f64());
         }
+        let t_step = Instant::now();
         let rec = trainer.train_step_with(&train, &payloads)?;
+        time.add_step(rec.task, t_step.elapsed().as_secs_f64());
         bar.set(trainer.step as u64, trainer.config.steps as u64);
         if trainer.step % 10 == 0 {
             let recent = &trainer.history[trainer.history.len().saturating_sub(30)..];
@@ -362,14 +412,17 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         }
         let last = trainer.step == trainer.config.steps;
         if trainer.step % args.checkpoint_every.max(1) == 0 || last {
+            let t_val = Instant::now();
             let v = validate(&trainer.vla, &val, trainer.step, &payloads)?;
             tracing::info!(?v, "validation");
             vals.push(v);
             trainer.save_checkpoint(&ck)?;
             write_plot(&args.out, &trainer, &vals)?;
+            time.validation_s += t_val.elapsed().as_secs_f64();
         }
     }
     bar.finish();
+    time.finish(trainer.config.batch);
     let train_s = t1.elapsed().as_secs_f64();
     let model_dir = args.out.join("model");
     trainer.vla.save(&model_dir)?;
@@ -386,6 +439,7 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         parameters,
         dagger_rounds,
         final_validation,
+        time,
     };
     std::fs::write(args.out.join("train.json"), serde_json::to_string_pretty(&report)? + "\n")?;
     eprintln!(
@@ -397,6 +451,9 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         final_validation.drive_with_payload,
         model_dir.display()
     );
+    let t = &report.time;
+    let steps: Vec<String> = t.steps.iter().map(|x| format!("{:?} {} steps {:.2} s/step ({:.0} samples/s)", x.task, x.steps, x.seconds_per_step, x.samples_per_s)).collect();
+    eprintln!("time: {}; DAgger {:.0?} s; validation and checkpoints {:.0} s", steps.join(", "), t.dagger_s, t.validation_s);
     Ok(ExitCode::SUCCESS)
 }
 
