@@ -62,6 +62,8 @@ pub struct Moment {
     pub sender: (usize, Observation, EgoMemory),
     /// The collaborators' detections of the previous tick.
     pub shared: Vec<ObjectState>,
+    /// The hazard that makes the moment (the nearest one, where several do).
+    pub hazard: ActorRef,
     /// The privileged expert's decision.
     pub label: Motion,
 }
@@ -75,12 +77,14 @@ pub fn moments(map: Arc<Map>, entry: &RouteEntry, seed: u64, rig: &RigSpec) -> R
             let Some(c) = &v.collab else { continue };
             let Some((j, so, sm)) = c.sender else { continue };
             let ego = v.obs.pose.pos();
-            let hidden = c.hazards.iter().any(|&h| {
-                let seen_by_ego = v.obs.sensor.detections.iter().any(|d| d.id == h);
-                let shared = c.shared.iter().find(|d| d.id == h);
-                !seen_by_ego && h != ActorRef::Cav(v.vehicle as u32) && shared.is_some_and(|d| (d.pos() - ego).norm() <= HAZARD_RANGE_M)
-            });
-            if hidden {
+            let hidden = c
+                .hazards
+                .iter()
+                .filter(|&&h| h != ActorRef::Cav(v.vehicle as u32) && !v.obs.sensor.detections.iter().any(|d| d.id == h))
+                .filter_map(|&h| c.shared.iter().find(|d| d.id == h).map(|d| (h, (d.pos() - ego).norm())))
+                .filter(|&(_, dist)| dist <= HAZARD_RANGE_M)
+                .min_by(|a, b| a.1.total_cmp(&b.1));
+            if let Some((hazard, _)) = hidden {
                 out.push(Moment {
                     route: entry.name.clone(),
                     seed,
@@ -89,6 +93,7 @@ pub fn moments(map: Arc<Map>, entry: &RouteEntry, seed: u64, rig: &RigSpec) -> R
                     memory: v.memory.clone(),
                     sender: (j, so.clone(), sm.clone()),
                     shared: c.shared.to_vec(),
+                    hazard,
                     label: motion_label(&v.trace),
                 });
             }
@@ -114,21 +119,35 @@ pub struct CollabBench {
     pub moments: usize,
     /// Moments where the label brakes.
     pub label_brakes: usize,
+    /// Share of the moments where the hazard is among the object tokens the model reads:
+    /// after the late-fusion merge at the receiver (`perception`), and in the sender's own
+    /// frame (what a `visual`, naive-kv or LACO payload can carry of it as an object).
+    pub hazard_in_merged_tokens: f64,
+    pub hazard_in_sender_tokens: f64,
     pub modes: Vec<ModeScore>,
 }
 
 /// The modes compared, in table order.
 pub const MODES: [CommMode; 6] = [CommMode::Noncollab, CommMode::Perception, CommMode::Language, CommMode::Visual, CommMode::NaiveKv, CommMode::Laco];
 
+/// Whether `id` is among the road users `obs` gives object tokens to.
+fn in_object_tokens(obs: &Observation, id: ActorRef) -> bool {
+    features::road_users(obs).iter().take(features::OBJECT_TOKENS).any(|o| o.id == id)
+}
+
+/// The receiver's observation with its collaborators' detections merged in (late fusion).
+fn merged(m: &Moment) -> Observation {
+    let mut obs = m.obs.clone();
+    obs.sensor.detections = crate::late_fusion::merge(&m.obs.sensor.detections, &m.shared, ActorRef::Cav(m.vehicle as u32), m.obs.pose.pos());
+    obs
+}
+
 /// The vehicle's decision at `m` in `mode`.
 fn decide(vla: &Arc<Vla>, rig: &RigSpec, mode: CommMode, opts: &CommOptions, m: &Moment) -> Result<Motion, ModelError> {
     let inst = |o: &Observation| vla.vocab().encode(text::instruction(o.command));
     if matches!(mode, CommMode::Noncollab | CommMode::Perception) {
         let agent = CommAgent::ego_only(vla.clone(), rig.clone());
-        let mut obs = m.obs.clone();
-        if mode == CommMode::Perception {
-            obs.sensor.detections = crate::late_fusion::merge(&m.obs.sensor.detections, &m.shared, ActorRef::Cav(m.vehicle as u32), m.obs.pose.pos());
-        }
+        let obs = if mode == CommMode::Perception { merged(m) } else { m.obs.clone() };
         let mut tick = agent.prefill_frame(&features::frame(&obs, rig, &m.memory), &inst(&obs))?;
         return agent.ego_decision(&mut tick);
     }
@@ -183,7 +202,14 @@ pub fn bench_collab(vla: &Arc<Vla>, moments: &[Moment], rig: &RigSpec, opts: &Co
             }
         })
         .collect();
-    Ok(CollabBench { moments: moments.len(), label_brakes, modes })
+    let share = |f: &dyn Fn(&Moment) -> bool| moments.iter().filter(|m| f(m)).count() as f64 / n;
+    Ok(CollabBench {
+        moments: moments.len(),
+        label_brakes,
+        hazard_in_merged_tokens: share(&|m| in_object_tokens(&merged(m), m.hazard)),
+        hazard_in_sender_tokens: share(&|m| in_object_tokens(&m.sender.1, m.hazard)),
+        modes,
+    })
 }
 
 #[cfg(test)]
@@ -201,7 +227,8 @@ mod tests {
         assert!(!ms.is_empty(), "r00 hides its walker from the vehicle it threatens");
         for m in &ms {
             assert!(m.sender.0 != m.vehicle && m.sender.1.tick + 1 == m.obs.tick, "the collaborator's view of the previous tick");
-            assert!(!m.shared.is_empty());
+            assert!(m.shared.iter().any(|d| d.id == m.hazard), "the collaborators detected the hazard");
+            assert!(!m.obs.sensor.detections.iter().any(|d| d.id == m.hazard), "the vehicle itself did not");
         }
     }
 }

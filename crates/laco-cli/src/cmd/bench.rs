@@ -165,6 +165,12 @@ fn bench_collab(a: CollabBenchArgs) -> Result<ExitCode> {
             r.label_brakes,
             vla.fingerprint()?
         );
+        let _ = writeln!(
+            o,
+            "the hazard is in the model's object tokens at {:.1} % of them after the late-fusion merge, and in the sender's own object tokens at {:.1} %",
+            100.0 * r.hazard_in_merged_tokens,
+            100.0 * r.hazard_in_sender_tokens
+        );
         let _ = writeln!(o, "{:<11} {:>12} {:>12} {:>12} {:>18}", "mode", "brake recall", "false brakes", "pedal error", "caution vs alone");
         for m in &r.modes {
             let _ = writeln!(o, "{:<11} {:>12.3} {:>12.3} {:>12.3} {:>18.3}", m.mode.name(), m.brake_recall, m.false_brakes, m.pedal_error, m.caution);
