@@ -52,7 +52,7 @@ type ActAttention = (Vec<Vec<Vec<f32>>>, std::ops::Range<usize>, usize, Vec<usiz
 fn act_attention(vla: &Vla, obs: &Observation, rig: &RigSpec, fused: Option<&fusion::Fusion>) -> Result<ActAttention> {
     let mut mem = EgoMemory::default();
     mem.update(obs);
-    let frame = features::frame(obs, rig, &mem);
+    let frame = features::frame(features::Layout::of(vla), obs, rig, &mem);
     let inst = vla.vocab().encode(text::instruction(obs.command));
     let pre = vla.prefill_prefix(&frame, &inst)?;
     let (mut cache, prefix) = (pre.cache, pre.layout);

@@ -68,7 +68,7 @@ pub fn bench_model(vla: &Vla, scenes: &[Scene], rig: &RigSpec, iters: usize) -> 
     for k in 0..=iters {
         let s = &scenes[k % scenes.len()];
         let t0 = Instant::now();
-        let frame = features::frame(&s.obs, rig, &s.memory);
+        let frame = features::frame(features::Layout::of(vla), &s.obs, rig, &s.memory);
         let inst = vla.vocab().encode(text::instruction(s.obs.command));
         let t1 = Instant::now();
         let prompt = Prompt { frame: &frame, instruction: &inst, context: &[], visual: &[] };

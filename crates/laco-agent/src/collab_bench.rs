@@ -130,11 +130,6 @@ pub struct CollabBench {
 /// The modes compared, in table order.
 pub const MODES: [CommMode; 6] = [CommMode::Noncollab, CommMode::Perception, CommMode::Language, CommMode::Visual, CommMode::NaiveKv, CommMode::Laco];
 
-/// Whether `id` is among the road users `obs` gives object tokens to.
-fn in_object_tokens(obs: &Observation, id: ActorRef) -> bool {
-    features::road_users(obs).iter().take(features::OBJECT_TOKENS).any(|o| o.id == id)
-}
-
 /// The receiver's observation with its collaborators' detections merged in (late fusion).
 fn merged(m: &Moment) -> Observation {
     let mut obs = m.obs.clone();
@@ -148,12 +143,12 @@ fn decide(vla: &Arc<Vla>, rig: &RigSpec, mode: CommMode, opts: &CommOptions, m: 
     if matches!(mode, CommMode::Noncollab | CommMode::Perception) {
         let agent = CommAgent::ego_only(vla.clone(), rig.clone());
         let obs = if mode == CommMode::Perception { merged(m) } else { m.obs.clone() };
-        let mut tick = agent.prefill_frame(&features::frame(&obs, rig, &m.memory), &inst(&obs))?;
+        let mut tick = agent.prefill_frame(&features::frame(agent.layout(), &obs, rig, &m.memory), &inst(&obs))?;
         return agent.ego_decision(&mut tick);
     }
     let (j, so, sm) = &m.sender;
     let tx = CommAgent::new(vla.clone(), rig.clone(), mode, opts.clone())?;
-    let mut tt = tx.prefill_frame(&features::frame(so, rig, sm), &inst(so))?;
+    let mut tt = tx.prefill_frame(&features::frame(tx.layout(), so, rig, sm), &inst(so))?;
     let received = match tx.outgoing(&mut tt)? {
         Some(Outgoing::Kv(c)) => Received::Kv(c),
         Some(Outgoing::Visual(t)) => Received::Visual(t),
@@ -161,7 +156,7 @@ fn decide(vla: &Arc<Vla>, rig: &RigSpec, mode: CommMode, opts: &CommOptions, m: 
         None => return Err(ModelError::Input(format!("{mode} sends nothing"))),
     };
     let rx = CommAgent::new(vla.clone(), rig.clone(), mode, opts.clone())?;
-    let mut tick = rx.prefill_frame(&features::frame(&m.obs, rig, &m.memory), &inst(&m.obs))?;
+    let mut tick = rx.prefill_frame(&features::frame(rx.layout(), &m.obs, rig, &m.memory), &inst(&m.obs))?;
     rx.decide(&mut tick, &[(*j as u32, received)])
 }
 
@@ -203,11 +198,12 @@ pub fn bench_collab(vla: &Arc<Vla>, moments: &[Moment], rig: &RigSpec, opts: &Co
         })
         .collect();
     let share = |f: &dyn Fn(&Moment) -> bool| moments.iter().filter(|m| f(m)).count() as f64 / n;
+    let layout = features::Layout::of(vla);
     Ok(CollabBench {
         moments: moments.len(),
         label_brakes,
-        hazard_in_merged_tokens: share(&|m| in_object_tokens(&merged(m), m.hazard)),
-        hazard_in_sender_tokens: share(&|m| in_object_tokens(&m.sender.1, m.hazard)),
+        hazard_in_merged_tokens: share(&|m| layout.in_object_tokens(&merged(m), m.hazard)),
+        hazard_in_sender_tokens: share(&|m| layout.in_object_tokens(&m.sender.1, m.hazard)),
         modes,
     })
 }

@@ -29,7 +29,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::drive::{ModelDriver, control_for};
-use crate::features::{self, EgoMemory};
+use crate::features::{self, EgoMemory, Layout};
 use crate::text;
 
 /// How to collect.
@@ -52,11 +52,19 @@ pub struct CollectConfig {
     /// those detections (the label of what the vehicles observe together).
     #[serde(default)]
     pub collab: bool,
+    /// The feature layout of the samples' frames (the model's to be trained; records
+    /// written before layouts were named hold `laco-world-v3`).
+    #[serde(default = "layout_v3")]
+    pub layout: Layout,
+}
+
+fn layout_v3() -> Layout {
+    Layout::V3
 }
 
 impl Default for CollectConfig {
     fn default() -> Self {
-        Self { seeds: vec![1000], every: 2, noise_share: 0.25, rig: RigSpec::front(), vehicles: 2, density: Density::default(), max_ticks: 0, collab: false }
+        Self { seeds: vec![1000], every: 2, noise_share: 0.25, rig: RigSpec::front(), vehicles: 2, density: Density::default(), max_ticks: 0, collab: false, layout: Layout::TRAIN }
     }
 }
 
@@ -244,13 +252,12 @@ pub fn rollout(
 
 /// The ego's frame with `shared` detections merged into its object tokens (late fusion,
 /// [`crate::late_fusion::merge`]), when they change them.
-fn shared_frame(obs: &laco_sim::observation::Observation, shared: &[laco_sim::actors::ObjectState], rig: &RigSpec, memory: &EgoMemory) -> Option<laco_model::vla::Frame> {
+fn shared_frame(layout: Layout, obs: &laco_sim::observation::Observation, shared: &[laco_sim::actors::ObjectState], rig: &RigSpec, memory: &EgoMemory) -> Option<laco_model::vla::Frame> {
     let me = laco_sim::actors::ActorRef::Cav(obs.vehicle);
     let mut fused = obs.clone();
     fused.sensor.detections = crate::late_fusion::merge(&obs.sensor.detections, shared, me, obs.pose.pos());
-    let own: Vec<_> = features::road_users(obs).iter().take(features::OBJECT_TOKENS).map(|o| o.id).collect();
-    let merged: Vec<_> = features::road_users(&fused).iter().take(features::OBJECT_TOKENS).map(|o| o.id).collect();
-    (own != merged).then(|| features::frame(&fused, rig, memory))
+    let tokens = |o: &laco_sim::observation::Observation| -> Vec<_> { features::road_users(o).iter().take(layout.object_tokens).map(|o| o.id).collect() };
+    (tokens(obs) != tokens(&fused)).then(|| features::frame(layout, &fused, rig, memory))
 }
 
 /// One episode's samples, or why it could not be driven.
@@ -273,7 +280,7 @@ pub fn collect_episode(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &Colle
                 .map(|(o, d)| context_ids(vocab, o.vehicle as u32, d))
                 .unwrap_or_default();
             let mut sample = Sample {
-                frame: features::frame(v.obs, &cfg.rig, v.memory),
+                frame: features::frame(cfg.layout, v.obs, &cfg.rig, v.memory),
                 instruction: vocab.encode(text::instruction(v.obs.command)),
                 context,
                 description: vocab.encode(&descs[k]),
@@ -283,8 +290,8 @@ pub fn collect_episode(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &Colle
             if let Some(c) = &v.collab {
                 sample.shared_motion = Some(motion_label(&c.trace));
                 sample.alone_motion = Some(motion_label(&c.alone));
-                sample.shared_frame = shared_frame(v.obs, c.shared, &cfg.rig, v.memory);
-                sample.collab = c.sender.map(|(j, o, m)| CollabView { sender: j as u32, frame: features::frame(o, &cfg.rig, m), instruction: vocab.encode(text::instruction(o.command)) });
+                sample.shared_frame = shared_frame(cfg.layout, v.obs, c.shared, &cfg.rig, v.memory);
+                sample.collab = c.sender.map(|(j, o, m)| CollabView { sender: j as u32, frame: features::frame(cfg.layout, o, &cfg.rig, m), instruction: vocab.encode(text::instruction(o.command)) });
             }
             out.push(sample);
         }

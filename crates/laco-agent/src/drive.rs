@@ -20,18 +20,21 @@ use laco_sim::sensors::RigSpec;
 use crate::comm::CommAgent;
 use crate::features;
 
-/// Checks that `vla` was trained on this crate's features.
+/// Checks that `vla` was trained on one of this crate's feature layouts, with its widths.
 pub fn check_model(vla: &Vla) -> Result<(), String> {
     let c = vla.config();
-    if c.features != features::FEATURES || c.obs_dim != features::OBS_DIM || c.state_dim != features::STATE_DIM || c.route_dim != features::ROUTE_DIM {
+    let Some(layout) = features::Layout::named(&c.features) else {
+        let known: Vec<&str> = features::Layout::ALL.iter().map(|l| l.name).collect();
+        return Err(format!("the model was trained on features `{}`, this build computes {}", c.features, known.join(" or ")));
+    };
+    if c.obs_dim != layout.obs_dim() || c.state_dim != features::STATE_DIM || c.route_dim != features::ROUTE_DIM {
         return Err(format!(
-            "the model was trained on features `{}` ({}/{}/{} floats), this build computes `{}` ({}/{}/{})",
+            "the model's features `{}` have {}/{}/{} floats (observation/state/route), this build's {}/{}/{}",
             c.features,
             c.obs_dim,
             c.state_dim,
             c.route_dim,
-            features::FEATURES,
-            features::OBS_DIM,
+            layout.obs_dim(),
             features::STATE_DIM,
             features::ROUTE_DIM
         ));
@@ -67,7 +70,9 @@ pub fn pursuit_point(obs: &Observation, ahead: f64, shift: f64) -> Vec2 {
     }
     // Waypoint k lies (k + 1) * spacing ahead; before the first, extrapolate back.
     let first_back = if wps.len() > 1 { wps[0] * 2.0 - wps[1] } else { Vec2::zeros() };
-    let at = |k: isize| if k < 0 { first_back } else { wps[(k as usize).min(wps.len() - 1)] };
+    let at = |k: isize| {
+        if k < 0 { first_back } else { wps[(k as usize).min(wps.len() - 1)] }
+    };
     let u = ahead / sp - 1.0;
     let k = u.floor() as isize;
     let f = u - k as f64;

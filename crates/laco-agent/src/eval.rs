@@ -74,7 +74,7 @@ impl ClassRecall {
 
 /// The model's description of a scene.
 pub fn generate(vla: &Vla, scene: &Scene, rig: &laco_sim::sensors::RigSpec) -> Result<String, laco_model::ModelError> {
-    let frame = features::frame(&scene.obs, rig, &scene.memory);
+    let frame = features::frame(features::Layout::of(vla), &scene.obs, rig, &scene.memory);
     let inst = vla.vocab().encode(text::instruction(scene.obs.command));
     vla.describe(&Prompt { frame: &frame, instruction: &inst, context: &[], visual: &[] }, crate::comm::options::CommOptions::default().max_words)
 }

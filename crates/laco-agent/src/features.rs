@@ -14,7 +14,7 @@
 //! Positions are encoded as raw coordinates / 200 m plus Fourier features
 //! `cos, sin(2π x / λ), cos, sin(2π y / λ)` for λ = 4 … 512 m ([`WAVELENGTHS_M`]).
 //!
-//! # Observation tokens ([`OBS_DIM`] floats, one per [`RAYS_PER_TOKEN`] adjacent rays)
+//! # Observation tokens ([`Layout::obs_dim`] floats, one per [`RAYS_PER_TOKEN`] adjacent rays)
 //! | floats | feature |
 //! |---|---|
 //! | 0..34 | nearest hit point of the patch (or the centre ray's end when nothing is hit): raw (2) + Fourier (32) |
@@ -25,7 +25,7 @@
 //! | 74..130 | per ray: class one-hot (5), hit point − nearest hit point, world axes, / 10 m (2) |
 //! | 130..144 | 0 (the object tokens' own features) |
 //!
-//! # Object tokens (also [`OBS_DIM`] floats, [`OBJECT_TOKENS`] of them, after the patches)
+//! # Object tokens (also `obs_dim` floats, [`Layout::object_tokens`] of them, after the patches)
 //! The road users the ego's own sensor detected (hit by at least one ray, with what can be
 //! observed of them: position, velocity, class, heading, size, hazard lights; no intent),
 //! nearest first, as a VLM's detection queries would summarise them; padded with empty
@@ -44,14 +44,26 @@
 //! | 132 | hazard lights on |
 //! | 133..135 | heading, world frame: cos, sin |
 //! | 135..137 | length, width / 5 m |
-//! | 137 | distance from the ego / 50 m |
-//! | 138..144 | its rank, one-hot (0 nearest; set on empty tokens too) |
+//! | `laco-world-v3` only: 137 | distance from the ego / 50 m |
+//! | `laco-world-v3` only: 138..144 | its rank, one-hot (0 nearest; set on empty tokens too) |
+//!
+//! # Layouts
+//! A model records the layout it was trained on (`features` in its config) and is fed that
+//! one ([`Layout::of`]):
+//! * `laco-world-v3`: 6 object tokens, each with its distance from the observer and its
+//!   rank; 144 floats per observation token (the shipped model's).
+//! * `laco-world-v4`: 12 object tokens, world frame only (no field measured from the
+//!   observer: a collaborator's object token means exactly what the receiver's own would);
+//!   137 floats. Twelve because after the late-fusion merge the receiver's list holds 9
+//!   road users at the median and 12 at the 90th percentile, and the six nearest leave the
+//!   hidden hazard out at a third of the moments where only a collaborator sees it
+//!   (`laco bench collab`'s `hazard_in_merged_tokens`).
 //!
 //! Floats 0..74 mean the same in both kinds of token (what is at a point: its position,
 //! motion and class), so a patch whose nearest hit is a road user resembles that road
 //! user's object token; what only one kind has lies in slots the other leaves at 0
 //! (patches: 74..130, objects: 130..144), so that the model's linear input projection can
-//! tell "the object of rank k" from "a patch whose second ray hit a vehicle".
+//! tell an object from "a patch whose second ray hit a vehicle".
 //!
 //! # State token ([`STATE_DIM`])
 //! ego position raw + Fourier (34), cos/sin yaw (2), speed / 10, steer, traffic light seen
@@ -70,24 +82,77 @@ use laco_sim::map::LightState;
 use laco_sim::observation::{Command, Observation, WAYPOINT_SPACING_M};
 use laco_sim::sensors::{HitClass, RigSpec};
 
-/// Name of this feature layout (recorded in the model's config).
-pub const FEATURES: &str = "laco-world-v3";
 pub const RAYS_PER_TOKEN: usize = 8;
-/// Object tokens per frame (the nearest detected road users).
-pub const OBJECT_TOKENS: usize = 6;
 pub const WAVELENGTHS_M: [f64; 8] = [4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0];
 const FOURIER: usize = 4 * WAVELENGTHS_M.len();
 const POS: usize = 2 + FOURIER;
-/// Floats of a patch's own features; an observation token has [`OBJECT_FEATURES`] more.
+/// Floats of a patch's own features; an observation token has the object tokens' own ones
+/// after them.
 const PATCH_DIM: usize = POS + FOURIER + 5 + 2 + 1 + RAYS_PER_TOKEN * 7;
-/// Floats only object tokens use: object flag, speed, hazard lights, heading (2), size (2),
-/// distance, rank one-hot.
-const OBJECT_FEATURES: usize = OBJECT_OWN + OBJECT_TOKENS;
-/// Of those, the ones before the rank one-hot.
-const OBJECT_OWN: usize = 8;
-pub const OBS_DIM: usize = PATCH_DIM + OBJECT_FEATURES;
+/// Floats only object tokens use, in every layout: object flag, speed, hazard lights,
+/// heading (2), size (2).
+const OBJECT_OWN: usize = 7;
 pub const STATE_DIM: usize = POS + 2 + 2 + 5 + 4 + 4 + 1;
 pub const ROUTE_DIM: usize = POS + 2 + 1;
+
+/// A feature layout: how many object tokens a frame has and what they carry (module docs).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Layout {
+    /// Recorded in a model's config as `features`.
+    pub name: &'static str,
+    /// Object tokens per frame (the nearest detected road users).
+    pub object_tokens: usize,
+    /// Whether an object token also carries its distance from the observer and its rank.
+    pub observer_fields: bool,
+}
+
+impl Layout {
+    pub const V3: Layout = Layout { name: "laco-world-v3", object_tokens: 6, observer_fields: true };
+    pub const V4: Layout = Layout { name: "laco-world-v4", object_tokens: 12, observer_fields: false };
+    pub const ALL: [Layout; 2] = [Layout::V3, Layout::V4];
+    /// The layout `laco train` gives a new model.
+    pub const TRAIN: Layout = Layout::V4;
+
+    /// The layout called `name`.
+    pub fn named(name: &str) -> Option<Layout> {
+        Layout::ALL.into_iter().find(|l| l.name == name)
+    }
+
+    /// The layout `vla` was trained on. A model whose `features` names no layout this build
+    /// knows is refused at load ([`crate::drive::check_model`]); for one that was not
+    /// checked, the layout of its observation width, else [`Layout::TRAIN`] (its frames are
+    /// then refused with the widths that differ).
+    pub fn of(vla: &laco_model::vla::Vla) -> Layout {
+        let c = vla.config();
+        Layout::named(&c.features).or_else(|| Layout::ALL.into_iter().find(|l| l.obs_dim() == c.obs_dim)).unwrap_or(Layout::TRAIN)
+    }
+
+    /// Floats per observation token.
+    pub const fn obs_dim(self) -> usize {
+        PATCH_DIM + OBJECT_OWN + if self.observer_fields { 1 + self.object_tokens } else { 0 }
+    }
+
+    /// Whether `id` is among the road users of `obs` that get an object token.
+    pub fn in_object_tokens(self, obs: &Observation, id: laco_sim::actors::ActorRef) -> bool {
+        road_users(obs).iter().take(self.object_tokens).any(|o| o.id == id)
+    }
+}
+
+impl serde::Serialize for Layout {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(self.name)
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for Layout {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Layout, D::Error> {
+        let name = String::deserialize(d)?;
+        Layout::named(&name).ok_or_else(|| {
+            let known: Vec<&str> = Layout::ALL.iter().map(|l| l.name).collect();
+            serde::de::Error::custom(format!("unknown feature layout `{name}` (this build knows {})", known.join(", ")))
+        })
+    }
+}
 
 /// Raw / 200 m and Fourier features of a world point.
 fn push_pos(out: &mut Vec<f32>, p: Vec2) {
@@ -183,7 +248,7 @@ pub fn road_users(obs: &Observation) -> Vec<&ObjectState> {
 }
 
 /// One object token (see the module docs); `None`: an empty one.
-fn push_object(out: &mut Vec<f32>, rank: usize, o: Option<&ObjectState>, ego: Vec2) {
+fn push_object(out: &mut Vec<f32>, layout: Layout, rank: usize, o: Option<&ObjectState>, ego: Vec2) {
     let before = out.len();
     match o {
         Some(o) => {
@@ -200,7 +265,9 @@ fn push_object(out: &mut Vec<f32>, rank: usize, o: Option<&ObjectState>, ego: Ve
             out.push(if o.hazard_lights { 1.0 } else { 0.0 });
             out.extend_from_slice(&[o.pose.yaw.cos() as f32, o.pose.yaw.sin() as f32]);
             out.extend_from_slice(&[(o.size[0] / 5.0) as f32, (o.size[1] / 5.0) as f32]);
-            out.push(((p - ego).norm() / 50.0) as f32);
+            if layout.observer_fields {
+                out.push(((p - ego).norm() / 50.0) as f32);
+            }
         }
         None => {
             out.resize(before + POS + FOURIER, 0.0);
@@ -209,11 +276,11 @@ fn push_object(out: &mut Vec<f32>, rank: usize, o: Option<&ObjectState>, ego: Ve
             out.push(1.0);
         }
     }
-    out.resize(before + PATCH_DIM + OBJECT_OWN, 0.0);
-    let mut one_hot = [0.0f32; OBJECT_TOKENS];
-    one_hot[rank] = 1.0;
-    out.extend_from_slice(&one_hot);
-    out.resize(before + OBS_DIM, 0.0);
+    if layout.observer_fields {
+        out.resize(before + PATCH_DIM + OBJECT_OWN + 1, 0.0);
+        out.extend((0..layout.object_tokens).map(|k| if k == rank { 1.0 } else { 0.0 }));
+    }
+    out.resize(before + layout.obs_dim(), 0.0);
 }
 
 /// The route waypoints of `obs` in the world frame.
@@ -221,12 +288,13 @@ pub fn route_world(obs: &Observation) -> Vec<Vec2> {
     obs.waypoints.iter().map(|w| obs.pose.to_world(Vec2::new(w[0], w[1]))).collect()
 }
 
-/// The model's input frame for `obs` (taken with `rig`) and the ego's memory.
-pub fn frame(obs: &Observation, rig: &RigSpec, mem: &EgoMemory) -> Frame {
+/// The model's input frame for `obs` (taken with `rig`) and the ego's memory, in `layout`.
+pub fn frame(layout: Layout, obs: &Observation, rig: &RigSpec, mem: &EgoMemory) -> Frame {
+    let obs_dim = layout.obs_dim();
     let pose = obs.pose;
     let origin = pose.pos() + pose.forward() * rig.mount_forward_m;
     let rays = &obs.sensor.rays;
-    let mut obs_f = Vec::with_capacity(rays.len().div_ceil(RAYS_PER_TOKEN) * OBS_DIM);
+    let mut obs_f = Vec::with_capacity((rays.len().div_ceil(RAYS_PER_TOKEN) + layout.object_tokens) * obs_dim);
     let mut n_obs = 0;
     let mut start = 0;
     for cam in &rig.cameras {
@@ -262,13 +330,13 @@ pub fn frame(obs: &Observation, rig: &RigSpec, mem: &EgoMemory) -> Frame {
                 obs_f.extend_from_slice(&ray);
             }
             debug_assert_eq!(obs_f.len() - before, PATCH_DIM);
-            obs_f.resize(before + OBS_DIM, 0.0);
+            obs_f.resize(before + obs_dim, 0.0);
             n_obs += 1;
         }
     }
     let users = road_users(obs);
-    for k in 0..OBJECT_TOKENS {
-        push_object(&mut obs_f, k, users.get(k).copied(), pose.pos());
+    for k in 0..layout.object_tokens {
+        push_object(&mut obs_f, layout, k, users.get(k).copied(), pose.pos());
         n_obs += 1;
     }
 
@@ -395,17 +463,31 @@ mod tests {
         let vel = Vec2::new(1.5, -0.5);
         let a = Pose2::new(0.0, 30.0, 0.0);
         let b = Pose2::new(20.0, 10.0, std::f64::consts::FRAC_PI_2);
-        let fa = frame(&obs_with(a, rays_seeing(a, walker, vel)), &rig(RAYS_PER_TOKEN), &EgoMemory::default());
-        let fb = frame(&obs_with(b, rays_seeing(b, walker, vel)), &rig(RAYS_PER_TOKEN), &EgoMemory::default());
-        assert_eq!((fa.n_obs, fb.n_obs), (1 + OBJECT_TOKENS, 1 + OBJECT_TOKENS));
-        assert_eq!(fa.obs.len(), fa.n_obs * OBS_DIM);
-        let object = 0..74;
-        let err = object.clone().map(|i| (fa.obs[i] - fb.obs[i]).abs()).fold(0.0f32, f32::max);
-        assert!(err < 1e-4, "object features differ by {err}");
-        assert_eq!(fa.obs[66 + 3], 1.0, "pedestrian one-hot");
-        // (In the ego frames the walker is 20 m straight ahead of A but 20 m ahead of B
-        // moving the other way across: an ego-relative token would differ.) The ego states do.
-        assert!((fa.state[0] - fb.state[0]).abs() > 0.05, "the ego states are different");
+        for layout in Layout::ALL {
+            let fa = frame(layout, &obs_with(a, rays_seeing(a, walker, vel)), &rig(RAYS_PER_TOKEN), &EgoMemory::default());
+            let fb = frame(layout, &obs_with(b, rays_seeing(b, walker, vel)), &rig(RAYS_PER_TOKEN), &EgoMemory::default());
+            assert_eq!((fa.n_obs, fb.n_obs), (1 + layout.object_tokens, 1 + layout.object_tokens));
+            assert_eq!(fa.obs.len(), fa.n_obs * layout.obs_dim());
+            let object = 0..74;
+            let err = object.clone().map(|i| (fa.obs[i] - fb.obs[i]).abs()).fold(0.0f32, f32::max);
+            assert!(err < 1e-4, "object features differ by {err}");
+            assert_eq!(fa.obs[66 + 3], 1.0, "pedestrian one-hot");
+            // (In the ego frames the walker is 20 m straight ahead of A but 20 m ahead of B
+            // moving the other way across: an ego-relative token would differ.) The ego states do.
+            assert!((fa.state[0] - fb.state[0]).abs() > 0.05, "the ego states are different");
+        }
+    }
+
+    #[test]
+    fn layouts_are_named_sized_and_read_back() {
+        assert_eq!((Layout::V3.obs_dim(), Layout::V4.obs_dim()), (144, 137), "v3 is the shipped model's width");
+        for l in Layout::ALL {
+            assert_eq!(Layout::named(l.name), Some(l));
+            let json = serde_json::to_string(&l).unwrap();
+            assert_eq!(serde_json::from_str::<Layout>(&json).unwrap(), l);
+        }
+        let err = serde_json::from_str::<Layout>("\"laco-world-v9\"").unwrap_err().to_string();
+        assert!(err.contains("laco-world-v9") && err.contains("laco-world-v4"), "{err}");
     }
 
     fn detected(class: laco_sim::actors::ActorClass, at: Vec2, vel: Vec2, n: u32) -> ObjectState {
@@ -430,30 +512,38 @@ mod tests {
         let mut far_car = detected(ActorClass::Vehicle, Vec2::new(60.0, 30.0), Vec2::new(-8.0, 0.0), 1);
         far_car.hazard_lights = true;
         let wall = detected(ActorClass::Static, Vec2::new(5.0, 30.0), Vec2::zeros(), 2);
-        let tokens = |pose: Pose2| {
-            let mut o = obs_with(pose, Vec::new());
-            o.sensor.detections = vec![far_car.clone(), wall.clone(), walker.clone()];
-            let f = frame(&o, &rig(0), &EgoMemory::default());
-            assert_eq!(f.n_obs, OBJECT_TOKENS);
-            f.obs
-        };
-        // Seen from the west driving east and from the south driving north.
-        let (a, b) = (tokens(Pose2::new(0.0, 30.0, 0.0)), tokens(Pose2::new(20.0, 10.0, std::f64::consts::FRAC_PI_2)));
-        let (wa, ca) = (&a[..OBS_DIM], &a[OBS_DIM..2 * OBS_DIM]);
-        assert_eq!(wa[66 + 3], 1.0, "the nearer road user first: the walker (statics are no road users)");
-        assert_eq!((ca[66 + 2], ca[132]), (1.0, 1.0), "then the vehicle, hazard lights on");
-        assert!((wa[0] - 0.1).abs() < 1e-6 && (wa[1] - 0.15).abs() < 1e-6, "world position / 200 m");
-        assert!((wa[131] - 0.158_113_9).abs() < 1e-5, "speed / 10");
-        assert_eq!((wa[130], wa[138]), (1.0, 1.0), "object flag, rank 0");
-        assert!(wa[74..130].iter().all(|x| *x == 0.0), "no per-ray features");
-        // Everything but the distance from the ego is the same from both viewpoints.
-        for (k, (x, y)) in a.iter().zip(&b).enumerate() {
-            if k % OBS_DIM != 137 {
-                assert!((x - y).abs() < 1e-5, "float {k} differs: {x} vs {y}");
+        for layout in Layout::ALL {
+            let d = layout.obs_dim();
+            let tokens = |pose: Pose2| {
+                let mut o = obs_with(pose, Vec::new());
+                o.sensor.detections = vec![far_car.clone(), wall.clone(), walker.clone()];
+                let f = frame(layout, &o, &rig(0), &EgoMemory::default());
+                assert_eq!(f.n_obs, layout.object_tokens);
+                f.obs
+            };
+            // Seen from the west driving east and from the south driving north.
+            let (a, b) = (tokens(Pose2::new(0.0, 30.0, 0.0)), tokens(Pose2::new(20.0, 10.0, std::f64::consts::FRAC_PI_2)));
+            let (wa, ca) = (&a[..d], &a[d..2 * d]);
+            assert_eq!(wa[66 + 3], 1.0, "the nearer road user first: the walker (statics are no road users)");
+            assert_eq!((ca[66 + 2], ca[132]), (1.0, 1.0), "then the vehicle, hazard lights on");
+            assert!((wa[0] - 0.1).abs() < 1e-6 && (wa[1] - 0.15).abs() < 1e-6, "world position / 200 m");
+            assert!((wa[131] - 0.158_113_9).abs() < 1e-5, "speed / 10");
+            assert_eq!(wa[130], 1.0, "object flag");
+            assert!(wa[74..130].iter().all(|x| *x == 0.0), "no per-ray features");
+            if layout.observer_fields {
+                assert_eq!(wa[138], 1.0, "rank 0");
+                assert!((wa[137] - 0.4).abs() < 1e-6, "20 m from the ego / 50 m");
             }
+            // Everything but the distance from the ego is the same from both viewpoints; in
+            // v4, everything.
+            for (k, (x, y)) in a.iter().zip(&b).enumerate() {
+                if !(layout.observer_fields && k % d == 137) {
+                    assert!((x - y).abs() < 1e-5, "{}: float {k} differs: {x} vs {y}", layout.name);
+                }
+            }
+            assert_eq!(&a[2 * d..], &b[2 * d..], "empty tokens");
+            assert_eq!(a[2 * d + 66], 1.0);
         }
-        assert_eq!(&a[2 * OBS_DIM..], &b[2 * OBS_DIM..], "empty tokens");
-        assert_eq!(a[2 * OBS_DIM + 66], 1.0);
     }
 
     #[test]
@@ -467,17 +557,23 @@ mod tests {
             o.time_s = 0.1 * k as f64;
             mem.update(&o);
         }
-        let f = frame(&o, &rig(0), &mem);
+        for layout in Layout::ALL {
+            let d = layout.obs_dim();
+            let f = frame(layout, &o, &rig(0), &mem);
+            assert_eq!(f.n_obs, layout.object_tokens, "no patches; the object tokens, all empty");
+            for k in 0..layout.object_tokens {
+                let t = &f.obs[k * d..(k + 1) * d];
+                assert_eq!((t[66], t[130]), (1.0, 1.0), "an empty object token: class none, object flag");
+                if layout.observer_fields {
+                    assert_eq!(t[138 + k], 1.0, "its rank");
+                }
+                assert_eq!(t.iter().filter(|x| **x != 0.0).count(), 2 + usize::from(layout.observer_fields));
+            }
+        }
+        let f = frame(Layout::V4, &o, &rig(0), &mem);
         assert_eq!(f.state.len(), STATE_DIM);
         assert_eq!(f.n_route, 10);
         assert_eq!(f.route.len(), 10 * ROUTE_DIM);
-        assert_eq!(f.n_obs, OBJECT_TOKENS, "no patches; the object tokens, all empty");
-        for k in 0..OBJECT_TOKENS {
-            let t = &f.obs[k * OBS_DIM..(k + 1) * OBS_DIM];
-            assert_eq!((t[66], t[130]), (1.0, 1.0), "an empty object token: class none, object flag");
-            assert_eq!(t[138 + k], 1.0, "its rank");
-            assert_eq!(t.iter().filter(|x| **x != 0.0).count(), 3);
-        }
         // Stop sign seen, served after standing 1.1 s within 4 m of it.
         let base = POS + 2 + 2 + 5;
         assert_eq!(&f.state[base..base + 3], &[1.0, 0.05, 1.0]);

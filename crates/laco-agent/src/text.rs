@@ -21,7 +21,7 @@ use laco_sim::observation::{Command, Observation};
 use crate::features::{EgoMemory, road_users, route_world};
 
 /// At most this many objects are described (the nearest ones).
-pub const MAX_OBJECTS: usize = crate::features::OBJECT_TOKENS;
+pub const MAX_OBJECTS: usize = 6;
 /// Coordinates and distances are rounded to this many metres.
 const GRID_M: f64 = 2.0;
 /// The coordinate range the vocabulary covers, m.

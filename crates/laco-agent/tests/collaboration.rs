@@ -144,8 +144,9 @@ fn late_fusion_puts_the_hidden_hazard_into_the_models_object_tokens() {
         })
         .iter()
         .position(|o| o.id == id);
-        assert!(features::road_users(&a).iter().take(features::OBJECT_TOKENS).all(|o| o.id != id), "tick {}: V0 does not see the hazard itself", a.tick);
-        assert!(rank.is_some_and(|r| r < features::OBJECT_TOKENS), "tick {}: the hazard is in V0's object tokens after the merge ({rank:?})", a.tick);
+        let layout = features::Layout::of(&vla);
+        assert!(!layout.in_object_tokens(&a, id), "tick {}: V0 does not see the hazard itself", a.tick);
+        assert!(rank.is_some_and(|r| r < layout.object_tokens), "tick {}: the hazard is in V0's object tokens after the merge ({rank:?})", a.tick);
         assert!(m_alone != m_fused, "tick {}: the merged tokens reach the decision", a.tick);
         alone.push(push(&a, &m_alone));
         fused.push(push(&a, &m_fused));

@@ -118,7 +118,7 @@ fn fusion_reaches_only_the_layers_below_l_comm_and_leaves_the_ego_cache_alone() 
     assert_eq!(two.query_pos, q + p.len() as u32 + 5);
 
     // A decision with the fused payload: layers ≥ L_comm attend to the ego's keys only.
-    let pre = ego.vla().prefill_prefix(&laco_agent::features::frame(&a, &RigSpec::front(), &Default::default()), &[]).unwrap();
+    let pre = ego.vla().prefill_prefix(&laco_agent::features::frame(ego.layout(), &a, &RigSpec::front(), &Default::default()), &[]).unwrap();
     let (prefix, layout) = (pre.cache, pre.layout);
     let before: Vec<(Vec<u32>, Vec<u32>)> = prefix.layers().iter().map(|l| (bits(&l.k), bits(&l.v))).collect();
     let mut cache = prefix.clone();
@@ -154,7 +154,7 @@ fn decisions_reuse_the_prefix_and_match_a_full_prefill() {
         let mut ego = agent(mode, CommOptions::default());
         let mut tick = ego.prefill(&a).unwrap();
         // The split prompt (prefix, then <act>) decides as one full prefill does.
-        let frame = laco_agent::features::frame(&a, &RigSpec::front(), &{
+        let frame = laco_agent::features::frame(ego.layout(), &a, &RigSpec::front(), &{
             let mut m = laco_agent::features::EgoMemory::default();
             m.update(&a);
             m
@@ -394,7 +394,7 @@ fn latent_steps_continue_the_ego_act_step_from_its_hidden_state() {
     let vla = s.vla();
     let mut mem = laco_agent::features::EgoMemory::default();
     mem.update(&b);
-    let frame = laco_agent::features::frame(&b, &RigSpec::front(), &mem);
+    let frame = laco_agent::features::frame(s.layout(), &b, &RigSpec::front(), &mem);
     let inst = vla.vocab().encode(laco_agent::text::instruction(b.command));
     let prompt = laco_model::vla::Prompt { frame: &frame, instruction: &inst, context: &[], visual: &[] };
     let mut cache = vla.lm.new_cache();
@@ -420,7 +420,7 @@ fn training_fuses_a_payload_as_run_time_does() {
     let view = |o: &Observation| {
         let mut m = EgoMemory::default();
         m.update(o);
-        (features::frame(o, &RigSpec::front(), &m), model.vocab().encode(laco_agent::text::instruction(o.command)))
+        (features::frame(features::Layout::of(&model), o, &RigSpec::front(), &m), model.vocab().encode(laco_agent::text::instruction(o.command)))
     };
     let ((fa, ia), (fb, ib)) = (view(&a), view(&b));
     // Each vehicle receives the other's payload; both in one batch (unequal lengths pad).

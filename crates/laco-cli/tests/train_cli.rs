@@ -37,6 +37,8 @@ fn a_tiny_model_trains_resumes_and_drives() {
     for f in ["model/config.json", "model/model.safetensors", "loss.png", "train.json", "checkpoint/trainer.json"] {
         assert!(out.join(f).is_file(), "{f} missing");
     }
+    let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("model/config.json")).unwrap()).unwrap();
+    assert_eq!((config["laco_vla"]["features"].as_str(), config["laco_vla"]["obs_dim"].as_u64()), (Some("laco-world-v4"), Some(137)), "a new model reads the v4 layout: {}", config["laco_vla"]);
     let h = history(&out);
     assert_eq!(h.len(), 150);
     let (first, last) = (mean_loss(&h, "describe", true, 8), mean_loss(&h, "describe", false, 8));
@@ -89,6 +91,7 @@ fn bad_training_arguments_are_named() {
         (vec!["train", "--out", o, "--mix", "1,-1,1"], "--mix"),
         (vec!["train", "--out", o, "--mix", "0,0,0"], "--mix"),
         (vec!["train", "--out", o, "--mix", "a,b,c"], "--mix"),
+        (vec!["train", "--out", o, "--features", "laco-world-v9"], "laco-world-v9"),
         (vec!["train", "--out", o, "--resume", "--routes", "1", "--seeds", "1", "--max-ticks", "20", "--suite-routes", "false"], "no checkpoint"),
     ] {
         let r = laco(&args);
@@ -96,4 +99,18 @@ fn bad_training_arguments_are_named() {
         let err = String::from_utf8_lossy(&r.stderr);
         assert!(err.contains(needle) && !err.contains("panicked"), "{err}");
     }
+}
+
+#[test]
+fn fine_tuning_keeps_the_models_feature_layout() {
+    // The shipped model reads the v3 layout (6 object tokens); fine-tuning it collects its
+    // samples in that layout, whatever a new model would get.
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("ft");
+    let weights = concat!(env!("CARGO_MANIFEST_DIR"), "/../laco-model/weights");
+    let args = ["train", "--out", out.to_str().unwrap(), "--init", weights, "--steps", "3", "--no-dagger", "--max-ticks", "40", "--traffic", "5", "--routes", "2", "--overtake-routes", "0", "--suite-routes", "false", "--seeds", "1", "--batch", "4"];
+    let r = laco(&args);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("model/config.json")).unwrap()).unwrap();
+    assert_eq!((config["laco_vla"]["features"].as_str(), config["laco_vla"]["obs_dim"].as_u64()), (Some("laco-world-v3"), Some(144)), "{}", config["laco_vla"]);
 }

@@ -94,6 +94,7 @@ pub struct CommAgent {
     realign: Option<ild::Realignment>,
     shape: ModelShape,
     l_comm: usize,
+    layout: features::Layout,
     memory: EgoMemory,
 }
 
@@ -111,7 +112,8 @@ impl CommAgent {
         };
         let shape = ModelShape::of(&vla);
         let l_comm = opts.sskd_depth.layers_of(shape.layers);
-        Ok(CommAgent { vla, rig, mode, opts, realign, shape, l_comm, memory: EgoMemory::default() })
+        let layout = features::Layout::of(&vla);
+        Ok(CommAgent { vla, rig, mode, opts, realign, shape, l_comm, layout, memory: EgoMemory::default() })
     }
 
     /// An ego-only (`noncollab`) agent: nothing to set up, so nothing can fail.
@@ -119,7 +121,8 @@ impl CommAgent {
         let shape = ModelShape::of(&vla);
         let opts = CommOptions::default();
         let l_comm = opts.sskd_depth.layers_of(shape.layers);
-        CommAgent { vla, rig, mode: CommMode::Noncollab, opts, realign: None, shape, l_comm, memory: EgoMemory::default() }
+        let layout = features::Layout::of(&vla);
+        CommAgent { vla, rig, mode: CommMode::Noncollab, opts, realign: None, shape, l_comm, layout, memory: EgoMemory::default() }
     }
 
     pub fn mode(&self) -> CommMode {
@@ -143,10 +146,15 @@ impl CommAgent {
         &self.vla
     }
 
+    /// The feature layout the model reads.
+    pub fn layout(&self) -> features::Layout {
+        self.layout
+    }
+
     /// Step 1: the ego prefix of `obs` (updates the ego's memory; call once per tick).
     pub fn prefill(&mut self, obs: &Observation) -> Result<Tick> {
         self.memory.update(obs);
-        let frame = features::frame(obs, &self.rig, &self.memory);
+        let frame = features::frame(self.layout, obs, &self.rig, &self.memory);
         let inst = self.vla.vocab().encode(text::instruction(obs.command));
         let p = self.vla.prefill_prefix(&frame, &inst)?;
         Ok(Tick { frame, prefix_cache: p.cache, prefix: p.layout, obs_tokens: p.obs_tokens, ego: None })

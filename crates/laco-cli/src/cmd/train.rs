@@ -101,6 +101,11 @@ pub struct TrainArgs {
     /// fine-tuning. Its features and backbone are kept (--hidden etc. are ignored).
     #[arg(long, value_name = "DIR", conflicts_with = "resume")]
     pub init: Option<PathBuf>,
+    /// Feature layout of a new model (`laco-world-v4`: 12 object tokens, world frame only;
+    /// `laco-world-v3`: the shipped model's 6, with distance and rank). A resumed or
+    /// fine-tuned model keeps its own.
+    #[arg(long, value_name = "NAME", default_value = features::Layout::TRAIN.name, value_parser = parse_layout)]
+    pub features: features::Layout,
     /// Relative frequency, beside --mix, of the collaboration tasks: late fusion (the
     /// collaborators' detections in the ego's object tokens) and a collaborator's LACO
     /// payload of the previous tick, made by the model being trained; both labelled by a
@@ -296,6 +301,44 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     if routes.is_empty() {
         bail!("no training routes (--routes {} gave none the map accepts)", args.routes);
     }
+    let tcfg = TrainConfig {
+        steps: args.steps,
+        batch: args.batch,
+        lr: args.lr,
+        warmup_steps: (args.steps / 20).clamp(1, 200),
+        seed: args.seed,
+        mix: [args.mix[0], args.mix[1], args.mix[2]],
+        shift_repeat: args.shift_repeat,
+        collab_mix: [args.collab_mix[0], args.collab_mix[1]],
+        collab_repeat: args.collab_repeat.max(1),
+        sensor_labels: args.sensor_labels,
+        ..TrainConfig::default()
+    };
+    let mut trainer = if args.resume && ck.join("trainer.json").exists() {
+        let t = Trainer::resume(&ck, Some(args.steps)).with_context(|| format!("--resume: {}", ck.display()))?;
+        eprintln!("resuming at step {} of {}", t.step, t.config.steps);
+        t
+    } else if let Some(dir) = &args.init {
+        let (vla, varmap) = Vla::load_trainable(dir).with_context(|| format!("--init {}", dir.display()))?;
+        laco_agent::drive::check_model(&vla).map_err(|e| anyhow::anyhow!("--init {}: {e}", dir.display()))?;
+        eprintln!("fine-tuning {} (fingerprint {})", dir.display(), vla.fingerprint()?);
+        Trainer::new(vla, varmap, tcfg)?
+    } else {
+        let mut lm = ModelConfig::llama(0, args.hidden, args.mlp, args.layers, args.heads, args.kv_heads);
+        lm.max_position_embeddings = 512;
+        let vc = VlaConfig {
+            format: VlaConfig::FORMAT,
+            features: args.features.name.into(),
+            obs_dim: args.features.obs_dim(),
+            state_dim: features::STATE_DIM,
+            route_dim: features::ROUTE_DIM,
+            vocab: vocab.words().to_vec(),
+        };
+        let (vla, varmap) = Vla::new_trainable(lm, vc, args.seed).context("model configuration")?;
+        Trainer::new(vla, varmap, tcfg)?
+    };
+    // The samples' frames are in the layout of the model they train.
+    let layout = features::Layout::of(&trainer.vla);
     let cfg = CollectConfig {
         seeds: (1000..1000 + args.seeds).collect(),
         every: args.every.max(1),
@@ -305,6 +348,7 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         density: laco_sim::world::Density { vehicles: args.traffic, pedestrians: args.traffic, cyclists: args.traffic, ..Default::default() },
         max_ticks: args.max_ticks,
         collab,
+        layout,
     };
     let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     let t0 = Instant::now();
@@ -336,42 +380,6 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
             args.collab_repeat
         );
     }
-    let tcfg = TrainConfig {
-        steps: args.steps,
-        batch: args.batch,
-        lr: args.lr,
-        warmup_steps: (args.steps / 20).clamp(1, 200),
-        seed: args.seed,
-        mix: [args.mix[0], args.mix[1], args.mix[2]],
-        shift_repeat: args.shift_repeat,
-        collab_mix: [args.collab_mix[0], args.collab_mix[1]],
-        collab_repeat: args.collab_repeat.max(1),
-        sensor_labels: args.sensor_labels,
-        ..TrainConfig::default()
-    };
-    let mut trainer = if args.resume && ck.join("trainer.json").exists() {
-        let t = Trainer::resume(&ck, Some(args.steps)).with_context(|| format!("--resume: {}", ck.display()))?;
-        eprintln!("resuming at step {} of {}", t.step, t.config.steps);
-        t
-    } else if let Some(dir) = &args.init {
-        let (vla, varmap) = Vla::load_trainable(dir).with_context(|| format!("--init {}", dir.display()))?;
-        laco_agent::drive::check_model(&vla).map_err(|e| anyhow::anyhow!("--init {}: {e}", dir.display()))?;
-        eprintln!("fine-tuning {} (fingerprint {})", dir.display(), vla.fingerprint()?);
-        Trainer::new(vla, varmap, tcfg)?
-    } else {
-        let mut lm = ModelConfig::llama(0, args.hidden, args.mlp, args.layers, args.heads, args.kv_heads);
-        lm.max_position_embeddings = 512;
-        let vc = VlaConfig {
-            format: VlaConfig::FORMAT,
-            features: features::FEATURES.into(),
-            obs_dim: features::OBS_DIM,
-            state_dim: features::STATE_DIM,
-            route_dim: features::ROUTE_DIM,
-            vocab: vocab.words().to_vec(),
-        };
-        let (vla, varmap) = Vla::new_trainable(lm, vc, args.seed).context("model configuration")?;
-        Trainer::new(vla, varmap, tcfg)?
-    };
     let parameters = trainer.vla.parameter_count();
     eprintln!("training {parameters} parameters for {} steps of {} samples", trainer.config.steps, trainer.config.batch);
 
@@ -472,4 +480,11 @@ fn write_plot(out: &std::path::Path, t: &Trainer, vals: &[Validation]) -> Result
         plot::Series { label: "describe (val)", rgb: (140, 20, 20), points: vals.iter().map(|v| (v.step as f64, v.describe as f64)).collect(), dots: true, spread: Vec::new() },
     ];
     plot::loss_png(&out.join("loss.png"), "laco train: loss", "step", &series).map_err(anyhow::Error::msg)
+}
+
+fn parse_layout(name: &str) -> Result<features::Layout, String> {
+    features::Layout::named(name).ok_or_else(|| {
+        let known: Vec<&str> = features::Layout::ALL.iter().map(|l| l.name).collect();
+        format!("unknown feature layout `{name}` (known: {})", known.join(", "))
+    })
 }
