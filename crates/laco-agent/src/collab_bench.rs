@@ -14,10 +14,16 @@
 //! (`language`, `visual`, `naive-kv`, `laco`) through [`CommAgent`], exactly as an agent
 //! process does. Each decision is turned into pedals by the controller the agents use.
 //!
-//! **Scores**, per mode, against the privileged expert's decision at that moment (the
-//! label) and against the vehicle's decision alone:
+//! **Labels.** The privileged expert's decision at that moment (the label), and the two
+//! observable ones `laco train --sensor-labels` trains on: the sensor expert given the
+//! collaborators' detections (the shared label) and on its own sensor alone. Where the
+//! shared label brakes and the one alone does not, collaboration is what makes it brake.
+//!
+//! **Scores**, per mode, against the label and against the vehicle's decision alone:
 //! * `brake_recall`: of the moments where the label brakes, the share where the mode
-//!   brakes too;
+//!   brakes too; `shared_brake_recall` likewise against the shared label, and
+//!   `collab_brake_recall` at the moments where the shared label brakes and the one alone
+//!   does not (what collaboration adds);
 //! * `false_brakes`: of the moments where the label does not brake, the share where the
 //!   mode does;
 //! * `pedal_error`: mean |(throttle − brake) − label's (throttle − brake)|;
@@ -66,6 +72,9 @@ pub struct Moment {
     pub hazard: ActorRef,
     /// The privileged expert's decision.
     pub label: Motion,
+    /// The sensor expert's decisions given the collaborators' detections and alone.
+    pub shared_label: Motion,
+    pub alone_label: Motion,
 }
 
 /// The moments of one route driven with `seed`.
@@ -95,6 +104,8 @@ pub fn moments(map: Arc<Map>, entry: &RouteEntry, seed: u64, rig: &RigSpec) -> R
                     shared: c.shared.to_vec(),
                     hazard,
                     label: motion_label(&v.trace),
+                    shared_label: motion_label(&c.trace),
+                    alone_label: motion_label(&c.alone),
                 });
             }
         }
@@ -108,6 +119,8 @@ pub struct ModeScore {
     pub mode: CommMode,
     pub moments: usize,
     pub brake_recall: f64,
+    pub shared_brake_recall: f64,
+    pub collab_brake_recall: f64,
     pub false_brakes: f64,
     pub pedal_error: f64,
     pub caution: f64,
@@ -117,8 +130,13 @@ pub struct ModeScore {
 #[derive(Clone, Debug, Serialize)]
 pub struct CollabBench {
     pub moments: usize,
-    /// Moments where the label brakes.
+    /// Moments where the label brakes, where the shared label does, and where the sensor
+    /// expert alone does.
     pub label_brakes: usize,
+    pub shared_label_brakes: usize,
+    pub alone_label_brakes: usize,
+    /// Moments where the shared label brakes and the one alone does not.
+    pub collab_brakes: usize,
     /// Share of the moments where the hazard is among the object tokens the model reads:
     /// after the late-fusion merge at the receiver (`perception`), and in the sender's own
     /// frame (what a `visual`, naive-kv or LACO payload can carry of it as an object).
@@ -172,6 +190,11 @@ pub fn bench_collab(vla: &Arc<Vla>, moments: &[Moment], rig: &RigSpec, opts: &Co
         (c.throttle - c.brake, c.brake > BRAKING)
     };
     let labels: Vec<(f64, bool)> = moments.iter().map(|m| pedals(m, &m.label)).collect();
+    let shared: Vec<bool> = moments.iter().map(|m| pedals(m, &m.shared_label).1).collect();
+    let alone_label: Vec<bool> = moments.iter().map(|m| pedals(m, &m.alone_label).1).collect();
+    // Braking that only the collaborators' detections call for.
+    let by_collab: Vec<bool> = shared.iter().zip(&alone_label).map(|(s, a)| *s && !a).collect();
+    let collab_brakes = by_collab.iter().filter(|&&b| b).count();
     let mut per_mode = Vec::with_capacity(MODES.len());
     for mode in MODES {
         let got = moments.iter().map(|m| decide(vla, rig, mode, opts, m).map(|d| pedals(m, &d))).collect::<Result<Vec<_>, _>>()?;
@@ -179,6 +202,7 @@ pub fn bench_collab(vla: &Arc<Vla>, moments: &[Moment], rig: &RigSpec, opts: &Co
     }
     let n = moments.len() as f64;
     let label_brakes = labels.iter().filter(|l| l.1).count();
+    let shared_label_brakes = shared.iter().filter(|&&b| b).count();
     let alone = &per_mode[0];
     let modes = MODES
         .iter()
@@ -191,6 +215,8 @@ pub fn bench_collab(vla: &Arc<Vla>, moments: &[Moment], rig: &RigSpec, opts: &Co
                 mode,
                 moments: moments.len(),
                 brake_recall: hits as f64 / label_brakes.max(1) as f64,
+                shared_brake_recall: got.iter().zip(&shared).filter(|(g, s)| **s && g.1).count() as f64 / shared_label_brakes.max(1) as f64,
+                collab_brake_recall: got.iter().zip(&by_collab).filter(|(g, c)| **c && g.1).count() as f64 / collab_brakes.max(1) as f64,
                 false_brakes: false_hits as f64 / (moments.len() - label_brakes).max(1) as f64,
                 pedal_error: both.map(|(g, l)| (g.0 - l.0).abs()).sum::<f64>() / n,
                 caution: got.iter().zip(alone).map(|(g, a)| g.0 - a.0).sum::<f64>() / n,
@@ -202,6 +228,9 @@ pub fn bench_collab(vla: &Arc<Vla>, moments: &[Moment], rig: &RigSpec, opts: &Co
     Ok(CollabBench {
         moments: moments.len(),
         label_brakes,
+        shared_label_brakes,
+        alone_label_brakes: alone_label.iter().filter(|&&b| b).count(),
+        collab_brakes,
         hazard_in_merged_tokens: share(&|m| layout.in_object_tokens(&merged(m), m.hazard)),
         hazard_in_sender_tokens: share(&|m| layout.in_object_tokens(&m.sender.1, m.hazard)),
         modes,
@@ -226,5 +255,14 @@ mod tests {
             assert!(m.shared.iter().any(|d| d.id == m.hazard), "the collaborators detected the hazard");
             assert!(!m.obs.sensor.detections.iter().any(|d| d.id == m.hazard), "the vehicle itself did not");
         }
+        // The observable labels: told of the walker, the sensor expert is sometimes more
+        // cautious than on its own sensor, and never less.
+        let push = |m: &Moment, l: &Motion| {
+            let c = control_for(&m.obs, l);
+            c.throttle - c.brake
+        };
+        let more = ms.iter().filter(|m| push(m, &m.shared_label) < push(m, &m.alone_label) - 1e-6).count();
+        let less = ms.iter().filter(|m| push(m, &m.shared_label) > push(m, &m.alone_label) + 1e-6).count();
+        assert!(more > 0 && less == 0, "of {} moments, the shared label is more cautious at {more}, less at {less}", ms.len());
     }
 }

@@ -171,9 +171,24 @@ fn bench_collab(a: CollabBenchArgs) -> Result<ExitCode> {
             100.0 * r.hazard_in_merged_tokens,
             100.0 * r.hazard_in_sender_tokens
         );
-        let _ = writeln!(o, "{:<11} {:>12} {:>12} {:>12} {:>18}", "mode", "brake recall", "false brakes", "pedal error", "caution vs alone");
+        let _ = writeln!(
+            o,
+            "observable labels: the sensor expert given the collaborators' detections brakes at {} (recall against it: \"vs shared\"), on its own sensor at {}; only the detections make it brake at {} (\"collab\")",
+            r.shared_label_brakes, r.alone_label_brakes, r.collab_brakes
+        );
+        let _ = writeln!(o, "{:<11} {:>12} {:>10} {:>8} {:>12} {:>12} {:>18}", "mode", "brake recall", "vs shared", "collab", "false brakes", "pedal error", "caution vs alone");
         for m in &r.modes {
-            let _ = writeln!(o, "{:<11} {:>12.3} {:>12.3} {:>12.3} {:>18.3}", m.mode.name(), m.brake_recall, m.false_brakes, m.pedal_error, m.caution);
+            let _ = writeln!(
+                o,
+                "{:<11} {:>12.3} {:>10.3} {:>8.3} {:>12.3} {:>12.3} {:>18.3}",
+                m.mode.name(),
+                m.brake_recall,
+                m.shared_brake_recall,
+                m.collab_brake_recall,
+                m.false_brakes,
+                m.pedal_error,
+                m.caution
+            );
         }
         o
     };
