@@ -439,7 +439,7 @@ fn training_fuses_a_payload_as_run_time_does() {
             (rx.decide(&mut tr, &[(9, Received::Kv(p))]).unwrap(), rx.ego_decision(&mut tr).unwrap())
         };
         let payloads = |v: &Vla, s: &Sample, prefix: usize| laco_agent::comm::training_payload(v, s.collab.as_ref().unwrap(), &opts, prefix);
-        let trained = model.batch_motions(&Batch { samples: samples.iter().collect(), task: Task::DriveWithPayload }, &payloads).unwrap();
+        let trained = model.batch_motions(&Batch { samples: samples.iter().collect(), task: Task::DriveWithPayload, labels: Default::default() }, &payloads).unwrap();
         for (k, (rx, tx)) in [(&a, &b), (&b, &a)].into_iter().enumerate() {
             let (fused, alone) = run_time(rx, tx);
             let (x, y, z) = (trained[k].targets(), fused.targets(), alone.targets());

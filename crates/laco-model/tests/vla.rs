@@ -43,7 +43,7 @@ fn every_parameter_gets_a_gradient_from_the_tasks() {
     let data: Vec<Sample> = (0..4).map(|k| sample(k, 3 + k % 2)).collect();
     let mut total: Option<Tensor> = None;
     for task in Task::ALL {
-        let (loss, parts) = vla.batch_loss(&Batch { samples: data.iter().collect(), task }).unwrap();
+        let (loss, parts) = vla.batch_loss(&Batch { samples: data.iter().collect(), task, labels: Default::default() }).unwrap();
         assert!(parts.total.is_finite() && parts.total > 0.0, "{task:?}: {parts:?}");
         total = Some(match total { Some(t) => (t + loss).unwrap(), None => loss });
     }

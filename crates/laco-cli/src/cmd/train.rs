@@ -214,7 +214,8 @@ fn payload_maker(depths: Vec<usize>) -> impl Fn(&Vla, &Sample, usize) -> laco_mo
     }
 }
 
-fn validate(vla: &Vla, data: &[Sample], step: usize, payloads: &laco_model::vla::PayloadFn) -> Result<Validation> {
+/// Validation losses at `step`, against the labels the driving tasks train on.
+fn validate(vla: &Vla, data: &[Sample], step: usize, labels: laco_model::vla::Labels, payloads: &laco_model::vla::PayloadFn) -> Result<Validation> {
     let n = data.len().min(96);
     if n == 0 {
         return Ok(Validation { step, ..Validation::default() });
@@ -230,7 +231,7 @@ fn validate(vla: &Vla, data: &[Sample], step: usize, payloads: &laco_model::vla:
             if samples.is_empty() {
                 continue;
             }
-            let (_, parts) = vla.batch_loss_with(&Batch { samples, task }, payloads)?;
+            let (_, parts) = vla.batch_loss_with(&Batch { samples, task, labels }, payloads)?;
             sum += parts.total;
             count += 1;
         }
@@ -421,7 +422,7 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         let last = trainer.step == trainer.config.steps;
         if trainer.step % args.checkpoint_every.max(1) == 0 || last {
             let t_val = Instant::now();
-            let v = validate(&trainer.vla, &val, trainer.step, &payloads)?;
+            let v = validate(&trainer.vla, &val, trainer.step, trainer.config.labels(), &payloads)?;
             tracing::info!(?v, "validation");
             vals.push(v);
             trainer.save_checkpoint(&ck)?;
@@ -434,7 +435,7 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     let train_s = t1.elapsed().as_secs_f64();
     let model_dir = args.out.join("model");
     trainer.vla.save(&model_dir)?;
-    let final_validation = validate(&trainer.vla, &val, trainer.step, &payloads)?;
+    let final_validation = validate(&trainer.vla, &val, trainer.step, trainer.config.labels(), &payloads)?;
     let report = TrainReport {
         command: &args,
         samples_train: train.len(),

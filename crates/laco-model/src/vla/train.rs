@@ -99,10 +99,26 @@ pub struct Sample {
     pub alone_motion: Option<Motion>,
 }
 
-/// A batch: samples and the task they train.
+/// A batch: samples, the task they train and which labels drive it.
 pub struct Batch<'a> {
     pub samples: Vec<&'a Sample>,
     pub task: Task,
+    pub labels: Labels,
+}
+
+/// Which decisions label the driving tasks. The collaboration tasks always take the sensor
+/// expert given the collaborators' detections ([`Sample::shared_motion`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Labels {
+    /// Driving alone and with a text context: the privileged expert ([`Sample::motion`]).
+    #[default]
+    Privileged,
+    /// Labels that depend only on what the vehicles observe ([`TrainConfig::sensor_labels`]):
+    /// driving alone takes the sensor expert on the ego's own sensor
+    /// ([`Sample::alone_motion`]), driving with another vehicle's description the sensor
+    /// expert given what the vehicles see together; the privileged expert where neither
+    /// was recorded.
+    Observable,
 }
 
 impl Sample {
@@ -124,23 +140,15 @@ impl Sample {
         }
     }
 
-    /// The motion label of `task`.
-    fn motion_for(&self, task: Task) -> Motion {
-        match (task, self.shared_motion) {
-            (Task::DriveShared | Task::DriveWithPayload, Some(m)) => m,
-            _ => self.motion,
-        }
-    }
-
-    /// The observable label of `task` for `--sensor-labels`, where recorded: driving alone
-    /// takes the sensor expert on the ego's own sensor; driving with another vehicle's
-    /// description takes the sensor expert given what the vehicles see together.
-    fn relabelled(&self, task: Task) -> Sample {
-        let label = match task {
-            Task::DriveWithContext => self.shared_motion.or(self.alone_motion),
-            _ => self.alone_motion,
+    /// The motion label of `task` under `labels`.
+    fn motion_for(&self, task: Task, labels: Labels) -> Motion {
+        let label = match (task, labels) {
+            (Task::DriveShared | Task::DriveWithPayload, _) => self.shared_motion,
+            (Task::DriveWithContext, Labels::Observable) => self.shared_motion.or(self.alone_motion),
+            (Task::Drive, Labels::Observable) => self.alone_motion,
+            _ => None,
         };
-        Sample { motion: label.unwrap_or(self.motion), ..self.clone() }
+        label.unwrap_or(self.motion)
     }
 }
 
@@ -289,7 +297,7 @@ impl Vla {
         if let Some(out) = raw_out {
             *out = Some(raw.detach());
         }
-        let tg: Vec<f32> = batch.samples.iter().flat_map(|s| s.motion_for(task).targets()).collect();
+        let tg: Vec<f32> = batch.samples.iter().flat_map(|s| s.motion_for(task, batch.labels).targets()).collect();
         let tg = Tensor::from_vec(tg, (n, MOTION_OUT), &dev)?;
         let loss = motion_loss(&raw, &tg)?;
         let v = loss.to_scalar::<f32>()?;
@@ -496,7 +504,8 @@ fn batch_pool(data: &[Sample], task: Task, shift_repeat: usize, collab_repeat: u
         if !task.accepts(s) {
             continue;
         }
-        let mut n = if s.motion_for(task).shift_m.abs() > SHIFT_SAMPLE_M { repeat } else { 1 };
+        // Lane-change samples are the privileged label's, under either labelling.
+        let mut n = if s.motion_for(task, Labels::Privileged).shift_m.abs() > SHIFT_SAMPLE_M { repeat } else { 1 };
         if collab && s.collaboration_matters() {
             n *= collab_repeat.max(1);
         }
@@ -555,6 +564,11 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
+    /// The labels of the driving tasks.
+    pub fn labels(&self) -> Labels {
+        if self.sensor_labels { Labels::Observable } else { Labels::Privileged }
+    }
+
     /// The learning rate at `step` (0-based).
     pub fn lr_at(&self, step: usize) -> f64 {
         if step < self.warmup_steps {
@@ -641,14 +655,7 @@ impl Trainer {
                 if pool.is_empty() { &data[r % data.len()] } else { &data[pool[r % pool.len()]] }
             })
             .collect();
-        let relabelled: Vec<Sample>;
-        let samples = if self.config.sensor_labels && matches!(task, Task::Drive | Task::DriveWithContext) {
-            relabelled = samples.iter().map(|s| s.relabelled(task)).collect();
-            relabelled.iter().collect()
-        } else {
-            samples
-        };
-        let (loss, parts) = self.vla.batch_loss_with(&Batch { samples, task }, payloads)?;
+        let (loss, parts) = self.vla.batch_loss_with(&Batch { samples, task, labels: self.config.labels() }, payloads)?;
         if !parts.total.is_finite() {
             return Err(ModelError::Input(format!("loss became {} at step {}", parts.total, self.step)));
         }
@@ -753,8 +760,24 @@ mod tests {
         assert_eq!(batch_pool(&data, Task::DriveShared, 3, 1), vec![1], "its shared label (not its ego label) decides: no lane change");
         assert_eq!(batch_pool(&data, Task::DriveWithPayload, 1, 1), vec![2]);
         // They read the shared frame and label; the ego-only tasks never do.
-        assert_eq!(data[1].motion_for(Task::DriveShared), stop);
-        assert_eq!(data[1].motion_for(Task::Drive), data[1].motion);
+        assert_eq!(data[1].motion_for(Task::DriveShared, Labels::Privileged), stop);
+        assert_eq!(data[1].motion_for(Task::Drive, Labels::Privileged), data[1].motion);
         assert!(!Task::DriveWithPayload.accepts(&data[1]) && !Task::DriveShared.accepts(&data[2]));
+    }
+
+    #[test]
+    fn observable_labels_replace_the_privileged_expert_where_recorded() {
+        let mut s = sample(0.0, false);
+        let (alone, shared) = (Motion { v_des: 4.0, ..Motion::default() }, Motion { v_des: 0.0, stop_m: Some(3.0), ..Motion::default() });
+        let label = |s: &Sample, t: Task| s.motion_for(t, Labels::Observable);
+        assert_eq!((label(&s, Task::Drive), label(&s, Task::DriveWithContext)), (s.motion, s.motion), "nothing recorded: the privileged label");
+        s.alone_motion = Some(alone);
+        assert_eq!((label(&s, Task::Drive), label(&s, Task::DriveWithContext)), (alone, alone));
+        s.shared_motion = Some(shared);
+        assert_eq!((label(&s, Task::Drive), label(&s, Task::DriveWithContext), label(&s, Task::DriveShared)), (alone, shared, shared));
+        for t in [Task::Drive, Task::DriveWithContext] {
+            assert_eq!(s.motion_for(t, Labels::Privileged), s.motion, "{t:?}");
+        }
+        assert_eq!(TrainConfig { sensor_labels: true, ..TrainConfig::default() }.labels(), Labels::Observable);
     }
 }
