@@ -256,7 +256,7 @@ fn shared_frame(layout: Layout, obs: &laco_sim::observation::Observation, shared
     let me = laco_sim::actors::ActorRef::Cav(obs.vehicle);
     let mut fused = obs.clone();
     fused.sensor.detections = crate::late_fusion::merge(&obs.sensor.detections, shared, me, obs.pose.pos());
-    let tokens = |o: &laco_sim::observation::Observation| -> Vec<_> { features::road_users(o).iter().take(layout.object_tokens).map(|o| o.id).collect() };
+    let tokens = |o: &laco_sim::observation::Observation| -> Vec<_> { layout.object_users(o).iter().map(|o| o.id).collect() };
     (tokens(obs) != tokens(&fused)).then(|| features::frame(layout, &fused, rig, memory))
 }
 

@@ -132,9 +132,16 @@ impl Layout {
         PATCH_DIM + OBJECT_OWN + if self.observer_fields { 1 + self.object_tokens } else { 0 }
     }
 
+    /// The road users of `obs` that get an object token, nearest first.
+    pub fn object_users(self, obs: &Observation) -> Vec<&ObjectState> {
+        let mut v = road_users(obs);
+        v.truncate(self.object_tokens);
+        v
+    }
+
     /// Whether `id` is among the road users of `obs` that get an object token.
     pub fn in_object_tokens(self, obs: &Observation, id: laco_sim::actors::ActorRef) -> bool {
-        road_users(obs).iter().take(self.object_tokens).any(|o| o.id == id)
+        self.object_users(obs).iter().any(|o| o.id == id)
     }
 }
 
@@ -334,7 +341,7 @@ pub fn frame(layout: Layout, obs: &Observation, rig: &RigSpec, mem: &EgoMemory) 
             n_obs += 1;
         }
     }
-    let users = road_users(obs);
+    let users = layout.object_users(obs);
     for k in 0..layout.object_tokens {
         push_object(&mut obs_f, layout, k, users.get(k).copied(), pose.pos());
         n_obs += 1;
