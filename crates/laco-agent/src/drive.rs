@@ -27,7 +27,7 @@ pub fn check_model(vla: &Vla) -> Result<(), String> {
         let known: Vec<&str> = features::Layout::ALL.iter().map(|l| l.name).collect();
         return Err(format!("the model was trained on features `{}`, this build computes {}", c.features, known.join(" or ")));
     };
-    if c.obs_dim != layout.obs_dim() || c.state_dim != features::STATE_DIM || c.route_dim != features::ROUTE_DIM {
+    if c.obs_dim != layout.obs_dim() || c.state_dim != layout.state_dim() || c.route_dim != features::ROUTE_DIM {
         return Err(format!(
             "the model's features `{}` have {}/{}/{} floats (observation/state/route), this build's {}/{}/{}",
             c.features,
@@ -35,7 +35,7 @@ pub fn check_model(vla: &Vla) -> Result<(), String> {
             c.state_dim,
             c.route_dim,
             layout.obs_dim(),
-            features::STATE_DIM,
+            layout.state_dim(),
             features::ROUTE_DIM
         ));
     }

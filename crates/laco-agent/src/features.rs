@@ -46,6 +46,8 @@
 //! | 135..137 | length, width / 5 m |
 //! | `laco-world-v3` only: 137 | distance from the ego / 50 m |
 //! | `laco-world-v3` only: 138..144 | its rank, one-hot (0 nearest; set on empty tokens too) |
+//! | `laco-world-v5` only: 137 | pedestrians and cyclists: distance from the nearest carriageway / 5 m, at most 1 (0 for vehicles and empty tokens) |
+//! | `laco-world-v5` only: 138 | pedestrians and cyclists: 1 when on a carriageway |
 //!
 //! # Layouts
 //! A model records the layout it was trained on (`features` in its config) and is fed that
@@ -58,6 +60,17 @@
 //!   road users at the median and 12 at the 90th percentile, and the six nearest leave the
 //!   hidden hazard out at a third of the moments where only a collaborator sees it
 //!   (`laco bench collab`'s `hazard_in_merged_tokens`).
+//! * `laco-world-v5`: v4 and, per pedestrian or cyclist, where it stands against the
+//!   carriageway (from the map, the same from any viewpoint); 139 floats. The experts
+//!   slow down for a walker standing at the kerb ahead, and where only a collaborator sees
+//!   that walker this is what collaboration changes (`laco bench collab`); from world
+//!   positions alone the v4 models do not learn it (they pass a walker at the kerb at full
+//!   speed on the quick suite's r03, given the collaborator's detections or not). A v4
+//!   model is widened to v5 by fine-tuning it with `--features laco-world-v5`.
+//! * `laco-world-v6`: v5 and, in the state token, the lead (below): the v4 and v5 models
+//!   lose most of their driving score to rear-end collisions, and on the quick suite's
+//!   r25 and r28 they drive on at 8 m/s behind a vehicle whose rear is 7 m ahead, where
+//!   the expert follows it. A v4 or v5 model is widened to v6 likewise.
 //!
 //! Floats 0..74 mean the same in both kinds of token (what is at a point: its position,
 //! motion and class), so a patch whose nearest hit is a road user resembles that road
@@ -65,11 +78,14 @@
 //! (patches: 74..130, objects: 130..144), so that the model's linear input projection can
 //! tell an object from "a patch whose second ray hit a vehicle".
 //!
-//! # State token ([`STATE_DIM`])
+//! # State token ([`Layout::state_dim`] floats)
 //! ego position raw + Fourier (34), cos/sin yaw (2), speed / 10, steer, traffic light seen
 //! (now or within 1.5 s) one-hot none/red/yellow/green (4) and its stop line / 50 m,
 //! stop sign ahead, its line / 40 m, "stood at it ≥ 1 s", time stood still / 3 s,
-//! navigation command one-hot (4), route left / 100 m.
+//! navigation command one-hot (4), route left / 100 m; `laco-world-v6` only: the lead
+//! ([`lead`], the nearest road user in the ego's corridor ahead): seen, gap / 50 m (1 when
+//! none), speed along the route / 10 m/s (3). These are measured from the ego, which is
+//! why they sit in the state token: it is never part of a payload.
 //!
 //! # Route tokens ([`ROUTE_DIM`], one per waypoint, 4 m apart)
 //! position raw + Fourier (34), direction of the route there, world frame (2), distance
@@ -92,7 +108,16 @@ const PATCH_DIM: usize = POS + FOURIER + 5 + 2 + 1 + RAYS_PER_TOKEN * 7;
 /// Floats only object tokens use, in every layout: object flag, speed, hazard lights,
 /// heading (2), size (2).
 const OBJECT_OWN: usize = 7;
-pub const STATE_DIM: usize = POS + 2 + 2 + 5 + 4 + 4 + 1;
+/// Floats of [`Layout::kerb_fields`]: distance from the carriageway, on it.
+const KERB_FIELDS: usize = 2;
+/// Beyond this distance from the carriageway a walker's kerb field reads 1.
+const KERB_SCALE_M: f64 = 5.0;
+/// Floats of [`Layout::lead_fields`]: a lead is seen, its gap, its speed.
+const LEAD_FIELDS: usize = 3;
+/// How far ahead along the route [`lead`] looks, m.
+pub const LEAD_RANGE_M: f64 = 50.0;
+/// Floats of the state token without the lead fields.
+const STATE_DIM: usize = POS + 2 + 2 + 5 + 4 + 4 + 1;
 pub const ROUTE_DIM: usize = POS + 2 + 1;
 
 /// A feature layout: how many object tokens a frame has and what they carry (module docs).
@@ -104,12 +129,20 @@ pub struct Layout {
     pub object_tokens: usize,
     /// Whether an object token also carries its distance from the observer and its rank.
     pub observer_fields: bool,
+    /// Whether an object token also carries where a pedestrian or cyclist stands against the
+    /// carriageway ([`ObjectState::kerb_m`]), after every other field.
+    pub kerb_fields: bool,
+    /// Whether the state token also carries the lead: the nearest detected road user in
+    /// the ego's corridor along its route ([`lead`]), after every other field.
+    pub lead_fields: bool,
 }
 
 impl Layout {
-    pub const V3: Layout = Layout { name: "laco-world-v3", object_tokens: 6, observer_fields: true };
-    pub const V4: Layout = Layout { name: "laco-world-v4", object_tokens: 12, observer_fields: false };
-    pub const ALL: [Layout; 2] = [Layout::V3, Layout::V4];
+    pub const V3: Layout = Layout { name: "laco-world-v3", object_tokens: 6, observer_fields: true, kerb_fields: false, lead_fields: false };
+    pub const V4: Layout = Layout { name: "laco-world-v4", object_tokens: 12, observer_fields: false, kerb_fields: false, lead_fields: false };
+    pub const V5: Layout = Layout { kerb_fields: true, name: "laco-world-v5", ..Layout::V4 };
+    pub const V6: Layout = Layout { lead_fields: true, name: "laco-world-v6", ..Layout::V5 };
+    pub const ALL: [Layout; 4] = [Layout::V3, Layout::V4, Layout::V5, Layout::V6];
     /// The layout `laco train` gives a new model.
     pub const TRAIN: Layout = Layout::V4;
 
@@ -129,7 +162,25 @@ impl Layout {
 
     /// Floats per observation token.
     pub const fn obs_dim(self) -> usize {
-        PATCH_DIM + OBJECT_OWN + if self.observer_fields { 1 + self.object_tokens } else { 0 }
+        let observer = if self.observer_fields { 1 + self.object_tokens } else { 0 };
+        let kerb = if self.kerb_fields { KERB_FIELDS } else { 0 };
+        PATCH_DIM + OBJECT_OWN + observer + kerb
+    }
+
+    /// Floats of the state token.
+    pub const fn state_dim(self) -> usize {
+        STATE_DIM + if self.lead_fields { LEAD_FIELDS } else { 0 }
+    }
+
+    /// Whether `self` is `base` with fields appended to its observation or state tokens
+    /// (and nothing else changed): a model trained on `base` reads `self` unchanged once its
+    /// input weights for the new fields are 0 ([`laco_model::vla::Vla::widen`]).
+    pub fn extends(self, base: Layout) -> bool {
+        // The kerb and lead fields are the ones a layout appends.
+        let same_tokens = self.object_tokens == base.object_tokens && self.observer_fields == base.observer_fields;
+        let keeps = (self.kerb_fields || !base.kerb_fields) && (self.lead_fields || !base.lead_fields);
+        let adds = (self.kerb_fields && !base.kerb_fields) || (self.lead_fields && !base.lead_fields);
+        same_tokens && keeps && adds
     }
 
     /// The road users of `obs` that get an object token, nearest first.
@@ -287,7 +338,64 @@ fn push_object(out: &mut Vec<f32>, layout: Layout, rank: usize, o: Option<&Objec
         out.resize(before + PATCH_DIM + OBJECT_OWN + 1, 0.0);
         out.extend((0..layout.object_tokens).map(|k| if k == rank { 1.0 } else { 0.0 }));
     }
+    if layout.kerb_fields {
+        out.resize(before + layout.obs_dim() - KERB_FIELDS, 0.0);
+        let kerb = o.and_then(|o| o.kerb_m);
+        out.push(kerb.map_or(0.0, |d| (d / KERB_SCALE_M).min(1.0) as f32));
+        out.push(if kerb == Some(0.0) { 1.0 } else { 0.0 });
+    }
     out.resize(before + layout.obs_dim(), 0.0);
+}
+
+/// The nearest road user ahead in the ego's corridor (see [`lead`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Lead {
+    /// From the ego's front to the near end of it, along the route, m (negative: overlapping).
+    pub gap_m: f64,
+    /// Its speed along the route there, m/s (0 when it moves against it).
+    pub speed_mps: f64,
+}
+
+/// The nearest detected road user whose centre lies within the ego's corridor (its half
+/// width, half the road user's smaller extent and 0.35 m) along the route's waypoints, up
+/// to [`LEAD_RANGE_M`] ahead: what an ACC radar with the route reports, measured from the
+/// ego and so only in the ego's own state token.
+pub fn lead(obs: &Observation) -> Option<Lead> {
+    let car = laco_sim::actors::VehicleParams::CAR;
+    let mut path = vec![Vec2::zeros()];
+    path.extend(obs.waypoints.iter().map(|w| Vec2::new(w[0], w[1])));
+    let mut best: Option<Lead> = None;
+    for o in road_users(obs) {
+        let p = obs.pose.to_local(o.pos());
+        // The nearest point of the polyline: arc length there and lateral distance.
+        let mut s0 = 0.0;
+        let mut near: Option<(f64, f64, Vec2)> = None;
+        for w in path.windows(2) {
+            let d = w[1] - w[0];
+            let len = d.norm();
+            if len < 1e-9 {
+                continue;
+            }
+            let u = d / len;
+            let t = (p - w[0]).dot(&u).clamp(0.0, len);
+            let lat = (p - (w[0] + u * t)).norm();
+            if near.is_none_or(|(_, l, _)| lat < l) {
+                near = Some((s0 + t, lat, u));
+            }
+            s0 += len;
+        }
+        let Some((s, lat, u)) = near else { continue };
+        let reach = 0.5 * o.size[0].max(o.size[1]);
+        if s <= 0.0 || s > LEAD_RANGE_M || lat > 0.5 * car.width + 0.5 * o.size[0].min(o.size[1]) + 0.35 {
+            continue;
+        }
+        let along = obs.pose.dir_to_local(o.vel()).dot(&u).max(0.0);
+        let gap = s - 0.5 * car.length - reach;
+        if best.is_none_or(|b| gap < b.gap_m) {
+            best = Some(Lead { gap_m: gap, speed_mps: along });
+        }
+    }
+    best
 }
 
 /// The route waypoints of `obs` in the world frame.
@@ -347,7 +455,7 @@ pub fn frame(layout: Layout, obs: &Observation, rig: &RigSpec, mem: &EgoMemory) 
         n_obs += 1;
     }
 
-    let mut state = Vec::with_capacity(STATE_DIM);
+    let mut state = Vec::with_capacity(layout.state_dim());
     push_pos(&mut state, pose.pos());
     state.push(pose.yaw.cos() as f32);
     state.push(pose.yaw.sin() as f32);
@@ -380,7 +488,13 @@ pub fn frame(layout: Layout, obs: &Observation, rig: &RigSpec, mem: &EgoMemory) 
     }] = 1.0;
     state.extend_from_slice(&cmd);
     state.push(((obs.route_length - obs.route_s) / 100.0).clamp(0.0, 1.0) as f32);
-    debug_assert_eq!(state.len(), STATE_DIM);
+    if layout.lead_fields {
+        match lead(obs) {
+            Some(l) => state.extend_from_slice(&[1.0, (l.gap_m / LEAD_RANGE_M).clamp(0.0, 1.0) as f32, (l.speed_mps / 10.0) as f32]),
+            None => state.extend_from_slice(&[0.0, 1.0, 0.0]),
+        }
+    }
+    debug_assert_eq!(state.len(), layout.state_dim());
 
     let wps = route_world(obs);
     let mut route = Vec::with_capacity(wps.len().max(1) * ROUTE_DIM);
@@ -487,7 +601,13 @@ mod tests {
 
     #[test]
     fn layouts_are_named_sized_and_read_back() {
-        assert_eq!((Layout::V3.obs_dim(), Layout::V4.obs_dim()), (144, 137), "v3 is the shipped model's width");
+        assert_eq!((Layout::V3.obs_dim(), Layout::V4.obs_dim(), Layout::V5.obs_dim(), Layout::V6.obs_dim()), (144, 137, 139, 139), "v3 is the shipped model's width");
+        assert_eq!((Layout::V5.state_dim(), Layout::V6.state_dim()), (52, 55));
+        assert!(Layout::V5.extends(Layout::V4), "v5 appends the kerb fields to v4");
+        assert!(Layout::V6.extends(Layout::V5) && Layout::V6.extends(Layout::V4), "v6 appends the lead");
+        for (a, b) in [(Layout::V4, Layout::V3), (Layout::V5, Layout::V3), (Layout::V4, Layout::V5), (Layout::V4, Layout::V4), (Layout::V5, Layout::V6), (Layout::V6, Layout::V3)] {
+            assert!(!a.extends(b), "{} does not extend {}", a.name, b.name);
+        }
         for l in Layout::ALL {
             assert_eq!(Layout::named(l.name), Some(l));
             let json = serde_json::to_string(&l).unwrap();
@@ -509,13 +629,15 @@ mod tests {
             hazard_lights: false,
             waiting_since: None,
             threat: None,
+            kerb_m: None,
         }
     }
 
     #[test]
     fn object_tokens_list_the_detected_road_users_nearest_first_in_the_world_frame() {
         use laco_sim::actors::ActorClass;
-        let walker = detected(ActorClass::Pedestrian, Vec2::new(20.0, 30.0), Vec2::new(1.5, -0.5), 0);
+        let mut walker = detected(ActorClass::Pedestrian, Vec2::new(20.0, 30.0), Vec2::new(1.5, -0.5), 0);
+        walker.kerb_m = Some(1.0);
         let mut far_car = detected(ActorClass::Vehicle, Vec2::new(60.0, 30.0), Vec2::new(-8.0, 0.0), 1);
         far_car.hazard_lights = true;
         let wall = detected(ActorClass::Static, Vec2::new(5.0, 30.0), Vec2::zeros(), 2);
@@ -541,6 +663,10 @@ mod tests {
                 assert_eq!(wa[138], 1.0, "rank 0");
                 assert!((wa[137] - 0.4).abs() < 1e-6, "20 m from the ego / 50 m");
             }
+            if layout.kerb_fields {
+                assert_eq!((wa[d - 2], wa[d - 1]), (0.2, 0.0), "1 m from the carriageway / 5 m, not on it");
+                assert_eq!((ca[d - 2], ca[d - 1]), (0.0, 0.0), "vehicles have no kerb distance");
+            }
             // Everything but the distance from the ego is the same from both viewpoints; in
             // v4, everything.
             for (k, (x, y)) in a.iter().zip(&b).enumerate() {
@@ -551,6 +677,37 @@ mod tests {
             assert_eq!(&a[2 * d..], &b[2 * d..], "empty tokens");
             assert_eq!(a[2 * d + 66], 1.0);
         }
+    }
+
+    #[test]
+    fn the_lead_is_the_nearest_road_user_in_the_corridor_ahead() {
+        use laco_sim::actors::ActorClass;
+        // Driving north at (0, 0): the route runs straight ahead (the ego's +x).
+        let pose = Pose2::new(0.0, 0.0, std::f64::consts::FRAC_PI_2);
+        let mut o = obs_with(pose, Vec::new());
+        let world = |ahead: f64, left: f64| pose.to_world(Vec2::new(ahead, left));
+        let mut car = detected(ActorClass::Vehicle, world(20.0, 0.5), Vec2::new(0.0, 6.0), 1);
+        car.size = [4.6, 2.0];
+        let mut aside = detected(ActorClass::Vehicle, world(10.0, 3.5), Vec2::new(0.0, 6.0), 2);
+        aside.size = [4.6, 2.0];
+        let behind = detected(ActorClass::Pedestrian, world(-5.0, 0.0), Vec2::zeros(), 3);
+        let oncoming_far = detected(ActorClass::Cyclist, world(35.0, 0.0), Vec2::new(0.0, -4.0), 4);
+        o.sensor.detections = vec![aside, behind, oncoming_far, car];
+        let l = lead(&o).expect("the car ahead");
+        assert!((l.gap_m - (20.0 - 2.3 - 2.3)).abs() < 1e-9 && (l.speed_mps - 6.0).abs() < 1e-9, "{l:?}");
+        o.sensor.detections = vec![aside, behind, oncoming_far];
+        let l = lead(&o).expect("the cyclist");
+        assert_eq!(l.speed_mps, 0.0, "coming the other way: no speed along the route");
+        o.sensor.detections = vec![aside, behind];
+        assert_eq!(lead(&o), None, "one lane over and behind are no leads");
+        let f = frame(Layout::V6, &o, &rig(0), &EgoMemory::default());
+        assert_eq!(&f.state[f.state.len() - 3..], &[0.0, 1.0, 0.0]);
+        o.sensor.detections = vec![car];
+        let f = frame(Layout::V6, &o, &rig(0), &EgoMemory::default());
+        assert_eq!(f.state.len(), Layout::V6.state_dim());
+        let gap = &f.state[f.state.len() - 3..];
+        assert!(gap[0] == 1.0 && (gap[1] - 15.4 / 50.0).abs() < 1e-6 && (gap[2] - 0.6).abs() < 1e-6, "{gap:?}");
+        assert_eq!(&frame(Layout::V5, &o, &rig(0), &EgoMemory::default()).state[..], &f.state[..f.state.len() - 3], "v6's state is v5's and the lead");
     }
 
     #[test]
@@ -578,7 +735,7 @@ mod tests {
             }
         }
         let f = frame(Layout::V4, &o, &rig(0), &mem);
-        assert_eq!(f.state.len(), STATE_DIM);
+        assert_eq!(f.state.len(), Layout::V4.state_dim());
         assert_eq!(f.n_route, 10);
         assert_eq!(f.route.len(), 10 * ROUTE_DIM);
         // Stop sign seen, served after standing 1.1 s within 4 m of it.

@@ -9,7 +9,7 @@
 //! | 0 | actor kind (1 CAV, 2 vehicle, 3 walker) |
 //! | 1 | class (0 vehicle, 1 pedestrian, 2 cyclist) |
 //! | 2 | flags (bit 0: hazard lights; bit 1: waiting at a stop line) |
-//! | 3 | reserved (0) |
+//! | 3 | distance from the nearest carriageway, decimetres, 0..=250 ([`ObjectState::kerb_m`]; 255: none, vehicles) |
 //! | 4..8 | actor index (u32) |
 //! | 8..16, 16..24 | x, y (f64, world frame) |
 //! | 24..28 | yaw (f32) |
@@ -33,6 +33,8 @@ use laco_sim::actors::{ActorClass, ActorRef, ObjectState};
 use laco_sim::geom::Pose2;
 
 pub const RECORD_BYTES: usize = 56;
+/// Byte 3 of a record for an object with no kerb distance.
+const NO_KERB: u8 = 255;
 
 /// Why a late-fusion body was rejected.
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
@@ -69,7 +71,7 @@ pub fn encode(objects: &[ObjectState], out: &mut [u8]) {
         rec[0] = kind;
         rec[1] = class;
         rec[2] = flags;
-        rec[3] = 0;
+        rec[3] = o.kerb_m.map_or(NO_KERB, |d| (d.clamp(0.0, laco_sim::actors::KERB_RANGE_M) * 10.0).round() as u8);
         rec[4..8].copy_from_slice(&index.to_le_bytes());
         rec[8..16].copy_from_slice(&o.pose.x.to_le_bytes());
         rec[16..24].copy_from_slice(&o.pose.y.to_le_bytes());
@@ -146,9 +148,14 @@ pub fn decode(header: &PayloadHeader, body: &[u8], lanes: usize) -> Result<Vec<O
             3 => ActorClass::Static,
             c => return Err(bad(&format!("unknown class {c}"))),
         };
-        if rec[2] & !0b11 != 0 || rec[3] != 0 {
+        if rec[2] & !0b11 != 0 {
             return Err(bad("reserved bits set"));
         }
+        let kerb_m = match rec[3] {
+            NO_KERB => None,
+            d if d <= 250 => Some(d as f64 / 10.0),
+            d => return Err(bad(&format!("kerb distance {d} dm is past 250"))),
+        };
         let (x, y) = (f64_at(rec, 8), f64_at(rec, 16));
         let floats = [f32_at(rec, 24), f32_at(rec, 28), f32_at(rec, 32), f32_at(rec, 36), f32_at(rec, 40), f32_at(rec, 48), f32_at(rec, 52)];
         if !(x.is_finite() && y.is_finite() && floats.iter().all(|v| v.is_finite())) {
@@ -178,6 +185,7 @@ pub fn decode(header: &PayloadHeader, body: &[u8], lanes: usize) -> Result<Vec<O
             hazard_lights: rec[2] & 1 != 0,
             waiting_since: (rec[2] & 2 != 0).then_some(floats[6] as f64),
             threat: None,
+            kerb_m,
         });
     }
     Ok(out)
@@ -200,6 +208,7 @@ mod tests {
                 hazard_lights: false,
                 waiting_since: None,
                 threat: Some([1.0, 2.0]),
+                kerb_m: Some(1.3),
             },
             ObjectState {
                 id: ActorRef::Vehicle(9),
@@ -212,6 +221,7 @@ mod tests {
                 hazard_lights: true,
                 waiting_since: Some(4.5),
                 threat: None,
+                kerb_m: None,
             },
         ]
     }
@@ -232,6 +242,7 @@ mod tests {
         assert_eq!(back[1].lane, Some((12, 33.5)));
         assert!(back[1].hazard_lights);
         assert_eq!(back[1].waiting_since, Some(4.5));
+        assert_eq!((back[0].kerb_m, back[1].kerb_m), (Some(1.3), None), "the kerb distance travels, to the decimetre");
     }
 
     #[test]
@@ -248,6 +259,9 @@ mod tests {
         let mut b = body.clone();
         b[0] = 9;
         assert!(decode(&h, &b, 100).is_err());
+        let mut b = body.clone();
+        b[3] = 251;
+        assert!(matches!(decode(&h, &b, 100), Err(DecodeError::Record { index: 0, .. })), "a kerb distance past 25 m");
         let mut h2 = h;
         h2.tokens = 3;
         assert!(matches!(decode(&h2, &body, 100), Err(DecodeError::Count { .. })));

@@ -319,6 +319,7 @@ mod tests {
             hazard_lights: false,
             waiting_since: None,
             threat: None,
+            kerb_m: None,
         };
         let car = ObjectState { id: ActorRef::Vehicle(1), class: ActorClass::Vehicle, pose: Pose2::new(30.3, 3.5, std::f64::consts::PI), velocity: [-6.0, 0.0], size: [4.5, 1.9], ..walker };
         obs.sensor.detections = vec![car, walker];

@@ -114,3 +114,38 @@ fn fine_tuning_keeps_the_models_feature_layout() {
     let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("model/config.json")).unwrap()).unwrap();
     assert_eq!((config["laco_vla"]["features"].as_str(), config["laco_vla"]["obs_dim"].as_u64()), (Some("laco-world-v3"), Some(144)), "{}", config["laco_vla"]);
 }
+
+#[test]
+fn fine_tuning_widens_a_model_only_to_a_layout_that_extends_its_own() {
+    let tmp = tempfile::tempdir().unwrap();
+    let short = ["--steps", "3", "--no-dagger", "--max-ticks", "40", "--traffic", "5", "--routes", "2", "--overtake-routes", "0", "--suite-routes", "false", "--seeds", "1", "--batch", "4"];
+    let features = |dir: &Path| {
+        let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("model/config.json")).unwrap()).unwrap();
+        let v = &config["laco_vla"];
+        (v["features"].as_str().map(String::from), v["obs_dim"].as_u64(), v["state_dim"].as_u64())
+    };
+    // A tiny v4 model, widened to v6: the kerb fields are appended to the observation
+    // tokens, the lead to the state token.
+    let v4 = tmp.path().join("v4");
+    let mut args = vec!["train", "--out", v4.to_str().unwrap(), "--hidden", "32", "--layers", "1", "--heads", "2", "--kv-heads", "1", "--mlp", "64"];
+    args.extend(short);
+    let r = laco(&args);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    assert_eq!(features(&v4), (Some("laco-world-v4".into()), Some(137), Some(52)));
+    let v5 = tmp.path().join("v5");
+    let init = v4.join("model");
+    let mut args = vec!["train", "--out", v5.to_str().unwrap(), "--init", init.to_str().unwrap(), "--features", "laco-world-v6"];
+    args.extend(short);
+    let r = laco(&args);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    assert!(String::from_utf8_lossy(&r.stderr).contains("widening its features from laco-world-v4 to laco-world-v6"));
+    assert_eq!(features(&v5), (Some("laco-world-v6".into()), Some(139), Some(55)));
+    // The shipped v3 model cannot become v5: v5 is not v3 with fields appended.
+    let weights = concat!(env!("CARGO_MANIFEST_DIR"), "/../laco-model/weights");
+    let refused = tmp.path().join("no");
+    let mut args = vec!["train", "--out", refused.to_str().unwrap(), "--init", weights, "--features", "laco-world-v5"];
+    args.extend(short);
+    let r = laco(&args);
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(!r.status.success() && err.contains("laco-world-v3") && err.contains("does not extend"), "{err}");
+}

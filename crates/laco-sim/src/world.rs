@@ -635,6 +635,7 @@ impl World {
                 hazard_lights: false,
                 waiting_since: cav.waiting_since,
                 threat: None,
+                kerb_m: None,
             });
             second.push(None);
         }
@@ -644,7 +645,7 @@ impl World {
         }
         for w in &self.walkers {
             if !w.is_down() {
-                objects.push(w.object());
+                objects.push(w.object(&map));
                 second.push(None);
             }
         }

@@ -101,11 +101,15 @@ pub struct TrainArgs {
     /// fine-tuning. Its features and backbone are kept (--hidden etc. are ignored).
     #[arg(long, value_name = "DIR", conflicts_with = "resume")]
     pub init: Option<PathBuf>,
-    /// Feature layout of a new model (`laco-world-v4`: 12 object tokens, world frame only;
-    /// `laco-world-v3`: the shipped model's 6, with distance and rank). A resumed or
-    /// fine-tuned model keeps its own.
-    #[arg(long, value_name = "NAME", default_value = features::Layout::TRAIN.name, value_parser = parse_layout)]
-    pub features: features::Layout,
+    /// Feature layout of a new model (default `laco-world-v4`: 12 object tokens, world
+    /// frame only; `laco-world-v3`: the shipped model's 6, with distance and rank;
+    /// `laco-world-v5`: v4 and where walkers stand against the carriageway; `laco-world-v6`:
+    /// v5 and the lead in the state token). A resumed
+    /// model keeps its own; so does a fine-tuned one, unless this names a layout that
+    /// extends it (v4 → v5 or v6, v5 → v6): the model is then widened, the new fields' input weights
+    /// starting at 0.
+    #[arg(long, value_name = "NAME", value_parser = parse_layout)]
+    pub features: Option<features::Layout>,
     /// Relative frequency, beside --mix, of the collaboration tasks: late fusion (the
     /// collaborators' detections in the ego's object tokens) and a collaborator's LACO
     /// payload of the previous tick, made by the model being trained; both labelled by a
@@ -323,15 +327,33 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         let (vla, varmap) = Vla::load_trainable(dir).with_context(|| format!("--init {}", dir.display()))?;
         laco_agent::drive::check_model(&vla).map_err(|e| anyhow::anyhow!("--init {}: {e}", dir.display()))?;
         eprintln!("fine-tuning {} (fingerprint {})", dir.display(), vla.fingerprint()?);
-        Trainer::new(vla, varmap, tcfg)?
+        let own = features::Layout::of(&vla);
+        match args.features.filter(|&l| l != own) {
+            None => Trainer::new(vla, varmap, tcfg)?,
+            Some(wider) if wider.extends(own) => {
+                eprintln!(
+                    "widening its features from {} to {} ({} to {} floats per observation token, {} to {} in the state token)",
+                    own.name,
+                    wider.name,
+                    own.obs_dim(),
+                    wider.obs_dim(),
+                    own.state_dim(),
+                    wider.state_dim()
+                );
+                let (vla, varmap) = vla.widen(wider.name, wider.obs_dim(), wider.state_dim()).with_context(|| format!("--init {} --features {}", dir.display(), wider.name))?;
+                Trainer::new(vla, varmap, tcfg)?
+            }
+            Some(other) => bail!("--features {}: the model in {} reads {}, and {} does not extend it (only appended fields can be learnt on top of a trained model)", other.name, dir.display(), own.name, other.name),
+        }
     } else {
+        let new_layout = args.features.unwrap_or(features::Layout::TRAIN);
         let mut lm = ModelConfig::llama(0, args.hidden, args.mlp, args.layers, args.heads, args.kv_heads);
         lm.max_position_embeddings = 512;
         let vc = VlaConfig {
             format: VlaConfig::FORMAT,
-            features: args.features.name.into(),
-            obs_dim: args.features.obs_dim(),
-            state_dim: features::STATE_DIM,
+            features: new_layout.name.into(),
+            obs_dim: new_layout.obs_dim(),
+            state_dim: new_layout.state_dim(),
             route_dim: features::ROUTE_DIM,
             vocab: vocab.words().to_vec(),
         };

@@ -361,17 +361,50 @@ impl Vla {
     /// Loads a VLA folder as trainable variables (to resume or fine-tune).
     pub fn load_trainable(dir: impl AsRef<Path>) -> Result<(Vla, VarMap)> {
         let vla = Self::load(dir)?;
+        Self::trainable(vla.lm.config().clone(), vla.cfg.clone(), vla.named_parameters())
+    }
+
+    /// A trainable copy of this model that reads `obs_dim` floats per observation token and
+    /// `state_dim` in the state token, in the feature layout `features`: the layout this
+    /// model reads with fields appended to those tokens. The input weights of the appended
+    /// fields start at 0, so until training moves them the copy decides exactly as this
+    /// model does on the fields they share.
+    pub fn widen(&self, features: &str, obs_dim: usize, state_dim: usize) -> Result<(Vla, VarMap)> {
+        let (old_obs, old_state) = (self.cfg.obs_dim, self.cfg.state_dim);
+        if obs_dim < old_obs || state_dim < old_state || (obs_dim, state_dim) == (old_obs, old_state) {
+            return Err(ModelError::Input(format!(
+                "widening to {obs_dim} floats per observation token and {state_dim} in the state token: the model reads {old_obs} and {old_state}, and widening must add fields"
+            )));
+        }
+        let cfg = VlaConfig { features: features.to_string(), obs_dim, state_dim, ..self.cfg.clone() };
+        let mut params = self.named_parameters();
+        for (name, t) in params.iter_mut() {
+            let extra = match name.as_str() {
+                "vla.obs_proj.fc1.weight" => obs_dim - old_obs,
+                "vla.state_proj.fc1.weight" => state_dim - old_state,
+                _ => 0,
+            };
+            if extra > 0 {
+                let zeros = Tensor::zeros((t.dims()[0], extra), t.dtype(), t.device())?;
+                *t = Tensor::cat(&[&*t, &zeros], 1).map_err(|e| ModelError::Input(format!("widening {name}: {e}")))?;
+            }
+        }
+        Self::trainable(self.lm.config().clone(), cfg, params)
+    }
+
+    /// A VLA whose parameters are fresh variables holding `params`' values.
+    fn trainable(lm_cfg: ModelConfig, cfg: VlaConfig, params: Vec<(String, Tensor)>) -> Result<(Vla, VarMap)> {
         let varmap = VarMap::new();
         let mut tensors = HashMap::new();
         {
             let mut data = varmap.data().lock().map_err(|_| ModelError::Input("VarMap lock poisoned".into()))?;
-            for (name, t) in vla.named_parameters() {
+            for (name, t) in params {
                 let var = candle_core::Var::from_tensor(&t)?;
                 tensors.insert(name.clone(), var.as_tensor().clone());
                 data.insert(name, var);
             }
         }
-        let vla = Self::from_parts(vla.lm.config().clone(), vla.cfg.clone(), tensors)?;
+        let vla = Self::from_parts(lm_cfg, cfg, tensors)?;
         Ok((vla, varmap))
     }
 
@@ -706,5 +739,31 @@ mod tests {
         assert!((back.shift_m + 1.0).abs() < 1e-5 && (back.acc + 2.0).abs() < 1e-5);
         let free = Motion { stop_m: Some(55.0), ..m }.targets();
         assert_eq!(free[1], 0.0, "a stop beyond the horizon is no stop");
+    }
+
+    #[test]
+    fn a_widened_model_decides_as_before_whatever_the_new_fields_hold() {
+        let vla = builtin().unwrap();
+        let c = vla.config().clone();
+        let (wide, varmap) = vla.widen("wider", c.obs_dim + 3, c.state_dim + 2).unwrap();
+        assert_eq!((wide.config().features.as_str(), wide.config().obs_dim, wide.config().state_dim), ("wider", c.obs_dim + 3, c.state_dim + 2));
+        assert!(varmap.all_vars().len() == vla.named_parameters().len(), "every parameter trainable");
+        let mut rng = crate::model::SplitMix64(7);
+        let mut floats = |n: usize| (0..n).map(|_| rng.normal() as f32).collect::<Vec<f32>>();
+        let n_obs = 5;
+        let frame = Frame { obs: floats(n_obs * c.obs_dim), n_obs, state: floats(c.state_dim), route: floats(3 * c.route_dim), n_route: 3 };
+        let extra = floats(n_obs * 3);
+        let wide_obs: Vec<f32> = frame.obs.chunks(c.obs_dim).zip(extra.chunks(3)).flat_map(|(a, b)| a.iter().chain(b).copied()).collect();
+        let wide_state: Vec<f32> = frame.state.iter().copied().chain(floats(2)).collect();
+        let wide_frame = Frame { obs: wide_obs, state: wide_state, ..frame.clone() };
+        let inst = [special::UNK];
+        let prompt = |f| Prompt { frame: f, instruction: &inst, context: &[], visual: &[] };
+        // (Equal up to the summation order of the input projection's matrix product.)
+        let (a, b) = (vla.decide(&prompt(&frame), None).unwrap(), wide.decide(&prompt(&wide_frame), None).unwrap());
+        let (ta, tb) = (a.targets(), b.targets());
+        assert!(ta.iter().zip(&tb).all(|(x, y)| (x - y).abs() < 1e-4), "{a:?} vs {b:?}");
+        assert!(wide.decide(&prompt(&frame), None).is_err(), "the narrow frame is refused");
+        assert!(vla.widen("same", c.obs_dim, c.state_dim).is_err(), "widening must add fields");
+        assert!(vla.widen("narrower", c.obs_dim + 1, c.state_dim - 1).is_err(), "and remove none");
     }
 }

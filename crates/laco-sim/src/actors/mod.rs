@@ -78,6 +78,21 @@ pub struct ObjectState {
     /// Ground truth only a privileged driver may use: this actor is a scripted
     /// hazard that will cross the road here (world point) when triggered.
     pub threat: Option<[f64; 2]>,
+    /// Pedestrians and cyclists: how far from the nearest carriageway (a road's area
+    /// between junctions) they are, m, 0 on it, to 0.1 m and at most
+    /// [`KERB_RANGE_M`]; `None` for vehicles. What a perception stack with the map reports
+    /// of a detection, the same from any viewpoint: "standing at the kerb" is read from it.
+    #[serde(default)]
+    pub kerb_m: Option<f64>,
+}
+
+/// How far from a carriageway [`ObjectState::kerb_m`] still measures.
+pub const KERB_RANGE_M: f64 = 25.0;
+
+/// [`ObjectState::kerb_m`] of a walker at `p` on `map`.
+pub fn kerb_distance(map: &crate::map::Map, p: Vec2) -> f64 {
+    let d = map.roads.iter().map(|r| r.area.distance(p)).fold(KERB_RANGE_M, f64::min);
+    (d * 10.0).round() / 10.0
 }
 
 impl ObjectState {

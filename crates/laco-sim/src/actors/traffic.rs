@@ -480,6 +480,7 @@ impl TrafficVehicle {
             hazard_lights: self.behavior.parked,
             waiting_since: self.waiting_since.filter(|_| !self.stop_served),
             threat: self.threat,
+            kerb_m: None,
         }
     }
 

@@ -74,7 +74,8 @@ impl Walker {
         Pose2::new(self.pos.x, self.pos.y, self.heading)
     }
 
-    pub fn object(&self) -> ObjectState {
+    /// The walker as the world knows it, on `map` (for its distance from the kerb).
+    pub fn object(&self, map: &Map) -> ObjectState {
         let v = crate::geom::dir(self.heading) * self.speed;
         ObjectState {
             id: self.actor(),
@@ -87,6 +88,7 @@ impl Walker {
             hazard_lights: false,
             waiting_since: None,
             threat: self.threat,
+            kerb_m: Some(super::kerb_distance(map, self.pos)),
         }
     }
 
