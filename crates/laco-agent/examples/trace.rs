@@ -1,0 +1,136 @@
+//! Per-tick decisions of a driving model beside the experts', on one route of a suite: what
+//! the model decides, what the sensor expert decides on the same sensor frame (and the same
+//! shared detections), and what the privileged expert decides, with the expert's reason.
+//! The model drives; the experts only decide. Lines are printed every `--every` ticks, and
+//! every second tick where the model and the sensor expert disagree on stopping or a
+//! scripted hazard is within 30 m (ground truth, shown for reading only); infractions are
+//! printed as they happen.
+//!
+//! ```sh
+//! cargo run --release -p laco-agent --example trace -- --model DIR --route r03 --seed 3 [--share-perception] [--suite quick] [--every 50]
+//! ```
+
+use std::process::ExitCode;
+use std::sync::Arc;
+
+use laco_agent::dataset::motion_label;
+use laco_agent::drive::{ModelDriver, control_for};
+use laco_model::vla::Motion;
+use laco_sim::actors::vehicle::Control;
+use laco_sim::driver::{Driver, DriverInput};
+use laco_sim::episode::{EpisodeConfig, build_world};
+use laco_sim::expert::{DriverKind, Expert};
+use laco_sim::map::Map;
+use laco_sim::suite::Suite;
+
+struct Args {
+    model: Option<String>,
+    suite: String,
+    route: String,
+    seed: u64,
+    share: bool,
+    every: u64,
+}
+
+const USAGE: &str = "usage: trace [--model DIR] --route NAME [--suite quick] [--seed N] [--share-perception] [--every TICKS]";
+
+fn parse(mut it: impl Iterator<Item = String>) -> Result<Args, String> {
+    let mut a = Args { model: None, suite: "quick".into(), route: String::new(), seed: 0, share: false, every: 50 };
+    while let Some(flag) = it.next() {
+        let mut value = |name: &str| it.next().ok_or_else(|| format!("{name} needs a value"));
+        match flag.as_str() {
+            "--model" => a.model = Some(value("--model")?),
+            "--suite" => a.suite = value("--suite")?,
+            "--route" => a.route = value("--route")?,
+            "--seed" => a.seed = value("--seed")?.parse().map_err(|e| format!("--seed: {e}"))?,
+            "--every" => a.every = value("--every")?.parse::<u64>().map_err(|e| format!("--every: {e}"))?.max(1),
+            "--share-perception" => a.share = true,
+            other => return Err(format!("unknown argument `{other}`")),
+        }
+    }
+    if a.route.is_empty() {
+        return Err("--route is required".into());
+    }
+    Ok(a)
+}
+
+fn fmt(m: &Motion) -> String {
+    format!("v{:4.1} s{:>5} l{:4.1}", m.v_des, m.stop_m.map_or("-".into(), |s| format!("{s:.1}")), m.lead_mps)
+}
+
+fn run(a: Args) -> Result<(), String> {
+    let map = Arc::new(Map::default_map().map_err(|e| format!("map: {e}"))?);
+    let suite = Suite::load(&a.suite, &map).map_err(|e| format!("suite {}: {e}", a.suite))?;
+    let entry = suite.routes.iter().find(|r| r.name == a.route).ok_or_else(|| format!("suite {} has no route {}", a.suite, a.route))?;
+    let vla = match &a.model {
+        Some(dir) => laco_model::vla::Vla::load(dir).map_err(|e| format!("model {dir}: {e}"))?,
+        None => laco_model::vla::builtin().map_err(|e| format!("built-in model: {e}"))?,
+    };
+    laco_agent::drive::check_model(&vla)?;
+    let vla = Arc::new(vla);
+    let cfg = EpisodeConfig { driver: DriverKind::Sensor, seed: a.seed, share_perception: a.share, ..EpisodeConfig::default() };
+    let mut world = build_world(map, entry, &cfg).map_err(|e| e.to_string())?;
+    let map = world.map.clone();
+    let n = world.cavs.len();
+    let mut models: Vec<ModelDriver> = (0..n).map(|_| ModelDriver::new(vla.clone(), cfg.rig.clone())).collect();
+    let mut sensor: Vec<Expert> = (0..n).map(|_| Expert::new(DriverKind::Sensor)).collect();
+    let mut privileged: Vec<Expert> = (0..n).map(|_| Expert::new(DriverKind::Privileged)).collect();
+    let mut controls = vec![Control::STOP; n];
+    let max_ticks = world.cavs.iter().map(|c| c.criteria.route_timeout_s()).fold(0.0, f64::max) / cfg.timing.tick_s() + 10.0;
+    let mut events_seen = vec![0usize; n];
+    while !world.done() && (world.tick as f64) < max_ticks {
+        let obs: Vec<_> = (0..n).map(|i| world.observe(i, &cfg.rig)).collect();
+        let nav: Vec<_> = (0..n).map(|i| world.observe_nav(i)).collect();
+        for i in 0..n {
+            if !world.cavs[i].active() {
+                controls[i] = Control::STOP;
+                continue;
+            }
+            let shared: Vec<_> = if a.share {
+                obs.iter().enumerate().filter(|&(j, _)| j != i && world.cavs[j].active()).flat_map(|(_, o)| o.sensor.detections.iter().copied()).collect()
+            } else {
+                Vec::new()
+            };
+            let m = models[i].decide_with_shared(&obs[i], &shared).map_err(|e| format!("vehicle {i} at tick {}: {e}", world.tick))?;
+            let route = &world.cavs[i].route;
+            sensor[i].drive(&DriverInput { obs: &obs[i], map: &map, route, truth: None, shared: &shared });
+            privileged[i].drive(&DriverInput { obs: &nav[i], map: &map, route, truth: Some(world.objects()), shared: &[] });
+            let (s, p) = (motion_label(&sensor[i].trace), motion_label(&privileged[i].trace));
+            controls[i] = control_for(&obs[i], &m);
+            let me = obs[i].pose.pos();
+            let hazard = world.objects().iter().filter(|o| o.threat.is_some()).map(|o| (o.pose.pos() - me).norm()).fold(f64::INFINITY, f64::min);
+            let notable = (m.stop_m.is_some() != s.stop_m.is_some() || hazard < 30.0) && world.tick % 2 == 0;
+            if world.tick % a.every == 0 || notable {
+                println!(
+                    "t{:5.1} V{i} speed {:4.1} hazard {:5.1} m | model {} | sensor {} [{}] | privileged {} [{}]",
+                    world.time,
+                    obs[i].speed,
+                    hazard,
+                    fmt(&m),
+                    fmt(&s),
+                    sensor[i].reason(),
+                    fmt(&p),
+                    privileged[i].reason()
+                );
+            }
+        }
+        world.step(&controls);
+        for (i, c) in world.cavs.iter().enumerate() {
+            for e in &c.criteria.events[events_seen[i]..] {
+                println!("  infraction V{i} at t{:.1}: {:?} (other: {:?})", e.time_s, e.kind, e.other);
+            }
+            events_seen[i] = c.criteria.events.len();
+        }
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    match parse(std::env::args().skip(1)).and_then(run) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("trace: {e}\n{USAGE}");
+            ExitCode::FAILURE
+        }
+    }
+}
