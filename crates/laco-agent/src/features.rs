@@ -46,8 +46,8 @@
 //! | 135..137 | length, width / 5 m |
 //! | `laco-world-v3` only: 137 | distance from the ego / 50 m |
 //! | `laco-world-v3` only: 138..144 | its rank, one-hot (0 nearest; set on empty tokens too) |
-//! | `laco-world-v5` only: 137 | pedestrians and cyclists: distance from the nearest carriageway / 5 m, at most 1 (0 for vehicles and empty tokens) |
-//! | `laco-world-v5` only: 138 | pedestrians and cyclists: 1 when on a carriageway |
+//! | `laco-world-v5` and `-v6` only: 137 | pedestrians and cyclists: distance from the nearest carriageway / 5 m, at most 1 (0 for vehicles and empty tokens) |
+//! | `laco-world-v5` and `-v6` only: 138 | pedestrians and cyclists: 1 when on a carriageway |
 //!
 //! # Layouts
 //! A model records the layout it was trained on (`features` in its config) and is fed that
@@ -357,11 +357,16 @@ pub struct Lead {
 }
 
 /// The nearest detected road user whose centre lies within the ego's corridor (its half
-/// width, half the road user's smaller extent and 0.35 m) along the route's waypoints, up
-/// to [`LEAD_RANGE_M`] ahead: what an ACC radar with the route reports, measured from the
-/// ego and so only in the ego's own state token.
+/// width, half the road user's smaller extent and the expert's corridor margin) along the
+/// route's waypoints, up to [`LEAD_RANGE_M`] ahead: what an ACC radar with the route
+/// reports, measured from the ego and so only in the ego's own state token.
+///
+/// (The projection clamps to the polyline's segments and takes the direction of the
+/// segment it lands on; `geom::Path::project` extrapolates past the ends and takes the
+/// next segment's heading at a vertex, which would change the v6 models' inputs.)
 pub fn lead(obs: &Observation) -> Option<Lead> {
     let car = laco_sim::actors::VehicleParams::CAR;
+    let margin = laco_sim::expert::ExpertParams::default().corridor_margin;
     let mut path = vec![Vec2::zeros()];
     path.extend(obs.waypoints.iter().map(|w| Vec2::new(w[0], w[1])));
     let mut best: Option<Lead> = None;
@@ -386,7 +391,7 @@ pub fn lead(obs: &Observation) -> Option<Lead> {
         }
         let Some((s, lat, u)) = near else { continue };
         let reach = 0.5 * o.size[0].max(o.size[1]);
-        if s <= 0.0 || s > LEAD_RANGE_M || lat > 0.5 * car.width + 0.5 * o.size[0].min(o.size[1]) + 0.35 {
+        if s <= 0.0 || s > LEAD_RANGE_M || lat > 0.5 * car.width + 0.5 * o.size[0].min(o.size[1]) + margin {
             continue;
         }
         let along = obs.pose.dir_to_local(o.vel()).dot(&u).max(0.0);
