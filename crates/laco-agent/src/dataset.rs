@@ -287,9 +287,12 @@ pub fn collect_episode(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &Colle
                 motion: motion_label(&v.trace),
                 ..Sample::default()
             };
+            sample.caution.privileged = v.trace.cautious;
             if let Some(c) = &v.collab {
                 sample.shared_motion = Some(motion_label(&c.trace));
                 sample.alone_motion = Some(motion_label(&c.alone));
+                sample.caution.shared = c.trace.cautious;
+                sample.caution.alone = c.alone.cautious;
                 sample.shared_frame = shared_frame(cfg.layout, v.obs, c.shared, &cfg.rig, v.memory);
                 sample.collab = c.sender.map(|(j, o, m)| CollabView { sender: j as u32, frame: features::frame(cfg.layout, o, &cfg.rig, m), instruction: vocab.encode(text::instruction(o.command)) });
             }
@@ -431,4 +434,31 @@ fn accepted(map: &Map, entry: serde_json::Value, seed: u64) -> Option<RouteEntry
     let entry = serde_json::from_value::<RouteEntry>(entry).ok()?;
     let cfg = EpisodeConfig { driver: DriverKind::Privileged, vehicles: 2, seed, density: Density { vehicles: 0, pedestrians: 0, cyclists: 0, rule_breaker_share: 0.0 }, ..EpisodeConfig::default() };
     build_world(Arc::new(map.clone()), &entry, &cfg).is_ok().then_some(entry)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_walker_at_the_kerb_that_only_the_collaborator_sees_makes_the_shared_label_cautious() {
+        // Route r03 of the suite: a pedestrian waits at the kerb behind a parked truck; the
+        // oncoming collaborator sees it.
+        let map = Arc::new(Map::default_map().unwrap());
+        let suite = laco_sim::suite::Suite::load("full", &map).unwrap();
+        let entry = suite.routes.iter().find(|r| r.name == "r03").unwrap();
+        let vocab = Vocab::new(&text::vocabulary()).unwrap();
+        let cfg = CollectConfig { seeds: vec![0], every: 2, noise_share: 0.0, collab: true, ..CollectConfig::default() };
+        let samples = collect_episode(map, entry, 0, &cfg, &vocab, None).unwrap();
+        let only_shared = samples.iter().filter(|s| s.caution.shared && !s.caution.alone).count();
+        assert!(only_shared > 0, "of {} samples, none where the shared detections alone make the sensor expert cautious", samples.len());
+        // A cautious label has lowered its desired speed below cruise, and caution is not
+        // the rule even on a route built around a walker at the kerb.
+        for s in samples.iter().filter(|s| s.caution.shared) {
+            let m = s.shared_motion.unwrap();
+            assert!(m.v_des < 8.0 - laco_sim::expert::CAUTION_MPS as f32, "a cautious label at {} m/s", m.v_des);
+        }
+        let cautious = samples.iter().filter(|s| s.caution.shared || s.caution.alone || s.caution.privileged).count();
+        assert!(cautious * 2 < samples.len(), "{cautious} of {} samples cautious", samples.len());
+    }
 }

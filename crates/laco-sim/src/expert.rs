@@ -179,7 +179,16 @@ pub struct PlanTrace {
     pub lead_mps: f64,
     /// Lateral shift of the pursuit point (left positive), m: overtaking.
     pub shift_m: f64,
+    /// Whether caution lowered `v_des` by more than [`CAUTION_MPS`] below the route's own
+    /// speed (cruise capped by curvature): a walker standing at the kerb ahead, or for the
+    /// privileged expert a scripted hazard it anticipates. Such decisions are rare in any
+    /// rollout, and a learned driver that misses them drives into the walker who steps out.
+    pub cautious: bool,
 }
+
+/// How far below the route's speed (m/s) caution must lower `v_des` to count as
+/// [`PlanTrace::cautious`].
+pub const CAUTION_MPS: f64 = 0.5;
 
 impl Expert {
     pub fn new(kind: DriverKind) -> Self {
@@ -492,6 +501,7 @@ impl Expert {
             stop_m: plan.stop.map(|(_, m, _)| m),
             lead_mps: plan.stop.map_or(0.0, |(_, _, l)| l),
             shift_m: shift,
+            cautious: plan.v_des < v_cap - CAUTION_MPS,
         };
         let brake = if v < 0.05 && plan.acc < 0.0 { 1.0 } else { brake };
         Control { steer, throttle, brake }

@@ -40,6 +40,11 @@ pub struct TrainArgs {
     /// times as often as the others (1: uniform).
     #[arg(long, default_value_t = 3)]
     pub shift_repeat: usize,
+    /// Driving batches draw samples whose label slows down for caution (a walker standing
+    /// at the kerb ahead, a hazard the privileged expert anticipates) this many times as
+    /// often as the others (1: uniform); multiplies with --shift-repeat.
+    #[arg(long, default_value_t = 1)]
+    pub caution_repeat: usize,
     /// Also train on the full suite's routes that are not in the quick suite.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub suite_routes: bool,
@@ -255,8 +260,8 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     if args.mix.len() != 3 || args.mix.iter().any(|m| !m.is_finite() || *m < 0.0) || args.mix.iter().sum::<f64>() <= 0.0 {
         bail!("--mix: give three shares, drive,describe,context, each at least 0 and not all 0 (got {:?})", args.mix);
     }
-    if args.steps == 0 || args.batch == 0 || args.shift_repeat == 0 {
-        bail!("--steps, --batch and --shift-repeat must be at least 1");
+    if args.steps == 0 || args.batch == 0 || args.shift_repeat == 0 || args.caution_repeat == 0 {
+        bail!("--steps, --batch, --shift-repeat and --caution-repeat must be at least 1");
     }
     if !(0.0..0.9).contains(&args.noise) {
         bail!("--noise must be a share in [0, 0.9), got {}", args.noise);
@@ -314,6 +319,7 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         seed: args.seed,
         mix: [args.mix[0], args.mix[1], args.mix[2]],
         shift_repeat: args.shift_repeat,
+        caution_repeat: args.caution_repeat,
         collab_mix: [args.collab_mix[0], args.collab_mix[1]],
         collab_repeat: args.collab_repeat.max(1),
         sensor_labels: args.sensor_labels,
@@ -392,6 +398,9 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     }
     let lane_changes = |d: &[Sample]| d.iter().filter(|s| s.motion.shift_m.abs() > SHIFT_SAMPLE_M).count();
     eprintln!("{} training samples change lanes (|shift| > {SHIFT_SAMPLE_M} m; drawn {}x as often in driving batches)", lane_changes(&train), args.shift_repeat);
+    let labels = trainer.config.labels();
+    let cautious = train.iter().filter(|s| s.cautious_for(Task::Drive, labels)).count();
+    eprintln!("{cautious} training samples slow down for caution under the driving labels (drawn {}x as often in driving batches)", trainer.config.caution_repeat);
 
     if collab {
         let count = |t: Task| train.iter().filter(|s| t.accepts(s)).count();

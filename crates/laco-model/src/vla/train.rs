@@ -97,6 +97,29 @@ pub struct Sample {
     /// sensor alone: where the two differ, collaboration changes what to do.
     #[serde(default)]
     pub alone_motion: Option<Motion>,
+    /// Which of the labels slow down for caution (laco-sim's `PlanTrace::cautious`).
+    #[serde(default)]
+    pub caution: Caution,
+}
+
+/// Which of a sample's labels lower the desired speed for caution (a walker at the kerb,
+/// a hazard the privileged expert anticipates): one flag per label source.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Caution {
+    /// [`Sample::motion`].
+    pub privileged: bool,
+    /// [`Sample::alone_motion`].
+    pub alone: bool,
+    /// [`Sample::shared_motion`].
+    pub shared: bool,
+}
+
+/// Which of a sample's decisions labels a task.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Source {
+    Privileged,
+    Alone,
+    Shared,
 }
 
 /// A batch: samples, the task they train and which labels drive it.
@@ -140,15 +163,35 @@ impl Sample {
         }
     }
 
+    /// Which decision labels `task` under `labels` (the privileged expert's where the
+    /// chosen one was not recorded).
+    fn source_for(&self, task: Task, labels: Labels) -> Source {
+        let (shared, alone) = (self.shared_motion.is_some(), self.alone_motion.is_some());
+        match (task, labels) {
+            (Task::DriveShared | Task::DriveWithPayload, _) if shared => Source::Shared,
+            (Task::DriveWithContext, Labels::Observable) if shared => Source::Shared,
+            (Task::DriveWithContext | Task::Drive, Labels::Observable) if alone => Source::Alone,
+            _ => Source::Privileged,
+        }
+    }
+
     /// The motion label of `task` under `labels`.
     fn motion_for(&self, task: Task, labels: Labels) -> Motion {
-        let label = match (task, labels) {
-            (Task::DriveShared | Task::DriveWithPayload, _) => self.shared_motion,
-            (Task::DriveWithContext, Labels::Observable) => self.shared_motion.or(self.alone_motion),
-            (Task::Drive, Labels::Observable) => self.alone_motion,
-            _ => None,
+        let label = match self.source_for(task, labels) {
+            Source::Shared => self.shared_motion,
+            Source::Alone => self.alone_motion,
+            Source::Privileged => None,
         };
         label.unwrap_or(self.motion)
+    }
+
+    /// Whether the label of `task` under `labels` slows down for caution.
+    pub fn cautious_for(&self, task: Task, labels: Labels) -> bool {
+        match self.source_for(task, labels) {
+            Source::Shared => self.caution.shared,
+            Source::Alone => self.caution.alone,
+            Source::Privileged => self.caution.privileged,
+        }
     }
 }
 
@@ -491,13 +534,18 @@ impl AdamW {
 
 /// The indices a batch of `task` draws from (empty: every sample, uniformly): driving
 /// with a context needs a context; driving tasks repeat lane-change samples
-/// `shift_repeat` times ([`TrainConfig::shift_repeat`]).
-fn batch_pool(data: &[Sample], task: Task, shift_repeat: usize, collab_repeat: usize) -> Vec<usize> {
-    let repeat = if task == Task::Describe { 1 } else { shift_repeat.max(1) };
+/// [`TrainConfig::shift_repeat`] times and cautious ones [`TrainConfig::caution_repeat`]
+/// times, collaboration tasks the samples where collaboration matters
+/// [`TrainConfig::collab_repeat`] times (the factors multiply).
+fn batch_pool(data: &[Sample], task: Task, config: &TrainConfig) -> Vec<usize> {
+    let driving = task != Task::Describe;
+    let (repeat, caution_repeat) = if driving { (config.shift_repeat.max(1), config.caution_repeat.max(1)) } else { (1, 1) };
     let selective = !matches!(task, Task::Drive | Task::Describe);
-    if repeat == 1 && !selective {
+    if repeat == 1 && caution_repeat == 1 && !selective {
         return Vec::new();
     }
+    let labels = config.labels();
+    let collab_repeat = config.collab_repeat;
     let collab = Task::COLLAB.contains(&task);
     let mut pool = Vec::with_capacity(data.len());
     for (i, s) in data.iter().enumerate() {
@@ -506,6 +554,9 @@ fn batch_pool(data: &[Sample], task: Task, shift_repeat: usize, collab_repeat: u
         }
         // Lane-change samples are the privileged label's, under either labelling.
         let mut n = if s.motion_for(task, Labels::Privileged).shift_m.abs() > SHIFT_SAMPLE_M { repeat } else { 1 };
+        if s.cautious_for(task, labels) {
+            n *= caution_repeat;
+        }
         if collab && s.collaboration_matters() {
             n *= collab_repeat.max(1);
         }
@@ -541,6 +592,11 @@ pub struct TrainConfig {
     /// ([`Sample::collaboration_matters`]) this many times as often as the others.
     #[serde(default = "one")]
     pub collab_repeat: usize,
+    /// Driving batches draw a sample whose label slows down for caution
+    /// ([`Sample::caution`], the label the batch trains on) this many times as often as the
+    /// others; 1: no reweighting. Without it the desired speed ignores a walker at the kerb.
+    #[serde(default = "one")]
+    pub caution_repeat: usize,
     /// Label ego-only driving batches with the sensor expert on the ego's own sensor
     /// ([`Sample::alone_motion`], where recorded) instead of the privileged expert, and
     /// driving with a text context with the sensor expert given the shared detections
@@ -559,7 +615,7 @@ fn one() -> usize {
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        TrainConfig { steps: 3000, batch: 24, lr: 1e-3, warmup_steps: 100, final_lr_frac: 0.05, weight_decay: 0.01, seed: 0, mix: [0.45, 0.35, 0.2], shift_repeat: 1, collab_mix: [0.0, 0.0], collab_repeat: 1, sensor_labels: false }
+        TrainConfig { steps: 3000, batch: 24, lr: 1e-3, warmup_steps: 100, final_lr_frac: 0.05, weight_decay: 0.01, seed: 0, mix: [0.45, 0.35, 0.2], shift_repeat: 1, collab_mix: [0.0, 0.0], collab_repeat: 1, caution_repeat: 1, sensor_labels: false }
     }
 }
 
@@ -648,7 +704,7 @@ impl Trainer {
         if !data.iter().any(|s| task.accepts(s)) {
             task = Task::Drive;
         }
-        let pool = batch_pool(data, task, self.config.shift_repeat, self.config.collab_repeat);
+        let pool = batch_pool(data, task, &self.config);
         let samples: Vec<&Sample> = (0..self.config.batch.max(1))
             .map(|_| {
                 let r = self.rng.next_u64() as usize;
@@ -735,17 +791,37 @@ mod tests {
         }
     }
 
+    /// [`batch_pool`] with these repeats and privileged labels.
+    fn pool(data: &[Sample], task: Task, shift_repeat: usize, collab_repeat: usize) -> Vec<usize> {
+        batch_pool(data, task, &TrainConfig { shift_repeat, collab_repeat, ..TrainConfig::default() })
+    }
+
+    #[test]
+    fn cautious_samples_are_repeated_by_the_label_the_batch_trains_on() {
+        let mut data = vec![sample(0.0, true), sample(0.0, true), sample(-2.5, true)];
+        data[1].caution.privileged = true;
+        data[2].caution.privileged = true;
+        // Sample 0's sensor label is cautious, its privileged one is not.
+        data[0].alone_motion = Some(data[0].motion);
+        data[0].caution.alone = true;
+        let config = |labels: bool| TrainConfig { shift_repeat: 3, caution_repeat: 2, sensor_labels: labels, ..TrainConfig::default() };
+        assert_eq!(batch_pool(&data, Task::Drive, &config(false)), vec![0, 1, 1, 2, 2, 2, 2, 2, 2], "the factors multiply");
+        assert_eq!(batch_pool(&data, Task::Drive, &config(true)), vec![0, 0, 1, 1, 2, 2, 2, 2, 2, 2]);
+        assert!(batch_pool(&data, Task::Describe, &config(false)).is_empty(), "descriptions are not reweighted");
+        assert!(batch_pool(&data, Task::Drive, &TrainConfig { caution_repeat: 2, ..TrainConfig::default() }).len() == 5);
+    }
+
     #[test]
     fn lane_change_samples_are_repeated_in_driving_batches_only() {
         let data = vec![sample(0.0, true), sample(-2.5, false), sample(0.4, true), sample(3.0, true)];
         // Uniform draws: no pool, except that a context is required.
-        assert!(batch_pool(&data, Task::Drive, 1, 1).is_empty());
-        assert_eq!(batch_pool(&data, Task::DriveWithContext, 1, 1), vec![0, 2, 3]);
+        assert!(pool(&data, Task::Drive, 1, 1).is_empty());
+        assert_eq!(pool(&data, Task::DriveWithContext, 1, 1), vec![0, 2, 3]);
         // Samples shifting by more than SHIFT_SAMPLE_M (1 and 3; not 0.4 m) come `repeat` times.
-        assert_eq!(batch_pool(&data, Task::Drive, 3, 1), vec![0, 1, 1, 1, 2, 3, 3, 3]);
-        assert_eq!(batch_pool(&data, Task::DriveWithContext, 3, 1), vec![0, 2, 3, 3, 3]);
+        assert_eq!(pool(&data, Task::Drive, 3, 1), vec![0, 1, 1, 1, 2, 3, 3, 3]);
+        assert_eq!(pool(&data, Task::DriveWithContext, 3, 1), vec![0, 2, 3, 3, 3]);
         // Descriptions are not reweighted.
-        assert!(batch_pool(&data, Task::Describe, 3, 1).is_empty());
+        assert!(pool(&data, Task::Describe, 3, 1).is_empty());
     }
 
     #[test]
@@ -756,9 +832,9 @@ mod tests {
         data[1].shared_motion = Some(stop);
         data[2].collab = Some(CollabView { sender: 1, frame: data[2].frame.clone(), instruction: vec![1] });
         data[2].shared_motion = Some(stop);
-        assert_eq!(batch_pool(&data, Task::DriveShared, 1, 1), vec![1]);
-        assert_eq!(batch_pool(&data, Task::DriveShared, 3, 1), vec![1], "its shared label (not its ego label) decides: no lane change");
-        assert_eq!(batch_pool(&data, Task::DriveWithPayload, 1, 1), vec![2]);
+        assert_eq!(pool(&data, Task::DriveShared, 1, 1), vec![1]);
+        assert_eq!(pool(&data, Task::DriveShared, 3, 1), vec![1], "its shared label (not its ego label) decides: no lane change");
+        assert_eq!(pool(&data, Task::DriveWithPayload, 1, 1), vec![2]);
         // They read the shared frame and label; the ego-only tasks never do.
         assert_eq!(data[1].motion_for(Task::DriveShared, Labels::Privileged), stop);
         assert_eq!(data[1].motion_for(Task::Drive, Labels::Privileged), data[1].motion);
