@@ -9,6 +9,9 @@
 //! ```sh
 //! cargo run --release -p laco-agent --example trace -- --model DIR --route r03 --seed 3 [--share-perception] [--suite quick] [--every 50]
 //! ```
+//!
+//! `--suite generated:N:SEED` takes the routes `laco run --suite generated:N:SEED` drives
+//! (named `gen0` …).
 
 use std::process::ExitCode;
 use std::sync::Arc;
@@ -60,8 +63,12 @@ fn fmt(m: &Motion) -> String {
 
 fn run(a: Args) -> Result<(), String> {
     let map = Arc::new(Map::default_map().map_err(|e| format!("map: {e}"))?);
-    let suite = Suite::load(&a.suite, &map).map_err(|e| format!("suite {}: {e}", a.suite))?;
-    let entry = suite.routes.iter().find(|r| r.name == a.route).ok_or_else(|| format!("suite {} has no route {}", a.suite, a.route))?;
+    let routes = match a.suite.strip_prefix("generated:").map(|rest| rest.split_once(':').map(|(n, seed)| (n.parse::<usize>(), seed.parse::<u64>()))) {
+        Some(Some((Ok(n), Ok(seed)))) => laco_agent::dataset::random_routes(&map, n, seed),
+        Some(_) => return Err(format!("suite {}: expected generated:N:SEED", a.suite)),
+        None => Suite::load(&a.suite, &map).map_err(|e| format!("suite {}: {e}", a.suite))?.routes,
+    };
+    let entry = routes.iter().find(|r| r.name == a.route).ok_or_else(|| format!("suite {} has no route {}", a.suite, a.route))?;
     let vla = match &a.model {
         Some(dir) => laco_model::vla::Vla::load(dir).map_err(|e| format!("model {dir}: {e}"))?,
         None => laco_model::vla::builtin().map_err(|e| format!("built-in model: {e}"))?,

@@ -71,6 +71,12 @@
 //!   lose most of their driving score to rear-end collisions, and on the quick suite's
 //!   r25 and r28 they drive on at 8 m/s behind a vehicle whose rear is 7 m ahead, where
 //!   the expert follows it. A v4 or v5 model is widened to v6 likewise.
+//! * `laco-world-v7`: v6 and, in the state token, the distances the motion head regresses
+//!   as a stop point, on the head's own scale ([`root_distance`]: √(d / 40 m)). The head
+//!   predicts a stop as √(stop_m / 40 m), whose slope grows without bound near the line,
+//!   and from the linear "line / 50 m" of v6 the v6 model stops 2.7 m long on average at
+//!   traffic lights where the expert stands at the line (traces of five generated routes),
+//!   so it creeps over red lights. A v4–v6 model is widened to v7 likewise.
 //!
 //! Floats 0..74 mean the same in both kinds of token (what is at a point: its position,
 //! motion and class), so a patch whose nearest hit is a road user resembles that road
@@ -84,8 +90,10 @@
 //! stop sign ahead, its line / 40 m, "stood at it ≥ 1 s", time stood still / 3 s,
 //! navigation command one-hot (4), route left / 100 m; `laco-world-v6` only: the lead
 //! ([`lead`], the nearest road user in the ego's corridor ahead): seen, gap / 50 m (1 when
-//! none), speed along the route / 10 m/s (3). These are measured from the ego, which is
-//! why they sit in the state token: it is never part of a payload.
+//! none), speed along the route / 10 m/s (3); `laco-world-v7` also: the traffic light's
+//! line, the stop sign's line and the lead's gap as [`root_distance`] (1 when there is
+//! none) (3). These are measured from the ego, which is why they sit in the state token:
+//! it is never part of a payload.
 //!
 //! # Route tokens ([`ROUTE_DIM`], one per waypoint, 4 m apart)
 //! position raw + Fourier (34), direction of the route there, world frame (2), distance
@@ -114,6 +122,8 @@ const KERB_FIELDS: usize = 2;
 const KERB_SCALE_M: f64 = 5.0;
 /// Floats of [`Layout::lead_fields`]: a lead is seen, its gap, its speed.
 const LEAD_FIELDS: usize = 3;
+/// Floats of [`Layout::root_fields`]: the light's line, the stop sign's line, the lead's gap.
+const ROOT_FIELDS: usize = 3;
 /// How far ahead along the route [`lead`] looks, m.
 pub const LEAD_RANGE_M: f64 = 50.0;
 /// Floats of the state token without the lead fields.
@@ -135,14 +145,18 @@ pub struct Layout {
     /// Whether the state token also carries the lead: the nearest detected road user in
     /// the ego's corridor along its route ([`lead`]), after every other field.
     pub lead_fields: bool,
+    /// Whether the state token also carries the distances to the light's line, the stop
+    /// sign's line and the lead as [`root_distance`], after every other field.
+    pub root_fields: bool,
 }
 
 impl Layout {
-    pub const V3: Layout = Layout { name: "laco-world-v3", object_tokens: 6, observer_fields: true, kerb_fields: false, lead_fields: false };
-    pub const V4: Layout = Layout { name: "laco-world-v4", object_tokens: 12, observer_fields: false, kerb_fields: false, lead_fields: false };
+    pub const V3: Layout = Layout { name: "laco-world-v3", object_tokens: 6, observer_fields: true, kerb_fields: false, lead_fields: false, root_fields: false };
+    pub const V4: Layout = Layout { name: "laco-world-v4", object_tokens: 12, observer_fields: false, kerb_fields: false, lead_fields: false, root_fields: false };
     pub const V5: Layout = Layout { kerb_fields: true, name: "laco-world-v5", ..Layout::V4 };
     pub const V6: Layout = Layout { lead_fields: true, name: "laco-world-v6", ..Layout::V5 };
-    pub const ALL: [Layout; 4] = [Layout::V3, Layout::V4, Layout::V5, Layout::V6];
+    pub const V7: Layout = Layout { root_fields: true, name: "laco-world-v7", ..Layout::V6 };
+    pub const ALL: [Layout; 5] = [Layout::V3, Layout::V4, Layout::V5, Layout::V6, Layout::V7];
     /// The layout `laco train` gives a new model.
     pub const TRAIN: Layout = Layout::V4;
 
@@ -169,17 +183,20 @@ impl Layout {
 
     /// Floats of the state token.
     pub const fn state_dim(self) -> usize {
-        STATE_DIM + if self.lead_fields { LEAD_FIELDS } else { 0 }
+        STATE_DIM + if self.lead_fields { LEAD_FIELDS } else { 0 } + if self.root_fields { ROOT_FIELDS } else { 0 }
     }
 
     /// Whether `self` is `base` with fields appended to its observation or state tokens
     /// (and nothing else changed): a model trained on `base` reads `self` unchanged once its
     /// input weights for the new fields are 0 ([`laco_model::vla::Vla::widen`]).
     pub fn extends(self, base: Layout) -> bool {
-        // The kerb and lead fields are the ones a layout appends.
+        // The kerb, lead and root fields are the ones a layout appends, each after the ones
+        // before it in this list (no layout has root fields without lead fields).
         let same_tokens = self.object_tokens == base.object_tokens && self.observer_fields == base.observer_fields;
-        let keeps = (self.kerb_fields || !base.kerb_fields) && (self.lead_fields || !base.lead_fields);
-        let adds = (self.kerb_fields && !base.kerb_fields) || (self.lead_fields && !base.lead_fields);
+        let flags = |l: Layout| [l.kerb_fields, l.lead_fields, l.root_fields];
+        let (mine, theirs) = (flags(self), flags(base));
+        let keeps = mine.iter().zip(&theirs).all(|(m, t)| *m || !*t);
+        let adds = mine.iter().zip(&theirs).any(|(m, t)| *m && !*t);
         same_tokens && keeps && adds
     }
 
@@ -210,6 +227,12 @@ impl<'de> serde::Deserialize<'de> for Layout {
             serde::de::Error::custom(format!("unknown feature layout `{name}` (this build knows {})", known.join(", ")))
         })
     }
+}
+
+/// A distance ahead on the motion head's stop scale: √(d / 40 m), 0 at or past the
+/// point, at most 1 (laco-model's `Motion::targets` regresses a stop as √(stop_m / 40 m)).
+pub fn root_distance(d: f64) -> f32 {
+    (d.max(0.0) / laco_model::vla::STOP_HORIZON_M as f64).sqrt().min(1.0) as f32
 }
 
 /// Raw / 200 m and Fourier features of a world point.
@@ -499,6 +522,12 @@ pub fn frame(layout: Layout, obs: &Observation, rig: &RigSpec, mem: &EgoMemory) 
             None => state.extend_from_slice(&[0.0, 1.0, 0.0]),
         }
     }
+    if layout.root_fields {
+        let root = |d: Option<f64>| d.map_or(1.0, root_distance);
+        state.push(root(mem.light(obs).map(|(_, d)| d)));
+        state.push(root(obs.stop_sign_m));
+        state.push(root(lead(obs).map(|l| l.gap_m)));
+    }
     debug_assert_eq!(state.len(), layout.state_dim());
 
     let wps = route_world(obs);
@@ -607,7 +636,9 @@ mod tests {
     #[test]
     fn layouts_are_named_sized_and_read_back() {
         assert_eq!((Layout::V3.obs_dim(), Layout::V4.obs_dim(), Layout::V5.obs_dim(), Layout::V6.obs_dim()), (144, 137, 139, 139), "v3 is the shipped model's width");
-        assert_eq!((Layout::V5.state_dim(), Layout::V6.state_dim()), (52, 55));
+        assert_eq!((Layout::V5.state_dim(), Layout::V6.state_dim(), Layout::V7.state_dim()), (52, 55, 58));
+        assert!(Layout::V7.extends(Layout::V6) && Layout::V7.extends(Layout::V4), "v7 appends the root distances");
+        assert!(!Layout::V6.extends(Layout::V7) && !Layout::V7.extends(Layout::V7) && !Layout::V7.extends(Layout::V3));
         assert!(Layout::V5.extends(Layout::V4), "v5 appends the kerb fields to v4");
         assert!(Layout::V6.extends(Layout::V5) && Layout::V6.extends(Layout::V4), "v6 appends the lead");
         for (a, b) in [(Layout::V4, Layout::V3), (Layout::V5, Layout::V3), (Layout::V4, Layout::V5), (Layout::V4, Layout::V4), (Layout::V5, Layout::V6), (Layout::V6, Layout::V3)] {
@@ -713,6 +744,15 @@ mod tests {
         let gap = &f.state[f.state.len() - 3..];
         assert!(gap[0] == 1.0 && (gap[1] - 15.4 / 50.0).abs() < 1e-6 && (gap[2] - 0.6).abs() < 1e-6, "{gap:?}");
         assert_eq!(&frame(Layout::V5, &o, &rig(0), &EgoMemory::default()).state[..], &f.state[..f.state.len() - 3], "v6's state is v5's and the lead");
+        // v7: v6 and the distances on the stop head's scale; no light, no stop sign here.
+        let f7 = frame(Layout::V7, &o, &rig(0), &EgoMemory::default());
+        assert_eq!(&f7.state[..f.state.len()], &f.state[..], "v7's state is v6's and the root distances");
+        let roots = &f7.state[f.state.len()..];
+        assert!(roots[0] == 1.0 && roots[1] == 1.0 && (roots[2] - (15.4f32 / 40.0).sqrt()).abs() < 1e-6, "{roots:?}");
+        o.stop_sign_m = Some(10.0);
+        let f7 = frame(Layout::V7, &o, &rig(0), &EgoMemory::default());
+        assert!((f7.state[f.state.len() + 1] - 0.5).abs() < 1e-6, "a stop line 10 m ahead reads √(10/40)");
+        assert_eq!((root_distance(-1.0), root_distance(0.0), root_distance(90.0)), (0.0, 0.0, 1.0));
     }
 
     #[test]
