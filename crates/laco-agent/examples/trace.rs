@@ -11,8 +11,18 @@
 //! ```
 //!
 //! `--suite generated:N:SEED` takes the routes `laco run --suite generated:N:SEED` drives
-//! (named `gen0` …).
+//! (named `gen0` …). `--route` takes a comma-separated list, or `all`. At the end a table
+//! sums, per reason the sensor expert gives, how often the model agrees with it on
+//! stopping, how far its stop point lies beyond the expert's where the expert stops within
+//! 6 m, and how much faster its desired speed is, with a row `(cautious)` for the ticks
+//! where the expert slows down for caution whatever binds it (laco-sim's
+//! `PlanTrace::cautious`); `--summary` prints only that table.
+//!
+//! ```sh
+//! cargo run --release -p laco-agent --example trace -- --model DIR --suite generated:20:77 --seed 11 --route all --summary
+//! ```
 
+use std::collections::BTreeMap;
 use std::process::ExitCode;
 use std::sync::Arc;
 
@@ -24,7 +34,7 @@ use laco_sim::driver::{Driver, DriverInput};
 use laco_sim::episode::{EpisodeConfig, build_world};
 use laco_sim::expert::{DriverKind, Expert};
 use laco_sim::map::Map;
-use laco_sim::suite::Suite;
+use laco_sim::suite::{RouteEntry, Suite};
 
 struct Args {
     model: Option<String>,
@@ -33,12 +43,13 @@ struct Args {
     seed: u64,
     share: bool,
     every: u64,
+    summary: bool,
 }
 
-const USAGE: &str = "usage: trace [--model DIR] --route NAME [--suite quick] [--seed N] [--share-perception] [--every TICKS]";
+const USAGE: &str = "usage: trace [--model DIR] --route NAME[,NAME…]|all [--suite quick|generated:N:SEED] [--seed N] [--share-perception] [--every TICKS] [--summary]";
 
 fn parse(mut it: impl Iterator<Item = String>) -> Result<Args, String> {
-    let mut a = Args { model: None, suite: "quick".into(), route: String::new(), seed: 0, share: false, every: 50 };
+    let mut a = Args { model: None, suite: "quick".into(), route: String::new(), seed: 0, share: false, every: 50, summary: false };
     while let Some(flag) = it.next() {
         let mut value = |name: &str| it.next().ok_or_else(|| format!("{name} needs a value"));
         match flag.as_str() {
@@ -48,6 +59,7 @@ fn parse(mut it: impl Iterator<Item = String>) -> Result<Args, String> {
             "--seed" => a.seed = value("--seed")?.parse().map_err(|e| format!("--seed: {e}"))?,
             "--every" => a.every = value("--every")?.parse::<u64>().map_err(|e| format!("--every: {e}"))?.max(1),
             "--share-perception" => a.share = true,
+            "--summary" => a.summary = true,
             other => return Err(format!("unknown argument `{other}`")),
         }
     }
@@ -61,6 +73,39 @@ fn fmt(m: &Motion) -> String {
     format!("v{:4.1} s{:>5} l{:4.1}", m.v_des, m.stop_m.map_or("-".into(), |s| format!("{s:.1}")), m.lead_mps)
 }
 
+/// Per reason of the sensor expert: how the model's decisions compare with its.
+#[derive(Default)]
+struct Tally {
+    ticks: usize,
+    /// Both stop, or neither.
+    stop_agree: usize,
+    /// Ticks where the expert stops within [`NEAR_M`], and the model stops too.
+    near: usize,
+    near_stop: usize,
+    /// Sum of (model − expert) stop point over `near_stop`.
+    near_err: f64,
+    /// Sum of (model − expert) desired speed.
+    v_err: f64,
+}
+
+/// A stop point this close counts as "at the line".
+const NEAR_M: f32 = 6.0;
+
+impl Tally {
+    fn add(&mut self, model: &Motion, expert: &Motion) {
+        self.ticks += 1;
+        self.stop_agree += usize::from(model.stop_m.is_some() == expert.stop_m.is_some());
+        self.v_err += f64::from(model.v_des - expert.v_des);
+        if let Some(e) = expert.stop_m.filter(|&e| e < NEAR_M) {
+            self.near += 1;
+            if let Some(m) = model.stop_m {
+                self.near_stop += 1;
+                self.near_err += f64::from(m - e);
+            }
+        }
+    }
+}
+
 fn run(a: Args) -> Result<(), String> {
     let map = Arc::new(Map::default_map().map_err(|e| format!("map: {e}"))?);
     let routes = match a.suite.strip_prefix("generated:").map(|rest| rest.split_once(':').map(|(n, seed)| (n.parse::<usize>(), seed.parse::<u64>()))) {
@@ -68,15 +113,43 @@ fn run(a: Args) -> Result<(), String> {
         Some(_) => return Err(format!("suite {}: expected generated:N:SEED", a.suite)),
         None => Suite::load(&a.suite, &map).map_err(|e| format!("suite {}: {e}", a.suite))?.routes,
     };
-    let entry = routes.iter().find(|r| r.name == a.route).ok_or_else(|| format!("suite {} has no route {}", a.suite, a.route))?;
+    let chosen: Vec<&RouteEntry> = if a.route == "all" {
+        routes.iter().collect()
+    } else {
+        a.route.split(',').map(|name| routes.iter().find(|r| r.name == name).ok_or_else(|| format!("suite {} has no route {name}", a.suite))).collect::<Result<_, _>>()?
+    };
     let vla = match &a.model {
         Some(dir) => laco_model::vla::Vla::load(dir).map_err(|e| format!("model {dir}: {e}"))?,
         None => laco_model::vla::builtin().map_err(|e| format!("built-in model: {e}"))?,
     };
     laco_agent::drive::check_model(&vla)?;
     let vla = Arc::new(vla);
+    let mut tally: BTreeMap<String, Tally> = BTreeMap::new();
+    let mut infractions: BTreeMap<String, usize> = BTreeMap::new();
+    for entry in chosen {
+        if chosen_many(&a) && !a.summary {
+            println!("# route {}", entry.name);
+        }
+        trace_route(&a, map.clone(), entry, &vla, &mut tally, &mut infractions)?;
+    }
+    println!("sensor expert's reason | ticks | stop agrees | stops < {NEAR_M} m: model stops, its point beyond the expert's (m) | desired speed, model − expert (m/s)");
+    for (why, t) in &tally {
+        let near = if t.near_stop > 0 { format!("{:.2}", t.near_err / t.near_stop as f64) } else { "-".into() };
+        println!("{why:>13} | {:5} | {:5.1} % | {:4} of {:4}, {near:>6} | {:+.2}", t.ticks, 100.0 * t.stop_agree as f64 / t.ticks as f64, t.near_stop, t.near, t.v_err / t.ticks as f64);
+    }
+    println!("infractions: {}", infractions.iter().map(|(k, n)| format!("{k} {n}")).collect::<Vec<_>>().join(", "));
+    Ok(())
+}
+
+fn chosen_many(a: &Args) -> bool {
+    a.route == "all" || a.route.contains(',')
+}
+
+/// Drives `entry` with the model, printing its decisions beside the experts' and adding
+/// them to `tally` (by the sensor expert's reason) and its infractions to `infractions`.
+fn trace_route(a: &Args, map: Arc<Map>, entry: &RouteEntry, vla: &Arc<laco_model::vla::Vla>, tally: &mut BTreeMap<String, Tally>, infractions: &mut BTreeMap<String, usize>) -> Result<(), String> {
     let cfg = EpisodeConfig { driver: DriverKind::Sensor, seed: a.seed, share_perception: a.share, ..EpisodeConfig::default() };
-    let mut world = build_world(map, entry, &cfg).map_err(|e| e.to_string())?;
+    let mut world = build_world(map, entry, &cfg).map_err(|e| format!("route {}: {e}", entry.name))?;
     let map = world.map.clone();
     let n = world.cavs.len();
     let mut models: Vec<ModelDriver> = (0..n).map(|_| ModelDriver::new(vla.clone(), cfg.rig.clone())).collect();
@@ -98,16 +171,20 @@ fn run(a: Args) -> Result<(), String> {
             } else {
                 Vec::new()
             };
-            let m = models[i].decide_with_shared(&obs[i], &shared).map_err(|e| format!("vehicle {i} at tick {}: {e}", world.tick))?;
+            let m = models[i].decide_with_shared(&obs[i], &shared).map_err(|e| format!("route {} vehicle {i} at tick {}: {e}", entry.name, world.tick))?;
             let route = &world.cavs[i].route;
             sensor[i].drive(&DriverInput { obs: &obs[i], map: &map, route, truth: None, shared: &shared });
             privileged[i].drive(&DriverInput { obs: &nav[i], map: &map, route, truth: Some(world.objects()), shared: &[] });
             let (s, p) = (motion_label(&sensor[i].trace), motion_label(&privileged[i].trace));
+            tally.entry(sensor[i].reason().to_string()).or_default().add(&m, &s);
+            if sensor[i].trace.cautious {
+                tally.entry("(cautious)".into()).or_default().add(&m, &s);
+            }
             controls[i] = control_for(&obs[i], &m);
             let me = obs[i].pose.pos();
             let hazard = world.objects().iter().filter(|o| o.threat.is_some()).map(|o| (o.pose.pos() - me).norm()).fold(f64::INFINITY, f64::min);
             let notable = (m.stop_m.is_some() != s.stop_m.is_some() || hazard < 30.0) && world.tick % 2 == 0;
-            if world.tick % a.every == 0 || notable {
+            if !a.summary && (world.tick % a.every == 0 || notable) {
                 println!(
                     "t{:5.1} V{i} speed {:4.1} hazard {:5.1} m | model {} | sensor {} [{}] | privileged {} [{}]",
                     world.time,
@@ -124,7 +201,10 @@ fn run(a: Args) -> Result<(), String> {
         world.step(&controls);
         for (i, c) in world.cavs.iter().enumerate() {
             for e in &c.criteria.events[events_seen[i]..] {
-                println!("  infraction V{i} at t{:.1}: {:?} (other: {:?})", e.time_s, e.kind, e.other);
+                *infractions.entry(format!("{:?}", e.kind)).or_default() += 1;
+                if !a.summary {
+                    println!("  infraction V{i} at t{:.1}: {:?} (other: {:?})", e.time_s, e.kind, e.other);
+                }
             }
             events_seen[i] = c.criteria.events.len();
         }
