@@ -71,12 +71,15 @@
 //!   lose most of their driving score to rear-end collisions, and on the quick suite's
 //!   r25 and r28 they drive on at 8 m/s behind a vehicle whose rear is 7 m ahead, where
 //!   the expert follows it. A v4 or v5 model is widened to v6 likewise.
-//! * `laco-world-v7`: v6 and, in the state token, the distances the motion head regresses
-//!   as a stop point, on the head's own scale ([`root_distance`]: √(d / 40 m)). The head
-//!   predicts a stop as √(stop_m / 40 m), whose slope grows without bound near the line,
-//!   and from the linear "line / 50 m" of v6 the v6 model stops 2.7 m long on average at
-//!   traffic lights where the expert stands at the line (traces of five generated routes),
-//!   so it creeps over red lights. A v4–v6 model is widened to v7 likewise.
+//! * `laco-world-v7`: v6 and, in the state token, where the expert's stop points would be
+//!   (the front 0.8 m short of the light's or stop sign's line, the standstill distance
+//!   behind the lead), on the motion head's own scale ([`root_distance`]: √(d / 40 m)).
+//!   The head predicts a stop as √(stop_m / 40 m), whose slope grows without bound at the
+//!   stop point, and v6 gives only the line's distance from the ego's centre, linear
+//!   (/ 50 m): the v6 model stops 2.7 m long on average at traffic lights where the expert
+//!   stands at the line (traces of five generated routes), about the 3.1 m from the centre
+//!   to the front's stop point, so it creeps over red lights. A v4–v6 model is widened to
+//!   v7 likewise.
 //!
 //! Floats 0..74 mean the same in both kinds of token (what is at a point: its position,
 //! motion and class), so a patch whose nearest hit is a road user resembles that road
@@ -90,9 +93,9 @@
 //! stop sign ahead, its line / 40 m, "stood at it ≥ 1 s", time stood still / 3 s,
 //! navigation command one-hot (4), route left / 100 m; `laco-world-v6` only: the lead
 //! ([`lead`], the nearest road user in the ego's corridor ahead): seen, gap / 50 m (1 when
-//! none), speed along the route / 10 m/s (3); `laco-world-v7` also: the traffic light's
-//! line, the stop sign's line and the lead's gap as [`root_distance`] (1 when there is
-//! none) (3). These are measured from the ego, which is why they sit in the state token:
+//! none), speed along the route / 10 m/s (3); `laco-world-v7` also: the expert's stop
+//! point at the traffic light's line, at the stop sign's line and behind the lead as
+//! [`root_distance`] (1 when there is none) (3). These are measured from the ego, which is why they sit in the state token:
 //! it is never part of a payload.
 //!
 //! # Route tokens ([`ROUTE_DIM`], one per waypoint, 4 m apart)
@@ -377,6 +380,9 @@ pub struct Lead {
     pub gap_m: f64,
     /// Its speed along the route there, m/s (0 when it moves against it).
     pub speed_mps: f64,
+    /// The standstill distance the expert keeps behind it (laco-sim's
+    /// `expert::standstill_behind`).
+    pub standstill_m: f64,
 }
 
 /// The nearest detected road user whose centre lies within the ego's corridor (its half
@@ -420,7 +426,7 @@ pub fn lead(obs: &Observation) -> Option<Lead> {
         let along = obs.pose.dir_to_local(o.vel()).dot(&u).max(0.0);
         let gap = s - 0.5 * car.length - reach;
         if best.is_none_or(|b| gap < b.gap_m) {
-            best = Some(Lead { gap_m: gap, speed_mps: along });
+            best = Some(Lead { gap_m: gap, speed_mps: along, standstill_m: laco_sim::expert::standstill_behind(o) });
         }
     }
     best
@@ -523,10 +529,13 @@ pub fn frame(layout: Layout, obs: &Observation, rig: &RigSpec, mem: &EgoMemory) 
         }
     }
     if layout.root_fields {
+        // Where the expert's stop point would be, on the head's scale: the front bumper
+        // short of a line, the standstill distance behind the lead.
         let root = |d: Option<f64>| d.map_or(1.0, root_distance);
-        state.push(root(mem.light(obs).map(|(_, d)| d)));
-        state.push(root(obs.stop_sign_m));
-        state.push(root(lead(obs).map(|l| l.gap_m)));
+        let line = |d: f64| laco_sim::expert::line_stop_point(d - 0.5 * laco_sim::actors::VehicleParams::CAR.length);
+        state.push(root(mem.light(obs).map(|(_, d)| line(d))));
+        state.push(root(obs.stop_sign_m.map(line)));
+        state.push(root(lead(obs).map(|l| l.gap_m - l.standstill_m)));
     }
     debug_assert_eq!(state.len(), layout.state_dim());
 
@@ -748,10 +757,11 @@ mod tests {
         let f7 = frame(Layout::V7, &o, &rig(0), &EgoMemory::default());
         assert_eq!(&f7.state[..f.state.len()], &f.state[..], "v7's state is v6's and the root distances");
         let roots = &f7.state[f.state.len()..];
-        assert!(roots[0] == 1.0 && roots[1] == 1.0 && (roots[2] - (15.4f32 / 40.0).sqrt()).abs() < 1e-6, "{roots:?}");
+        // The expert's stop points: 4 m behind the car, the front 0.8 m short of a line.
+        assert!(roots[0] == 1.0 && roots[1] == 1.0 && (roots[2] - (11.4f32 / 40.0).sqrt()).abs() < 1e-6, "{roots:?}");
         o.stop_sign_m = Some(10.0);
         let f7 = frame(Layout::V7, &o, &rig(0), &EgoMemory::default());
-        assert!((f7.state[f.state.len() + 1] - 0.5).abs() < 1e-6, "a stop line 10 m ahead reads √(10/40)");
+        assert!((f7.state[f.state.len() + 1] - (6.9f32 / 40.0).sqrt()).abs() < 1e-6, "a stop line 10 m ahead of the centre: the front stops 6.9 m on");
         assert_eq!((root_distance(-1.0), root_distance(0.0), root_distance(90.0)), (0.0, 0.0, 1.0));
     }
 

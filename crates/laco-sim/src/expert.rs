@@ -186,6 +186,30 @@ pub struct PlanTrace {
     pub cautious: bool,
 }
 
+/// The standstill distance kept behind `o` when it is followed in the corridor: room to
+/// pull out around something that will not move (9 m), 4 m behind a vehicle, 2 m behind
+/// anything else.
+pub fn standstill_behind(o: &ObjectState) -> f64 {
+    if o.hazard_lights || o.class == ActorClass::Static {
+        9.0
+    } else if o.class == ActorClass::Vehicle {
+        4.0
+    } else {
+        2.0
+    }
+}
+
+/// A stop line is followed as an obstacle this far before it, keeping [`LINE_S0_M`].
+pub const LINE_GAP_M: f64 = 0.6;
+/// The standstill distance kept at a stop line's obstacle.
+pub const LINE_S0_M: f64 = 0.2;
+
+/// Where the front bumper comes to rest ([`PlanTrace::stop_m`]) for a stop line
+/// `front_m` ahead of it.
+pub fn line_stop_point(front_m: f64) -> f64 {
+    (front_m - LINE_GAP_M).max(0.02) - LINE_S0_M
+}
+
 /// How far below the route's speed (m/s) caution must lower `v_des` to count as
 /// [`PlanTrace::cautious`].
 pub const CAUTION_MPS: f64 = 0.5;
@@ -333,15 +357,7 @@ impl Expert {
                 }
                 let heading = route.path.heading_at(on.s);
                 let v_along = o.vel().dot(&dir(heading)).max(0.0);
-                // Behind something that will not move, keep room to pull out around it.
-                let s0 = if o.hazard_lights || o.class == ActorClass::Static {
-                    9.0
-                } else if o.class == ActorClass::Vehicle {
-                    4.0
-                } else {
-                    2.0
-                };
-                plan.follow(&idm, v, v_cap, gap, v_along, s0, "leader");
+                plan.follow(&idm, v, v_cap, gap, v_along, standstill_behind(o), "leader");
                 let stands = o.speed() < 0.3 && (o.hazard_lights || o.class == ActorClass::Static);
                 if nearest.is_none_or(|(g, _, _)| gap < g) {
                     nearest = Some((gap, *o, stands));
@@ -407,7 +423,7 @@ impl Expert {
             let d = stop.s - s - half_len;
             let connector = route.next_junction(stop.s).map(|j| j.connector);
             if d < 50.0 {
-                let stop_at_line = |plan: &mut Plan, why| plan.follow(&idm, v, v_cap, (d - 0.6).max(0.02), 0.0, 0.2, why);
+                let stop_at_line = |plan: &mut Plan, why| plan.follow(&idm, v, v_cap, (d - LINE_GAP_M).max(0.02), 0.0, LINE_S0_M, why);
                 match stop.control {
                     JunctionControl::Signal => {
                         let go = match self.light_state(input, stop.lane) {
