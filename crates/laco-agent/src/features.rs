@@ -80,6 +80,13 @@
 //!   stands at the line (traces of five generated routes), about the 3.1 m from the centre
 //!   to the front's stop point, so it creeps over red lights. A v4–v6 model is widened to
 //!   v7 likewise.
+//! * `laco-world-v8`: v7, but a line's field reads "none" (1) where the line does not bind:
+//!   a green light, a yellow one the ego can no longer stop for (the expert's rule,
+//!   `expert::yellow_stops`), a stop sign it has served. The v7 model stands at a served
+//!   stop sign or a light that turned green, its stop point 0 m ahead, while the expert
+//!   drives on: a v7 field says "the line is 0 m ahead" in both cases, and only the light's
+//!   one-hot or the "stood ≥ 1 s" float tells them apart. A v4–v6 model is widened to v8
+//!   likewise (a v7 model is not: the same widths mean something else).
 //!
 //! Floats 0..74 mean the same in both kinds of token (what is at a point: its position,
 //! motion and class), so a patch whose nearest hit is a road user resembles that road
@@ -95,7 +102,7 @@
 //! ([`lead`], the nearest road user in the ego's corridor ahead): seen, gap / 50 m (1 when
 //! none), speed along the route / 10 m/s (3); `laco-world-v7` also: the expert's stop
 //! point at the traffic light's line, at the stop sign's line and behind the lead as
-//! [`root_distance`] (1 when there is none) (3). These are measured from the ego, which is why they sit in the state token:
+//! [`root_distance`] (1 when there is none; `laco-world-v8`: also when it does not bind) (3). These are measured from the ego, which is why they sit in the state token:
 //! it is never part of a payload.
 //!
 //! # Route tokens ([`ROUTE_DIM`], one per waypoint, 4 m apart)
@@ -151,15 +158,20 @@ pub struct Layout {
     /// Whether the state token also carries the distances to the light's line, the stop
     /// sign's line and the lead as [`root_distance`], after every other field.
     pub root_fields: bool,
+    /// Whether a line's root field reads "none" where the line does not bind the ego: a
+    /// green light, a yellow one it can no longer stop for, a stop sign it has served
+    /// ([`EgoMemory::stop_served`]).
+    pub root_binding: bool,
 }
 
 impl Layout {
-    pub const V3: Layout = Layout { name: "laco-world-v3", object_tokens: 6, observer_fields: true, kerb_fields: false, lead_fields: false, root_fields: false };
-    pub const V4: Layout = Layout { name: "laco-world-v4", object_tokens: 12, observer_fields: false, kerb_fields: false, lead_fields: false, root_fields: false };
+    pub const V3: Layout = Layout { name: "laco-world-v3", object_tokens: 6, observer_fields: true, kerb_fields: false, lead_fields: false, root_fields: false, root_binding: false };
+    pub const V4: Layout = Layout { name: "laco-world-v4", object_tokens: 12, observer_fields: false, kerb_fields: false, lead_fields: false, root_fields: false, root_binding: false };
     pub const V5: Layout = Layout { kerb_fields: true, name: "laco-world-v5", ..Layout::V4 };
     pub const V6: Layout = Layout { lead_fields: true, name: "laco-world-v6", ..Layout::V5 };
     pub const V7: Layout = Layout { root_fields: true, name: "laco-world-v7", ..Layout::V6 };
-    pub const ALL: [Layout; 5] = [Layout::V3, Layout::V4, Layout::V5, Layout::V6, Layout::V7];
+    pub const V8: Layout = Layout { root_binding: true, name: "laco-world-v8", ..Layout::V7 };
+    pub const ALL: [Layout; 6] = [Layout::V3, Layout::V4, Layout::V5, Layout::V6, Layout::V7, Layout::V8];
     /// The layout `laco train` gives a new model.
     pub const TRAIN: Layout = Layout::V4;
 
@@ -196,11 +208,13 @@ impl Layout {
         // The kerb, lead and root fields are the ones a layout appends, each after the ones
         // before it in this list (no layout has root fields without lead fields).
         let same_tokens = self.object_tokens == base.object_tokens && self.observer_fields == base.observer_fields;
+        // Root fields that read differently are not an extension, whatever the widths.
+        let same_roots = !base.root_fields || self.root_binding == base.root_binding;
         let flags = |l: Layout| [l.kerb_fields, l.lead_fields, l.root_fields];
         let (mine, theirs) = (flags(self), flags(base));
         let keeps = mine.iter().zip(&theirs).all(|(m, t)| *m || !*t);
         let adds = mine.iter().zip(&theirs).any(|(m, t)| *m && !*t);
-        same_tokens && keeps && adds
+        same_tokens && same_roots && keeps && adds
     }
 
     /// The road users of `obs` that get an object token, nearest first.
@@ -532,9 +546,18 @@ pub fn frame(layout: Layout, obs: &Observation, rig: &RigSpec, mem: &EgoMemory) 
         // Where the expert's stop point would be, on the head's scale: the front bumper
         // short of a line, the standstill distance behind the lead.
         let root = |d: Option<f64>| d.map_or(1.0, root_distance);
-        let line = |d: f64| laco_sim::expert::line_stop_point(d - 0.5 * laco_sim::actors::VehicleParams::CAR.length);
-        state.push(root(mem.light(obs).map(|(_, d)| line(d))));
-        state.push(root(obs.stop_sign_m.map(line)));
+        let half_len = 0.5 * laco_sim::actors::VehicleParams::CAR.length;
+        let line = |d: f64| laco_sim::expert::line_stop_point(d - half_len);
+        // v8: only a line that binds (the expert's own rules for yellow and served signs).
+        let binds = |s: LightState, d: f64| match s {
+            LightState::Red => true,
+            LightState::Yellow => laco_sim::expert::yellow_stops(obs.speed, d - half_len),
+            LightState::Green => false,
+        };
+        let light = mem.light(obs).filter(|&(s, d)| !layout.root_binding || binds(s, d));
+        state.push(root(light.map(|(_, d)| line(d))));
+        let sign = obs.stop_sign_m.filter(|_| !layout.root_binding || !mem.stop_served(obs));
+        state.push(root(sign.map(line)));
         state.push(root(lead(obs).map(|l| l.gap_m - l.standstill_m)));
     }
     debug_assert_eq!(state.len(), layout.state_dim());
@@ -648,6 +671,9 @@ mod tests {
         assert_eq!((Layout::V5.state_dim(), Layout::V6.state_dim(), Layout::V7.state_dim()), (52, 55, 58));
         assert!(Layout::V7.extends(Layout::V6) && Layout::V7.extends(Layout::V4), "v7 appends the root distances");
         assert!(!Layout::V6.extends(Layout::V7) && !Layout::V7.extends(Layout::V7) && !Layout::V7.extends(Layout::V3));
+        assert_eq!(Layout::V8.state_dim(), Layout::V7.state_dim());
+        assert!(Layout::V8.extends(Layout::V6) && Layout::V8.extends(Layout::V4), "v8 appends the binding root distances");
+        assert!(!Layout::V8.extends(Layout::V7) && !Layout::V7.extends(Layout::V8), "same widths, other meaning");
         assert!(Layout::V5.extends(Layout::V4), "v5 appends the kerb fields to v4");
         assert!(Layout::V6.extends(Layout::V5) && Layout::V6.extends(Layout::V4), "v6 appends the lead");
         for (a, b) in [(Layout::V4, Layout::V3), (Layout::V5, Layout::V3), (Layout::V4, Layout::V5), (Layout::V4, Layout::V4), (Layout::V5, Layout::V6), (Layout::V6, Layout::V3)] {
@@ -763,6 +789,47 @@ mod tests {
         let f7 = frame(Layout::V7, &o, &rig(0), &EgoMemory::default());
         assert!((f7.state[f.state.len() + 1] - (6.9f32 / 40.0).sqrt()).abs() < 1e-6, "a stop line 10 m ahead of the centre: the front stops 6.9 m on");
         assert_eq!((root_distance(-1.0), root_distance(0.0), root_distance(90.0)), (0.0, 0.0, 1.0));
+        assert_eq!(frame(Layout::V8, &o, &rig(0), &EgoMemory::default()).state, f7.state, "an unserved stop sign binds");
+    }
+
+    #[test]
+    fn v8_gives_a_line_only_where_it_binds() {
+        let roots = |o: &Observation, mem: &EgoMemory, layout: Layout| {
+            let f = frame(layout, o, &rig(0), mem);
+            [f.state[f.state.len() - 3], f.state[f.state.len() - 2]]
+        };
+        let mut o = obs_with(Pose2::new(0.0, 0.0, 0.0), Vec::new());
+        o.speed = 8.0;
+        let line = (laco_sim::expert::line_stop_point(20.0 - 2.3) / 40.0).sqrt() as f32;
+        for (state, binds) in [(LightState::Red, true), (LightState::Green, false)] {
+            o.sensor.light = Some(laco_sim::sensors::LightObs { state, distance_m: 20.0 });
+            let mut mem = EgoMemory::default();
+            mem.update(&o);
+            assert!((roots(&o, &mem, Layout::V7)[0] - line).abs() < 1e-6, "v7 gives the line whatever the light: {state:?}");
+            let v8 = roots(&o, &mem, Layout::V8)[0];
+            assert_eq!(v8 == 1.0, !binds, "v8, {state:?}: {v8}");
+        }
+        // Yellow 20 m on at 8 m/s: 8 m to stop in, 17.7 m left: it binds; at 18 m/s it does not.
+        o.sensor.light = Some(laco_sim::sensors::LightObs { state: LightState::Yellow, distance_m: 20.0 });
+        let mut mem = EgoMemory::default();
+        mem.update(&o);
+        assert!((roots(&o, &mem, Layout::V8)[0] - line).abs() < 1e-6);
+        o.speed = 18.0;
+        assert_eq!(roots(&o, &mem, Layout::V8)[0], 1.0);
+        // A stop sign binds until the ego has stood at it for a second.
+        o.sensor.light = None;
+        o.stop_sign_m = Some(2.0);
+        o.speed = 0.0;
+        let mut mem = EgoMemory::default();
+        mem.update(&o);
+        assert!(roots(&o, &mem, Layout::V8)[1] < 1.0, "not served yet");
+        for k in 0..12 {
+            o.time_s = 0.1 * k as f64;
+            mem.update(&o);
+        }
+        assert!(mem.stop_served(&o));
+        assert_eq!(roots(&o, &mem, Layout::V8)[1], 1.0, "served");
+        assert!(roots(&o, &mem, Layout::V7)[1] < 1.0, "v7 still gives it");
     }
 
     #[test]

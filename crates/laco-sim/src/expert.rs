@@ -204,6 +204,13 @@ pub const LINE_GAP_M: f64 = 0.6;
 /// The standstill distance kept at a stop line's obstacle.
 pub const LINE_S0_M: f64 = 0.2;
 
+/// Whether a yellow light binds: at `v` m/s, with the front bumper `front_m` short of the
+/// line, the vehicle can still stop there braking at 4 m/s² (with 0.5 m to spare). If not,
+/// the expert goes on.
+pub fn yellow_stops(v: f64, front_m: f64) -> bool {
+    v * v / (2.0 * 4.0) <= front_m - 0.5
+}
+
 /// Where the front bumper comes to rest ([`PlanTrace::stop_m`]) for a stop line
 /// `front_m` ahead of it.
 pub fn line_stop_point(front_m: f64) -> f64 {
@@ -428,7 +435,7 @@ impl Expert {
                     JunctionControl::Signal => {
                         let go = match self.light_state(input, stop.lane) {
                             Some(LightState::Green) => true,
-                            Some(LightState::Yellow) => v * v / (2.0 * 4.0) > d - 0.5,
+                            Some(LightState::Yellow) => !yellow_stops(v, d),
                             Some(LightState::Red) => false,
                             // Not seen yet: approach ready to stop.
                             None => false,

@@ -110,10 +110,10 @@ pub struct TrainArgs {
     /// frame only; `laco-world-v3`: the shipped model's 6, with distance and rank;
     /// `laco-world-v5`: v4 and where walkers stand against the carriageway; `laco-world-v6`:
     /// v5 and the lead in the state token; `laco-world-v7`: v6 and the stop lines' and the
-    /// lead's distances on the stop head's √ scale). A resumed model keeps its own; so does
-    /// a fine-tuned one, unless this names a layout that extends it (v4 → v5, v6 or v7, v5 →
-    /// v6 or v7, v6 → v7): the model is then widened, the new fields' input weights starting
-    /// at 0.
+    /// lead's distances on the stop head's √ scale; `laco-world-v8`: v7 with a line's
+    /// field only where it binds). A resumed model keeps its own; so does a fine-tuned one,
+    /// unless this names a layout that extends it (v4 → v5 … v8, v5 → v6 … v8, v6 → v7 or
+    /// v8): the model is then widened, the new fields' input weights starting at 0.
     #[arg(long, value_name = "NAME", value_parser = parse_layout)]
     pub features: Option<features::Layout>,
     /// Relative frequency, beside --mix, of the collaboration tasks: late fusion (the
