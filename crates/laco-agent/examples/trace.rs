@@ -16,7 +16,10 @@
 //! stopping, how far its stop point lies beyond the expert's where the expert stops within
 //! 6 m, and how much faster its desired speed is, with a row `(cautious)` for the ticks
 //! where the expert slows down for caution whatever binds it (laco-sim's
-//! `PlanTrace::cautious`); `--summary` prints only that table.
+//! `PlanTrace::cautious`), and a line on where the model stands still while the expert
+//! would drive off (spells of 2 s or more, by what the expert had stopped for just before:
+//! a light that turned green, a served stop sign, a lead that left); `--summary` prints
+//! only that table.
 //!
 //! ```sh
 //! cargo run --release -p laco-agent --example trace -- --model DIR --suite generated:20:77 --seed 11 --route all --summary
@@ -91,6 +94,57 @@ struct Tally {
 /// A stop point this close counts as "at the line".
 const NEAR_M: f32 = 6.0;
 
+/// Below this speed (m/s) the ego stands.
+const STANDING_MPS: f64 = 0.1;
+/// The sensor expert "would go" where its acceleration is above this, m/s².
+const GO_MPS2: f32 = 0.5;
+/// Shorter spells of standing where the expert would go are not counted (a start's reaction).
+const SPELL_S: f64 = 2.0;
+
+/// Standing still while the sensor expert would go: spells of at least [`SPELL_S`], by the
+/// expert's reason on the tick before each spell began (what the ego had stopped for).
+#[derive(Default)]
+struct Standing {
+    /// Per vehicle: the spell under way (its start, the reason before it) and the
+    /// expert's reason on the vehicle's previous tick.
+    open: Vec<(Option<(f64, String)>, String)>,
+    /// Per reason: seconds and spells.
+    after: BTreeMap<String, (f64, usize)>,
+}
+
+impl Standing {
+    fn tick(&mut self, vehicle: usize, t: f64, stands: bool, reason: &str) {
+        if self.open.len() <= vehicle {
+            self.open.resize(vehicle + 1, (None, String::new()));
+        }
+        let (spell, before) = &mut self.open[vehicle];
+        match (stands, spell.take()) {
+            (true, None) => *spell = Some((t, before.clone())),
+            (true, open) => *spell = open,
+            (false, Some((t0, why))) => Self::close(&mut self.after, t - t0, why),
+            (false, None) => {}
+        }
+        *before = reason.to_string();
+    }
+
+    /// Closes the spells still open at the end of a route at `t`.
+    fn end_route(&mut self, t: f64) {
+        for (spell, _) in self.open.drain(..) {
+            if let Some((t0, why)) = spell {
+                Self::close(&mut self.after, t - t0, why);
+            }
+        }
+    }
+
+    fn close(after: &mut BTreeMap<String, (f64, usize)>, secs: f64, why: String) {
+        if secs >= SPELL_S {
+            let e = after.entry(why).or_default();
+            e.0 += secs;
+            e.1 += 1;
+        }
+    }
+}
+
 impl Tally {
     fn add(&mut self, model: &Motion, expert: &Motion) {
         self.ticks += 1;
@@ -126,11 +180,12 @@ fn run(a: Args) -> Result<(), String> {
     let vla = Arc::new(vla);
     let mut tally: BTreeMap<String, Tally> = BTreeMap::new();
     let mut infractions: BTreeMap<String, usize> = BTreeMap::new();
+    let mut standing = Standing::default();
     for entry in chosen {
         if chosen_many(&a) && !a.summary {
             println!("# route {}", entry.name);
         }
-        trace_route(&a, map.clone(), entry, &vla, &mut tally, &mut infractions)?;
+        trace_route(&a, map.clone(), entry, &vla, &mut tally, &mut infractions, &mut standing)?;
     }
     println!("sensor expert's reason | ticks | stop agrees | stops < {NEAR_M} m: model stops, its point beyond the expert's (m) | desired speed, model − expert (m/s)");
     for (why, t) in &tally {
@@ -138,6 +193,9 @@ fn run(a: Args) -> Result<(), String> {
         println!("{why:>13} | {:5} | {:5.1} % | {:4} of {:4}, {near:>6} | {:+.2}", t.ticks, 100.0 * t.stop_agree as f64 / t.ticks as f64, t.near_stop, t.near, t.v_err / t.ticks as f64);
     }
     println!("infractions: {}", infractions.iter().map(|(k, n)| format!("{k} {n}")).collect::<Vec<_>>().join(", "));
+    let (secs, spells) = standing.after.values().fold((0.0, 0), |(s, n), &(a, b)| (s + a, n + b));
+    let after: Vec<String> = standing.after.iter().map(|(why, (s, n))| format!("{why} {s:.1} s ({n})")).collect();
+    println!("standing while the sensor expert would go, spells of {SPELL_S} s or more: {secs:.1} s in {spells}; by the expert's reason before: {}", after.join(", "));
     Ok(())
 }
 
@@ -146,8 +204,17 @@ fn chosen_many(a: &Args) -> bool {
 }
 
 /// Drives `entry` with the model, printing its decisions beside the experts' and adding
-/// them to `tally` (by the sensor expert's reason) and its infractions to `infractions`.
-fn trace_route(a: &Args, map: Arc<Map>, entry: &RouteEntry, vla: &Arc<laco_model::vla::Vla>, tally: &mut BTreeMap<String, Tally>, infractions: &mut BTreeMap<String, usize>) -> Result<(), String> {
+/// them to `tally` (by the sensor expert's reason), its infractions to `infractions` and
+/// where it stands while the expert would go to `standing`.
+fn trace_route(
+    a: &Args,
+    map: Arc<Map>,
+    entry: &RouteEntry,
+    vla: &Arc<laco_model::vla::Vla>,
+    tally: &mut BTreeMap<String, Tally>,
+    infractions: &mut BTreeMap<String, usize>,
+    standing: &mut Standing,
+) -> Result<(), String> {
     let cfg = EpisodeConfig { driver: DriverKind::Sensor, seed: a.seed, share_perception: a.share, ..EpisodeConfig::default() };
     let mut world = build_world(map, entry, &cfg).map_err(|e| format!("route {}: {e}", entry.name))?;
     let map = world.map.clone();
@@ -181,6 +248,8 @@ fn trace_route(a: &Args, map: Arc<Map>, entry: &RouteEntry, vla: &Arc<laco_model
                 tally.entry("(cautious)".into()).or_default().add(&m, &s);
             }
             controls[i] = control_for(&obs[i], &m);
+            let stands = obs[i].speed < STANDING_MPS && s.acc > GO_MPS2 && controls[i].throttle == 0.0;
+            standing.tick(i, world.time, stands, sensor[i].reason());
             let me = obs[i].pose.pos();
             let hazard = world.objects().iter().filter(|o| o.threat.is_some()).map(|o| (o.pose.pos() - me).norm()).fold(f64::INFINITY, f64::min);
             let notable = (m.stop_m.is_some() != s.stop_m.is_some() || hazard < 30.0) && world.tick % 2 == 0;
@@ -209,6 +278,7 @@ fn trace_route(a: &Args, map: Arc<Map>, entry: &RouteEntry, vla: &Arc<laco_model
             events_seen[i] = c.criteria.events.len();
         }
     }
+    standing.end_route(world.time);
     Ok(())
 }
 
