@@ -56,6 +56,12 @@ pub struct CollectConfig {
     /// written before layouts were named hold `laco-world-v3`).
     #[serde(default = "layout_v3")]
     pub layout: Layout,
+    /// Share of the drive-offs (the ego stands, the expert accelerates) at which the
+    /// executed control holds the ego still for 1–4 s more: the states of a model that
+    /// keeps standing once it stood, labelled by the expert, who drives off ([`Stall`]).
+    /// 0 (the default) draws nothing, so a collection is what it was without it.
+    #[serde(default)]
+    pub stall_share: f64,
 }
 
 fn layout_v3() -> Layout {
@@ -64,7 +70,7 @@ fn layout_v3() -> Layout {
 
 impl Default for CollectConfig {
     fn default() -> Self {
-        Self { seeds: vec![1000], every: 2, noise_share: 0.25, rig: RigSpec::front(), vehicles: 2, density: Density::default(), max_ticks: 0, collab: false, layout: Layout::TRAIN }
+        Self { seeds: vec![1000], every: 2, noise_share: 0.25, rig: RigSpec::front(), vehicles: 2, density: Density::default(), max_ticks: 0, collab: false, layout: Layout::TRAIN, stall_share: 0.0 }
     }
 }
 
@@ -119,6 +125,43 @@ impl Perturbation {
         } else if self.pedal < 0.0 {
             c.throttle = 0.0;
             c.brake = c.brake.max(-self.pedal);
+        }
+        c
+    }
+}
+
+/// Holding the ego still where the expert drives off, per vehicle ([`CollectConfig::stall_share`]).
+#[derive(Clone, Copy, Debug, Default)]
+struct Stall {
+    /// Held until this time.
+    until: f64,
+    /// This standstill's drive-off has been drawn for (cleared once the ego moves).
+    drawn: bool,
+}
+
+/// Below this speed (m/s) the ego stands (for [`Stall`]).
+const STALL_STILL_MPS: f64 = 0.1;
+/// The expert drives off where it accelerates by more than this, m/s².
+const DRIVE_OFF_MPS2: f64 = 0.5;
+
+impl Stall {
+    fn apply(&mut self, rng: &mut ChaCha8Rng, t: f64, share: f64, speed: f64, trace: &PlanTrace, c: Control) -> Control {
+        if share <= 0.0 {
+            return c;
+        }
+        let held = Control { throttle: 0.0, brake: c.brake.max(0.6), ..c };
+        if t < self.until {
+            return held;
+        }
+        if speed > 0.5 {
+            self.drawn = false;
+        }
+        if !self.drawn && speed < STALL_STILL_MPS && trace.acc > DRIVE_OFF_MPS2 {
+            self.drawn = true;
+            if rng.random::<f64>() < share {
+                self.until = t + rng.random_range(1.0..4.0);
+                return held;
+            }
         }
         c
     }
@@ -181,6 +224,7 @@ pub fn rollout(
     let mut experts: Vec<Expert> = (0..n).map(|_| Expert::new(DriverKind::Privileged)).collect();
     let mut memories = vec![EgoMemory::default(); n];
     let mut noise = vec![Perturbation::default(); n];
+    let mut stalls = vec![Stall::default(); n];
     let mut rng = ChaCha8Rng::seed_from_u64(route_seed(seed, &entry.name) ^ 0xDA7A);
     let timeout = world.cavs.iter().map(|c| c.criteria.route_timeout_s()).fold(0.0, f64::max) / ecfg.timing.tick_s() + 10.0;
     let max_ticks = if cfg.max_ticks > 0 { (cfg.max_ticks as f64).min(timeout) } else { timeout };
@@ -220,7 +264,8 @@ pub fn rollout(
                 Some(m) => m.decide(&obs[i]).map(|motion| control_for(&obs[i], &motion)).unwrap_or(c),
                 None => c,
             };
-            controls[i] = noise[i].apply(&mut rng, world.time, cfg.noise_share, &trace, executed);
+            let perturbed = noise[i].apply(&mut rng, world.time, cfg.noise_share, &trace, executed);
+            controls[i] = stalls[i].apply(&mut rng, world.time, cfg.stall_share, obs[i].speed, &trace, perturbed);
         }
         let hazards: Vec<laco_sim::actors::ActorRef> = if cfg.collab && !shown.is_empty() { world.objects().iter().filter(|o| o.threat.is_some()).map(|o| o.id).collect() } else { Vec::new() };
         if !shown.is_empty() {
@@ -439,6 +484,26 @@ fn accepted(map: &Map, entry: serde_json::Value, seed: u64) -> Option<RouteEntry
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_stall_holds_the_ego_where_the_expert_drives_off() {
+        // Every route starts at rest, so each vehicle drives off at least once.
+        let map = Arc::new(Map::default_map().unwrap());
+        let suite = laco_sim::suite::Suite::load("smoke", &map).unwrap();
+        let entry = &suite.routes[0];
+        let standing = |stall_share: f64| {
+            let cfg = CollectConfig { seeds: vec![0], every: 1, noise_share: 0.0, max_ticks: 120, stall_share, ..CollectConfig::default() };
+            let mut n = 0;
+            rollout(map.clone(), entry, 0, &cfg, None, &mut |views| {
+                n += views.iter().filter(|v| v.obs.speed < STALL_STILL_MPS && v.trace.acc > DRIVE_OFF_MPS2).count();
+            })
+            .unwrap();
+            n
+        };
+        let (free, held) = (standing(0.0), standing(1.0));
+        // Held at least 1 s (10 ticks) per vehicle, two vehicles.
+        assert!(held >= free + 20, "standing ticks where the expert drives off: {free} without stalls, {held} with");
+    }
 
     #[test]
     fn a_walker_at_the_kerb_that_only_the_collaborator_sees_makes_the_shared_label_cautious() {

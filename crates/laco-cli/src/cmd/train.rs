@@ -57,6 +57,12 @@ pub struct TrainArgs {
     /// Share of the time the executed control is perturbed.
     #[arg(long, default_value_t = 0.25)]
     pub noise: f64,
+    /// Share of the drive-offs in the expert's rollouts (the ego stands, the expert
+    /// accelerates) at which the ego is held still for 1–4 s more, so that the data show
+    /// the expert driving off after standing longer than it would (a model that keeps
+    /// standing once it stood reaches those states). 0: none.
+    #[arg(long, default_value_t = 0.0)]
+    pub stall_share: f64,
     /// Optimiser steps.
     #[arg(long, default_value_t = 3000)]
     pub steps: usize,
@@ -267,6 +273,9 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     if !(0.0..0.9).contains(&args.noise) {
         bail!("--noise must be a share in [0, 0.9), got {}", args.noise);
     }
+    if !(0.0..=1.0).contains(&args.stall_share) {
+        bail!("--stall-share must be a share in [0, 1], got {}", args.stall_share);
+    }
     if args.seeds == 0 {
         bail!("--seeds must be at least 1");
     }
@@ -373,6 +382,7 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         seeds: (1000..1000 + args.seeds).collect(),
         every: args.every.max(1),
         noise_share: args.noise,
+        stall_share: args.stall_share,
         rig: RigSpec::front(),
         vehicles: 2,
         density: laco_sim::world::Density { vehicles: args.traffic, pedestrians: args.traffic, cyclists: args.traffic, ..Default::default() },
@@ -386,7 +396,7 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     let progress = Progress::new(episodes, "episodes recorded");
     let (mut train, mut skipped) = dataset::collect(map.clone(), &routes, &cfg, &vocab, None, jobs, &|d, _| progress.set(d as u64, episodes));
     let offset = routes.len() as u64 * args.seeds;
-    let (val, skipped_val) = dataset::collect(map.clone(), &val_routes, &CollectConfig { noise_share: 0.0, ..cfg.clone() }, &vocab, None, jobs, &|d, _| progress.set(offset + d as u64, episodes));
+    let (val, skipped_val) = dataset::collect(map.clone(), &val_routes, &CollectConfig { noise_share: 0.0, stall_share: 0.0, ..cfg.clone() }, &vocab, None, jobs, &|d, _| progress.set(offset + d as u64, episodes));
     progress.finish();
     skipped.extend(skipped_val);
     let collect_s = t0.elapsed().as_secs_f64();
@@ -427,7 +437,7 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
             dagger_done += 1;
             let t_dagger = Instant::now();
             let policy = std::sync::Arc::new(trainer.vla.clone());
-            let dcfg = CollectConfig { seeds: vec![2000 + dagger_done as u64], noise_share: 0.0, ..cfg.clone() };
+            let dcfg = CollectConfig { seeds: vec![2000 + dagger_done as u64], noise_share: 0.0, stall_share: 0.0, ..cfg.clone() };
             let n_ep = routes.len() as u64;
             let p = Progress::new(n_ep, "DAgger episodes");
             let (more, problems) = dataset::collect(map.clone(), &routes, &dcfg, &vocab, Some(&policy), jobs, &|d, _| p.set(d as u64, n_ep));
