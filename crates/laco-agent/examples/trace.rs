@@ -148,7 +148,9 @@ impl Standing {
 impl Tally {
     fn add(&mut self, model: &Motion, expert: &Motion) {
         self.ticks += 1;
-        self.stop_agree += usize::from(model.stop_m.is_some() == expert.stop_m.is_some());
+        // The expert "stops" as its label reads: a stop point within the head's horizon.
+        let expert_stops = expert.stop_m.is_some_and(|e| e < laco_model::vla::STOP_HORIZON_M);
+        self.stop_agree += usize::from(model.stop_m.is_some() == expert_stops);
         self.v_err += f64::from(model.v_des - expert.v_des);
         if let Some(e) = expert.stop_m.filter(|&e| e < NEAR_M) {
             self.near += 1;
