@@ -57,7 +57,7 @@ pub struct CollectConfig {
     #[serde(default = "layout_v3")]
     pub layout: Layout,
     /// Share of the drive-offs (the ego stands, the expert accelerates) at which the
-    /// executed control holds the ego still for 1–4 s more: the states of a model that
+    /// executed control holds the ego still for 1–6 s more: the states of a model that
     /// keeps standing once it stood, labelled by the expert, who drives off ([`Stall`]).
     /// 0 (the default) draws nothing, so a collection is what it was without it.
     #[serde(default)]
@@ -159,7 +159,7 @@ impl Stall {
         if !self.drawn && speed < STALL_STILL_MPS && trace.acc > DRIVE_OFF_MPS2 {
             self.drawn = true;
             if rng.random::<f64>() < share {
-                self.until = t + rng.random_range(1.0..4.0);
+                self.until = t + rng.random_range(1.0..6.0);
                 return held;
             }
         }

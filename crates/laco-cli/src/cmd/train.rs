@@ -58,7 +58,7 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 0.25)]
     pub noise: f64,
     /// Share of the drive-offs in the expert's rollouts (the ego stands, the expert
-    /// accelerates) at which the ego is held still for 1–4 s more, so that the data show
+    /// accelerates) at which the ego is held still for 1–6 s more, so that the data show
     /// the expert driving off after standing longer than it would (a model that keeps
     /// standing once it stood reaches those states). 0: none.
     #[arg(long, default_value_t = 0.0)]
