@@ -4,7 +4,8 @@
 //! The model drives; the experts only decide. Lines are printed every `--every` ticks, and
 //! every second tick where the model and the sensor expert disagree on stopping or a
 //! scripted hazard is within 30 m (ground truth, shown for reading only); infractions are
-//! printed as they happen.
+//! printed as they happen. `lead` is the stop point behind the lead the features give
+//! (`features::lead`: its gap less the standstill distance), `-` where they find none.
 //!
 //! ```sh
 //! cargo run --release -p laco-agent --example trace -- --model DIR --route r03 --seed 3 [--share-perception] [--suite quick] [--every 50]
@@ -256,8 +257,9 @@ fn trace_route(
             let hazard = world.objects().iter().filter(|o| o.threat.is_some()).map(|o| (o.pose.pos() - me).norm()).fold(f64::INFINITY, f64::min);
             let notable = (m.stop_m.is_some() != s.stop_m.is_some() || hazard < 30.0) && world.tick % 2 == 0;
             if !a.summary && (world.tick % a.every == 0 || notable) {
+                let lead = laco_agent::features::lead(&obs[i]).map_or("-".into(), |l| format!("{:.1}", l.gap_m - l.standstill_m));
                 println!(
-                    "t{:5.1} V{i} speed {:4.1} hazard {:5.1} m | model {} | sensor {} [{}] | privileged {} [{}]",
+                    "t{:5.1} V{i} speed {:4.1} hazard {:5.1} m lead {lead:>5} | model {} | sensor {} [{}] | privileged {} [{}]",
                     world.time,
                     obs[i].speed,
                     hazard,
