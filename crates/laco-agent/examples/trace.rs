@@ -95,6 +95,35 @@ struct Tally {
 /// A stop point this close counts as "at the line".
 const NEAR_M: f32 = 6.0;
 
+/// Whether the features' lead ([`laco_agent::features::lead`]) and the sensor expert's stop
+/// behind a leader say the same, at stop points within [`NEAR_M`]: the model can only copy
+/// a lead its inputs hold.
+#[derive(Default)]
+struct LeadCheck {
+    /// Ticks where the expert stops behind a leader within `NEAR_M`.
+    expert: usize,
+    /// Of those, where the features' stop point behind their lead is within 2 m of it.
+    matched: usize,
+    /// Ticks where the features' stop point behind their lead is within `NEAR_M`.
+    features: usize,
+    /// Of those, where the expert stops within `NEAR_M` for any reason.
+    expert_stops: usize,
+}
+
+impl LeadCheck {
+    fn add(&mut self, features: Option<f64>, expert: &Motion, reason: &str) {
+        let e = expert.stop_m.filter(|&e| e < NEAR_M);
+        if let Some(e) = e.filter(|_| reason == "leader") {
+            self.expert += 1;
+            self.matched += usize::from(features.is_some_and(|f| (f - f64::from(e)).abs() < 2.0));
+        }
+        if features.is_some_and(|f| f < f64::from(NEAR_M)) {
+            self.features += 1;
+            self.expert_stops += usize::from(e.is_some());
+        }
+    }
+}
+
 /// Below this speed (m/s) the ego stands.
 const STANDING_MPS: f64 = 0.1;
 /// The sensor expert "would go" where its acceleration is above this, m/s².
@@ -184,11 +213,12 @@ fn run(a: Args) -> Result<(), String> {
     let mut tally: BTreeMap<String, Tally> = BTreeMap::new();
     let mut infractions: BTreeMap<String, usize> = BTreeMap::new();
     let mut standing = Standing::default();
+    let mut leads = LeadCheck::default();
     for entry in chosen {
         if chosen_many(&a) && !a.summary {
             println!("# route {}", entry.name);
         }
-        trace_route(&a, map.clone(), entry, &vla, &mut tally, &mut infractions, &mut standing)?;
+        trace_route(&a, map.clone(), entry, &vla, &mut tally, &mut infractions, &mut standing, &mut leads)?;
     }
     println!("sensor expert's reason | ticks | stop agrees | stops < {NEAR_M} m: model stops, its point beyond the expert's (m) | desired speed, model − expert (m/s)");
     for (why, t) in &tally {
@@ -198,6 +228,14 @@ fn run(a: Args) -> Result<(), String> {
     println!("infractions: {}", infractions.iter().map(|(k, n)| format!("{k} {n}")).collect::<Vec<_>>().join(", "));
     let (secs, spells) = standing.after.values().fold((0.0, 0), |(s, n), &(a, b)| (s + a, n + b));
     let after: Vec<String> = standing.after.iter().map(|(why, (s, n))| format!("{why} {s:.1} s ({n})")).collect();
+    let pct = |a: usize, b: usize| if b > 0 { format!("{:.1} %", 100.0 * a as f64 / b as f64) } else { "-".into() };
+    println!(
+        "lead in the features: where the expert stops behind a leader within {NEAR_M} m, the features' stop point is within 2 m of its at {} of {} ticks; where the features' is within {NEAR_M} m, the expert stops within {NEAR_M} m at {} of {}",
+        pct(leads.matched, leads.expert),
+        leads.expert,
+        pct(leads.expert_stops, leads.features),
+        leads.features
+    );
     println!("standing while the sensor expert would go, spells of {SPELL_S} s or more: {secs:.1} s in {spells}; by the expert's reason before: {}", after.join(", "));
     Ok(())
 }
@@ -217,6 +255,7 @@ fn trace_route(
     tally: &mut BTreeMap<String, Tally>,
     infractions: &mut BTreeMap<String, usize>,
     standing: &mut Standing,
+    leads: &mut LeadCheck,
 ) -> Result<(), String> {
     let cfg = EpisodeConfig { driver: DriverKind::Sensor, seed: a.seed, share_perception: a.share, ..EpisodeConfig::default() };
     let mut world = build_world(map, entry, &cfg).map_err(|e| format!("route {}: {e}", entry.name))?;
@@ -253,11 +292,13 @@ fn trace_route(
             controls[i] = control_for(&obs[i], &m);
             let stands = obs[i].speed < STANDING_MPS && s.acc > GO_MPS2 && controls[i].throttle == 0.0;
             standing.tick(i, world.time, stands, sensor[i].reason());
+            let feature_lead = laco_agent::features::lead(&obs[i]).map(|l| l.gap_m - l.standstill_m);
+            leads.add(feature_lead, &s, sensor[i].reason());
             let me = obs[i].pose.pos();
             let hazard = world.objects().iter().filter(|o| o.threat.is_some()).map(|o| (o.pose.pos() - me).norm()).fold(f64::INFINITY, f64::min);
             let notable = (m.stop_m.is_some() != s.stop_m.is_some() || hazard < 30.0) && world.tick % 2 == 0;
             if !a.summary && (world.tick % a.every == 0 || notable) {
-                let lead = laco_agent::features::lead(&obs[i]).map_or("-".into(), |l| format!("{:.1}", l.gap_m - l.standstill_m));
+                let lead = feature_lead.map_or("-".into(), |l| format!("{l:.1}"));
                 println!(
                     "t{:5.1} V{i} speed {:4.1} hazard {:5.1} m lead {lead:>5} | model {} | sensor {} [{}] | privileged {} [{}]",
                     world.time,
