@@ -217,6 +217,40 @@ impl Layout {
         same_tokens && same_roots && keeps && adds
     }
 
+    /// What each float of the state token holds, in order (the module docs): one name per
+    /// float, the position's 34 all "position".
+    pub fn state_fields(self) -> Vec<&'static str> {
+        let mut v = vec!["position"; POS];
+        v.extend([
+            "yaw cos",
+            "yaw sin",
+            "speed",
+            "steer",
+            "light: none",
+            "light: red",
+            "light: yellow",
+            "light: green",
+            "light: its line",
+            "stop sign: seen",
+            "stop sign: its line",
+            "stop sign: served",
+            "stood still",
+            "command: follow",
+            "command: left",
+            "command: straight",
+            "command: right",
+            "route left",
+        ]);
+        if self.lead_fields {
+            v.extend(["lead: seen", "lead: gap", "lead: speed"]);
+        }
+        if self.root_fields {
+            v.extend(["stop point: light's line", "stop point: stop sign's line", "stop point: behind the lead"]);
+        }
+        debug_assert_eq!(v.len(), self.state_dim());
+        v
+    }
+
     /// The road users of `obs` that get an object token, nearest first.
     pub fn object_users(self, obs: &Observation) -> Vec<&ObjectState> {
         let mut v = road_users(obs);
@@ -681,6 +715,7 @@ mod tests {
         }
         for l in Layout::ALL {
             assert_eq!(Layout::named(l.name), Some(l));
+            assert_eq!(l.state_fields().len(), l.state_dim(), "{}: a name per state float", l.name);
             let json = serde_json::to_string(&l).unwrap();
             assert_eq!(serde_json::from_str::<Layout>(&json).unwrap(), l);
         }

@@ -72,3 +72,25 @@ fn bad_inputs_are_named() {
         assert!(!err.contains("panicked"), "{err}");
     }
 }
+
+#[test]
+fn info_names_every_state_field_with_its_input_weight() {
+    // The built-in model reads laco-world-v3: 34 position floats and 18 named ones.
+    let out = laco(&["model", "info", "--inputs"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    let rows: Vec<(&str, f64)> = text
+        .lines()
+        .skip_while(|l| !l.starts_with("state token:"))
+        .skip(1)
+        .map(|l| {
+            let (name, norm) = l.trim().rsplit_once(' ').expect("a name and a norm");
+            (name.trim(), norm.parse().expect("a norm"))
+        })
+        .collect();
+    assert_eq!(rows.len(), 19, "{text}");
+    assert_eq!(rows[0].0, "position");
+    assert!(rows.iter().any(|(n, _)| *n == "stop sign: served"));
+    // A trained model reads every field of its own layout.
+    assert!(rows.iter().all(|(_, w)| *w > 0.1), "{rows:?}");
+}

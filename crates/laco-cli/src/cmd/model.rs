@@ -46,6 +46,11 @@ pub struct InfoArgs {
     /// The driving model's folder (default: the built-in model).
     #[arg(long, value_name = "DIR")]
     pub model: Option<PathBuf>,
+    /// Also print, per field of the state token, the norm of its input weights (its column
+    /// of the state projection's first layer): how strongly the model reads it. Fields a
+    /// fine-tune appended start at 0 (`laco train --init DIR --features`).
+    #[arg(long)]
+    pub inputs: bool,
 }
 
 /// Arguments of `laco model logits`.
@@ -175,5 +180,28 @@ fn info(args: InfoArgs) -> Result<ExitCode> {
     writeln!(out, "features      {} (observation {} floats, state {}, route {})", v.features, v.obs_dim, v.state_dim, v.route_dim)?;
     writeln!(out, "parameters    {}", vla.parameter_count())?;
     writeln!(out, "fingerprint   {} (recorded in run results and experiment runs)", vla.fingerprint()?)?;
+    if args.inputs {
+        let layout = laco_agent::features::Layout::of(&vla);
+        let names = layout.state_fields();
+        let norms = state_input_norms(&vla)?;
+        if norms.len() != names.len() {
+            bail!("the model's state projection reads {} floats, its layout {} names {}", norms.len(), layout.name, names.len());
+        }
+        writeln!(out, "state token: input weight norm per field (position: mean of its {} floats)", names.iter().filter(|n| **n == "position").count())?;
+        let mut k = 0;
+        while k < names.len() {
+            let run = names[k..].iter().take_while(|n| **n == names[k]).count();
+            let mean = norms[k..k + run].iter().sum::<f32>() / run as f32;
+            writeln!(out, "  {:<30} {mean:.3}", names[k])?;
+            k += run;
+        }
+    }
     Ok(ExitCode::SUCCESS)
+}
+
+/// The L2 norm of each input column of the state projection's first layer.
+fn state_input_norms(vla: &laco_model::vla::Vla) -> Result<Vec<f32>> {
+    let (_, w) = vla.named_parameters().into_iter().find(|(n, _)| n == "vla.state_proj.fc1.weight").context("the model has no vla.state_proj.fc1.weight")?;
+    let norms = w.sqr().and_then(|t| t.sum(0)).and_then(|t| t.sqrt()).and_then(|t| t.to_vec1::<f32>()).context("norms of the state projection's columns")?;
+    Ok(norms)
 }
