@@ -251,6 +251,24 @@ impl Layout {
         v
     }
 
+    /// The observation token's floats in groups (the module docs), in order.
+    pub fn obs_field_groups(self) -> Vec<(&'static str, std::ops::Range<usize>)> {
+        let shared = PATCH_DIM - RAYS_PER_TOKEN * 7;
+        let mut v = vec![("what is at a point (both kinds)", 0..shared), ("patch: its rays", shared..PATCH_DIM), ("object: its own fields", PATCH_DIM..PATCH_DIM + OBJECT_OWN)];
+        let mut at = PATCH_DIM + OBJECT_OWN;
+        if self.observer_fields {
+            v.push(("object: distance and rank from the observer", at..at + 1 + self.object_tokens));
+            at += 1 + self.object_tokens;
+        }
+        if self.kerb_fields {
+            v.push(("object: kerb distance", at..at + 1));
+            v.push(("object: on the carriageway", at + 1..at + KERB_FIELDS));
+            at += KERB_FIELDS;
+        }
+        debug_assert_eq!(at, self.obs_dim());
+        v
+    }
+
     /// The road users of `obs` that get an object token, nearest first.
     pub fn object_users(self, obs: &Observation) -> Vec<&ObjectState> {
         let mut v = road_users(obs);
@@ -716,6 +734,7 @@ mod tests {
         for l in Layout::ALL {
             assert_eq!(Layout::named(l.name), Some(l));
             assert_eq!(l.state_fields().len(), l.state_dim(), "{}: a name per state float", l.name);
+            assert_eq!(l.obs_field_groups().last().map(|g| g.1.end), Some(l.obs_dim()), "{}: the groups cover the token", l.name);
             let json = serde_json::to_string(&l).unwrap();
             assert_eq!(serde_json::from_str::<Layout>(&json).unwrap(), l);
         }

@@ -83,6 +83,7 @@ fn info_names_every_state_field_with_its_input_weight() {
         .lines()
         .skip_while(|l| !l.starts_with("state token:"))
         .skip(1)
+        .take_while(|l| l.starts_with("  "))
         .map(|l| {
             let (name, norm) = l.trim().rsplit_once(' ').expect("a name and a norm");
             (name.trim(), norm.parse().expect("a norm"))
@@ -93,4 +94,7 @@ fn info_names_every_state_field_with_its_input_weight() {
     assert!(rows.iter().any(|(n, _)| *n == "stop sign: served"));
     // A trained model reads every field of its own layout.
     assert!(rows.iter().all(|(_, w)| *w > 0.1), "{rows:?}");
+    let groups: Vec<&str> = text.lines().skip_while(|l| !l.starts_with("observation token:")).skip(1).collect();
+    assert_eq!(groups.len(), 4, "v3: point, rays, object, observer fields: {text}");
+    assert!(groups[3].contains("distance and rank") && groups[3].ends_with("(7 floats)"), "{groups:?}");
 }

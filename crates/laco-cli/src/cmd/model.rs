@@ -183,7 +183,7 @@ fn info(args: InfoArgs) -> Result<ExitCode> {
     if args.inputs {
         let layout = laco_agent::features::Layout::of(&vla);
         let names = layout.state_fields();
-        let norms = state_input_norms(&vla)?;
+        let norms = input_norms(&vla, "vla.state_proj.fc1.weight")?;
         if norms.len() != names.len() {
             bail!("the model's state projection reads {} floats, its layout {} names {}", norms.len(), layout.name, names.len());
         }
@@ -195,13 +195,24 @@ fn info(args: InfoArgs) -> Result<ExitCode> {
             writeln!(out, "  {:<30} {mean:.3}", names[k])?;
             k += run;
         }
+        let norms = input_norms(&vla, "vla.obs_proj.fc1.weight")?;
+        let groups = layout.obs_field_groups();
+        if groups.last().map(|g| g.1.end) != Some(norms.len()) {
+            bail!("the model's observation projection reads {} floats, its layout {} {}", norms.len(), layout.name, layout.obs_dim());
+        }
+        writeln!(out, "observation token: mean input weight norm per group")?;
+        for (name, range) in groups {
+            let n = range.len();
+            let mean = norms[range].iter().sum::<f32>() / n as f32;
+            writeln!(out, "  {name:<45} {mean:.3} ({n} float{})", if n == 1 { "" } else { "s" })?;
+        }
     }
     Ok(ExitCode::SUCCESS)
 }
 
-/// The L2 norm of each input column of the state projection's first layer.
-fn state_input_norms(vla: &laco_model::vla::Vla) -> Result<Vec<f32>> {
-    let (_, w) = vla.named_parameters().into_iter().find(|(n, _)| n == "vla.state_proj.fc1.weight").context("the model has no vla.state_proj.fc1.weight")?;
-    let norms = w.sqr().and_then(|t| t.sum(0)).and_then(|t| t.sqrt()).and_then(|t| t.to_vec1::<f32>()).context("norms of the state projection's columns")?;
+/// The L2 norm of each input column of the weight `name` (out × in).
+fn input_norms(vla: &laco_model::vla::Vla, name: &str) -> Result<Vec<f32>> {
+    let (_, w) = vla.named_parameters().into_iter().find(|(n, _)| n == name).with_context(|| format!("the model has no {name}"))?;
+    let norms = w.sqr().and_then(|t| t.sum(0)).and_then(|t| t.sqrt()).and_then(|t| t.to_vec1::<f32>()).with_context(|| format!("norms of {name}'s columns"))?;
     Ok(norms)
 }
