@@ -17,7 +17,8 @@
 //! stopping, how far its stop point lies beyond the expert's where the expert stops within
 //! 6 m, and how much faster its desired speed is, with a row `(cautious)` for the ticks
 //! where the expert slows down for caution whatever binds it (laco-sim's
-//! `PlanTrace::cautious`), and a line on where the model stands still while the expert
+//! `PlanTrace::cautious`), a line on whether the features hold the lead the expert stops
+//! behind, and a line on where the model stands still while the expert
 //! would drive off (spells of 2 s or more, by what the expert had stopped for just before:
 //! a light that turned green, a served stop sign, a lead that left); `--summary` prints
 //! only that table.
@@ -124,10 +125,6 @@ impl LeadCheck {
     }
 }
 
-/// Below this speed (m/s) the ego stands.
-const STANDING_MPS: f64 = 0.1;
-/// The sensor expert "would go" where its acceleration is above this, m/s².
-const GO_MPS2: f32 = 0.5;
 /// Shorter spells of standing where the expert would go are not counted (a start's reaction).
 const SPELL_S: f64 = 2.0;
 
@@ -290,7 +287,7 @@ fn trace_route(
                 tally.entry("(cautious)".into()).or_default().add(&m, &s);
             }
             controls[i] = control_for(&obs[i], &m);
-            let stands = obs[i].speed < STANDING_MPS && s.acc > GO_MPS2 && controls[i].throttle == 0.0;
+            let stands = laco_agent::dataset::drives_off(obs[i].speed, f64::from(s.acc)) && controls[i].throttle == 0.0;
             standing.tick(i, world.time, stands, sensor[i].reason());
             let feature_lead = laco_agent::features::lead(&obs[i]).map(|l| l.gap_m - l.standstill_m);
             leads.add(feature_lead, &s, sensor[i].reason());

@@ -139,10 +139,16 @@ struct Stall {
     drawn: bool,
 }
 
-/// Below this speed (m/s) the ego stands (for [`Stall`]).
+/// Below this speed (m/s) the ego stands (for [`drives_off`]).
 const STALL_STILL_MPS: f64 = 0.1;
 /// The expert drives off where it accelerates by more than this, m/s².
 const DRIVE_OFF_MPS2: f64 = 0.5;
+
+/// Whether the ego stands (at `speed`, m/s) where the expert, accelerating at `expert_acc`
+/// m/s², drives off: what [`Stall`] holds, and what `examples/trace` counts.
+pub fn drives_off(speed: f64, expert_acc: f64) -> bool {
+    speed < STALL_STILL_MPS && expert_acc > DRIVE_OFF_MPS2
+}
 
 impl Stall {
     fn apply(&mut self, rng: &mut ChaCha8Rng, t: f64, share: f64, speed: f64, trace: &PlanTrace, c: Control) -> Control {
@@ -156,7 +162,7 @@ impl Stall {
         if speed > 0.5 {
             self.drawn = false;
         }
-        if !self.drawn && speed < STALL_STILL_MPS && trace.acc > DRIVE_OFF_MPS2 {
+        if !self.drawn && drives_off(speed, trace.acc) {
             self.drawn = true;
             if rng.random::<f64>() < share {
                 self.until = t + rng.random_range(1.0..6.0);
@@ -495,7 +501,7 @@ mod tests {
             let cfg = CollectConfig { seeds: vec![0], every: 1, noise_share: 0.0, max_ticks: 120, stall_share, ..CollectConfig::default() };
             let mut n = 0;
             rollout(map.clone(), entry, 0, &cfg, None, &mut |views| {
-                n += views.iter().filter(|v| v.obs.speed < STALL_STILL_MPS && v.trace.acc > DRIVE_OFF_MPS2).count();
+                n += views.iter().filter(|v| drives_off(v.obs.speed, v.trace.acc)).count();
             })
             .unwrap();
             n

@@ -82,11 +82,11 @@
 //!   v7 likewise.
 //! * `laco-world-v8`: v7, but a line's field reads "none" (1) where the line does not bind:
 //!   a green light, a yellow one the ego can no longer stop for (the expert's rule,
-//!   `expert::yellow_stops`), a stop sign it has served. The v7 model stands at a served
-//!   stop sign or a light that turned green, its stop point 0 m ahead, while the expert
-//!   drives on: a v7 field says "the line is 0 m ahead" in both cases, and only the light's
-//!   one-hot or the "stood ≥ 1 s" float tells them apart. A v4–v6 model is widened to v8
-//!   likewise (a v7 model is not: the same widths mean something else).
+//!   `expert::yellow_stops`), a stop sign it has served. A v7 field says "the line is 0 m
+//!   ahead" at a red light and at one that turned green, at a stop sign to serve and at
+//!   one served, where the expert drives on; only the light's one-hot or the "stood ≥ 1 s"
+//!   float tells them apart. A v4–v6 model is widened to v8 likewise (a v7 model is not:
+//!   the same widths mean something else).
 //!
 //! Floats 0..74 mean the same in both kinds of token (what is at a point: its position,
 //! motion and class), so a patch whose nearest hit is a road user resembles that road
@@ -588,8 +588,9 @@ pub fn frame(layout: Layout, obs: &Observation, rig: &RigSpec, mem: &EgoMemory) 
     }] = 1.0;
     state.extend_from_slice(&cmd);
     state.push(((obs.route_length - obs.route_s) / 100.0).clamp(0.0, 1.0) as f32);
+    let lead = if layout.lead_fields || layout.root_fields { lead(obs) } else { None };
     if layout.lead_fields {
-        match lead(obs) {
+        match lead {
             Some(l) => state.extend_from_slice(&[1.0, (l.gap_m / LEAD_RANGE_M).clamp(0.0, 1.0) as f32, (l.speed_mps / 10.0) as f32]),
             None => state.extend_from_slice(&[0.0, 1.0, 0.0]),
         }
@@ -610,7 +611,7 @@ pub fn frame(layout: Layout, obs: &Observation, rig: &RigSpec, mem: &EgoMemory) 
         state.push(root(light.map(|(_, d)| line(d))));
         let sign = obs.stop_sign_m.filter(|_| !layout.root_binding || !mem.stop_served(obs));
         state.push(root(sign.map(line)));
-        state.push(root(lead(obs).map(|l| l.gap_m - l.standstill_m)));
+        state.push(root(lead.map(|l| l.gap_m - l.standstill_m)));
     }
     debug_assert_eq!(state.len(), layout.state_dim());
 
