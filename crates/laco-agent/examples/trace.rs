@@ -5,7 +5,8 @@
 //! every second tick where the model and the sensor expert disagree on stopping or a
 //! scripted hazard is within 30 m (ground truth, shown for reading only); infractions are
 //! printed as they happen. `lead` is the stop point behind the lead the features give
-//! (`features::lead`: its gap less the standstill distance), `-` where they find none.
+//! (`features::lead`, or `features::tracked_lead` for a `laco-world-v9` model: its gap less
+//! the standstill distance), `-` where they find none.
 //!
 //! ```sh
 //! cargo run --release -p laco-agent --example trace -- --model DIR --route r03 --seed 3 [--share-perception] [--suite quick] [--every 50]
@@ -17,8 +18,8 @@
 //! stopping, how far its stop point lies beyond the expert's where the expert stops within
 //! 6 m, and how much faster its desired speed is, with a row `(cautious)` for the ticks
 //! where the expert slows down for caution whatever binds it (laco-sim's
-//! `PlanTrace::cautious`), a line on whether the features hold the lead the expert stops
-//! behind, and a line on where the model stands still while the expert
+//! `PlanTrace::cautious`), two lines on whether the features hold the lead the expert stops
+//! behind (by the v6-v8 rule and by the v9 one, whatever the model's layout), and a line on where the model stands still while the expert
 //! would drive off (spells of 2 s or more, by what the expert had stopped for just before:
 //! a light that turned green, a served stop sign, a lead that left); `--summary` prints
 //! only that table.
@@ -103,8 +104,13 @@ const NEAR_M: f32 = 6.0;
 struct LeadCheck {
     /// Ticks where the expert stops behind a leader within `NEAR_M`.
     expert: usize,
-    /// Of those, where the features' stop point behind their lead is within 2 m of it.
+    /// Of those, where the features' stop point behind their lead is within 2 m of it (both
+    /// clamped at 0, as the label and the root field are).
     matched: usize,
+    /// Of the others: the features hold no lead, their stop point is nearer, farther.
+    none: usize,
+    nearer: usize,
+    farther: usize,
     /// Ticks where the features' stop point behind their lead is within `NEAR_M`.
     features: usize,
     /// Of those, where the expert stops within `NEAR_M` for any reason.
@@ -116,7 +122,12 @@ impl LeadCheck {
         let e = expert.stop_m.filter(|&e| e < NEAR_M);
         if let Some(e) = e.filter(|_| reason == "leader") {
             self.expert += 1;
-            self.matched += usize::from(features.is_some_and(|f| (f - f64::from(e)).abs() < 2.0));
+            match features.map(|f| f.max(0.0) - f64::from(e)) {
+                None => self.none += 1,
+                Some(d) if d.abs() < 2.0 => self.matched += 1,
+                Some(d) if d < 0.0 => self.nearer += 1,
+                Some(_) => self.farther += 1,
+            }
         }
         if features.is_some_and(|f| f < f64::from(NEAR_M)) {
             self.features += 1;
@@ -210,7 +221,7 @@ fn run(a: Args) -> Result<(), String> {
     let mut tally: BTreeMap<String, Tally> = BTreeMap::new();
     let mut infractions: BTreeMap<String, usize> = BTreeMap::new();
     let mut standing = Standing::default();
-    let mut leads = LeadCheck::default();
+    let mut leads = [LeadCheck::default(), LeadCheck::default()];
     for entry in chosen {
         if chosen_many(&a) && !a.summary {
             println!("# route {}", entry.name);
@@ -226,13 +237,18 @@ fn run(a: Args) -> Result<(), String> {
     let (secs, spells) = standing.after.values().fold((0.0, 0), |(s, n), &(a, b)| (s + a, n + b));
     let after: Vec<String> = standing.after.iter().map(|(why, (s, n))| format!("{why} {s:.1} s ({n})")).collect();
     let pct = |a: usize, b: usize| if b > 0 { format!("{:.1} %", 100.0 * a as f64 / b as f64) } else { "-".into() };
-    println!(
-        "lead in the features: where the expert stops behind a leader within {NEAR_M} m, the features' stop point is within 2 m of its at {} of {} ticks; where the features' is within {NEAR_M} m, the expert stops within {NEAR_M} m at {} of {}",
-        pct(leads.matched, leads.expert),
-        leads.expert,
-        pct(leads.expert_stops, leads.features),
-        leads.features
-    );
+    for (rule, leads) in ["v6-v8 (features::lead)", "v9 (features::tracked_lead)"].iter().zip(&leads) {
+        println!(
+            "lead in the features, {rule}: where the expert stops behind a leader within {NEAR_M} m, the features' stop point is within 2 m of its at {} of {} ticks (of the others: no lead {}, nearer {}, farther {}); where the features' is within {NEAR_M} m, the expert stops within {NEAR_M} m at {} of {}",
+            pct(leads.matched, leads.expert),
+            leads.expert,
+            leads.none,
+            leads.nearer,
+            leads.farther,
+            pct(leads.expert_stops, leads.features),
+            leads.features
+        );
+    }
     println!("standing while the sensor expert would go, spells of {SPELL_S} s or more: {secs:.1} s in {spells}; by the expert's reason before: {}", after.join(", "));
     Ok(())
 }
@@ -252,7 +268,7 @@ fn trace_route(
     tally: &mut BTreeMap<String, Tally>,
     infractions: &mut BTreeMap<String, usize>,
     standing: &mut Standing,
-    leads: &mut LeadCheck,
+    leads: &mut [LeadCheck; 2],
 ) -> Result<(), String> {
     let cfg = EpisodeConfig { driver: DriverKind::Sensor, seed: a.seed, share_perception: a.share, ..EpisodeConfig::default() };
     let mut world = build_world(map, entry, &cfg).map_err(|e| format!("route {}: {e}", entry.name))?;
@@ -262,6 +278,9 @@ fn trace_route(
     let mut sensor: Vec<Expert> = (0..n).map(|_| Expert::new(DriverKind::Sensor)).collect();
     let mut privileged: Vec<Expert> = (0..n).map(|_| Expert::new(DriverKind::Privileged)).collect();
     let mut controls = vec![Control::STOP; n];
+    // What each vehicle remembers, for the v9 lead (the model driver keeps its own).
+    let mut memories = vec![laco_agent::features::EgoMemory::default(); n];
+    let layout = laco_agent::features::Layout::of(vla);
     let max_ticks = world.cavs.iter().map(|c| c.criteria.route_timeout_s()).fold(0.0, f64::max) / cfg.timing.tick_s() + 10.0;
     let mut events_seen = vec![0usize; n];
     while !world.done() && (world.tick as f64) < max_ticks {
@@ -289,8 +308,12 @@ fn trace_route(
             controls[i] = control_for(&obs[i], &m);
             let stands = laco_agent::dataset::drives_off(obs[i].speed, f64::from(s.acc)) && controls[i].throttle == 0.0;
             standing.tick(i, world.time, stands, sensor[i].reason());
-            let feature_lead = laco_agent::features::lead(&obs[i]).map(|l| l.gap_m - l.standstill_m);
-            leads.add(feature_lead, &s, sensor[i].reason());
+            memories[i].update(&obs[i]);
+            let stop_behind = |l: laco_agent::features::Lead| l.gap_m - l.standstill_m;
+            leads[0].add(laco_agent::features::lead(&obs[i]).map(stop_behind), &s, sensor[i].reason());
+            leads[1].add(laco_agent::features::tracked_lead(&obs[i], &memories[i]).map(stop_behind), &s, sensor[i].reason());
+            // The lead of the model's own layout (the v6-v8 rule for layouts without one).
+            let feature_lead = if layout.lead_tracked { laco_agent::features::tracked_lead(&obs[i], &memories[i]) } else { laco_agent::features::lead(&obs[i]) }.map(stop_behind);
             let me = obs[i].pose.pos();
             let hazard = world.objects().iter().filter(|o| o.threat.is_some()).map(|o| (o.pose.pos() - me).norm()).fold(f64::INFINITY, f64::min);
             let notable = (m.stop_m.is_some() != s.stop_m.is_some() || hazard < 30.0) && world.tick % 2 == 0;

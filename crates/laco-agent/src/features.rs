@@ -87,6 +87,14 @@
 //!   one served, where the expert drives on; only the light's one-hot or the "stood ≥ 1 s"
 //!   float tells them apart. A v4–v6 model is widened to v8 likewise (a v7 model is not:
 //!   the same widths mean something else).
+//! * `laco-world-v9`: v8, with the sensor expert's lead ([`tracked_lead`]): among what the
+//!   ego remembers of its detections, obstacles included, in a corridor along the route's
+//!   centre line prolonged to 50 m. The v6–v8 lead takes this tick's road users only, in a
+//!   corridor from the ego's centre through 40 m of waypoints; where the sensor expert
+//!   stops behind a leader within 6 m, it lies within 2 m of the expert's stop point at
+//!   62 % of the ticks, and finds no lead at 40 % of the misses (`examples/trace
+//!   --summary`, the v8 fine-tune on generated:20:77 seed 11). A v4 or v5 model is widened
+//!   to v9 likewise (v6–v8 models are not: their lead means something else).
 //!
 //! Floats 0..74 mean the same in both kinds of token (what is at a point: its position,
 //! motion and class), so a patch whose nearest hit is a road user resembles that road
@@ -100,7 +108,8 @@
 //! stop sign ahead, its line / 40 m, "stood at it ≥ 1 s", time stood still / 3 s,
 //! navigation command one-hot (4), route left / 100 m; `laco-world-v6` only: the lead
 //! ([`lead`], the nearest road user in the ego's corridor ahead): seen, gap / 50 m (1 when
-//! none), speed along the route / 10 m/s (3); `laco-world-v7` also: the expert's stop
+//! none), speed along the route / 10 m/s (3) (`laco-world-v9`: the sensor expert's lead,
+//! [`tracked_lead`]); `laco-world-v7` also: the expert's stop
 //! point at the traffic light's line, at the stop sign's line and behind the lead as
 //! [`root_distance`] (1 when there is none; `laco-world-v8`: also when it does not bind) (3). These are measured from the ego, which is why they sit in the state token:
 //! it is never part of a payload.
@@ -162,16 +171,22 @@ pub struct Layout {
     /// green light, a yellow one it can no longer stop for, a stop sign it has served
     /// ([`EgoMemory::stop_served`]).
     pub root_binding: bool,
+    /// Whether the lead is the sensor expert's: found among what the ego remembers of its
+    /// detections, obstacles included, in a corridor along the route's centre line
+    /// ([`tracked_lead`]); else among this tick's road users in a corridor from the ego's
+    /// centre ([`lead`]).
+    pub lead_tracked: bool,
 }
 
 impl Layout {
-    pub const V3: Layout = Layout { name: "laco-world-v3", object_tokens: 6, observer_fields: true, kerb_fields: false, lead_fields: false, root_fields: false, root_binding: false };
-    pub const V4: Layout = Layout { name: "laco-world-v4", object_tokens: 12, observer_fields: false, kerb_fields: false, lead_fields: false, root_fields: false, root_binding: false };
+    pub const V3: Layout = Layout { name: "laco-world-v3", object_tokens: 6, observer_fields: true, kerb_fields: false, lead_fields: false, root_fields: false, root_binding: false, lead_tracked: false };
+    pub const V4: Layout = Layout { name: "laco-world-v4", object_tokens: 12, observer_fields: false, kerb_fields: false, lead_fields: false, root_fields: false, root_binding: false, lead_tracked: false };
     pub const V5: Layout = Layout { kerb_fields: true, name: "laco-world-v5", ..Layout::V4 };
     pub const V6: Layout = Layout { lead_fields: true, name: "laco-world-v6", ..Layout::V5 };
     pub const V7: Layout = Layout { root_fields: true, name: "laco-world-v7", ..Layout::V6 };
     pub const V8: Layout = Layout { root_binding: true, name: "laco-world-v8", ..Layout::V7 };
-    pub const ALL: [Layout; 6] = [Layout::V3, Layout::V4, Layout::V5, Layout::V6, Layout::V7, Layout::V8];
+    pub const V9: Layout = Layout { lead_tracked: true, name: "laco-world-v9", ..Layout::V8 };
+    pub const ALL: [Layout; 7] = [Layout::V3, Layout::V4, Layout::V5, Layout::V6, Layout::V7, Layout::V8, Layout::V9];
     /// The layout `laco train` gives a new model.
     pub const TRAIN: Layout = Layout::V4;
 
@@ -210,11 +225,13 @@ impl Layout {
         let same_tokens = self.object_tokens == base.object_tokens && self.observer_fields == base.observer_fields;
         // Root fields that read differently are not an extension, whatever the widths.
         let same_roots = !base.root_fields || self.root_binding == base.root_binding;
+        // Nor is a lead found another way.
+        let same_lead = !base.lead_fields || self.lead_tracked == base.lead_tracked;
         let flags = |l: Layout| [l.kerb_fields, l.lead_fields, l.root_fields];
         let (mine, theirs) = (flags(self), flags(base));
         let keeps = mine.iter().zip(&theirs).all(|(m, t)| *m || !*t);
         let adds = mine.iter().zip(&theirs).any(|(m, t)| *m && !*t);
-        same_tokens && same_roots && keeps && adds
+        same_tokens && same_roots && same_lead && keeps && adds
     }
 
     /// What each float of the state token holds, in order (the module docs): one name per
@@ -267,6 +284,15 @@ impl Layout {
         }
         debug_assert_eq!(at, self.obs_dim());
         v
+    }
+
+    /// The lead this layout's state token carries (`None` in a layout without one).
+    pub fn lead(self, obs: &Observation, mem: &EgoMemory) -> Option<Lead> {
+        match (self.lead_fields || self.root_fields, self.lead_tracked) {
+            (false, _) => None,
+            (true, false) => lead(obs),
+            (true, true) => tracked_lead(obs, mem),
+        }
     }
 
     /// The road users of `obs` that get an object token, nearest first.
@@ -340,6 +366,9 @@ pub struct EgoMemory {
     served_stop: Option<f64>,
     /// The last traffic light seen: state, when, stop line's route arc length.
     light: Option<(LightState, f64, f64)>,
+    /// The detected objects, remembered as the sensor expert remembers them (for
+    /// [`tracked_lead`]).
+    objects: laco_sim::expert::ObjectMemory,
 }
 
 /// Speed below which the ego counts as standing.
@@ -368,6 +397,9 @@ impl EgoMemory {
         if let Some(l) = obs.sensor.light {
             self.light = Some((l.state, t, obs.route_s + l.distance_m));
         }
+        let p = laco_sim::expert::ExpertParams::default();
+        let me = laco_sim::actors::ActorRef::Cav(obs.vehicle);
+        self.objects.observe(obs.sensor.detections.iter().copied(), me, obs.pose.pos(), t, p.memory_s, p.still_memory_s);
     }
 
     /// How long the ego has stood still, s.
@@ -498,6 +530,76 @@ pub fn lead(obs: &Observation) -> Option<Lead> {
     best
 }
 
+/// The sensor expert's lead: the nearest object in its corridor along the route, as
+/// laco-sim's `Expert::drive` finds the leader it follows when it is not overtaking.
+/// The objects are those the ego remembers ([`EgoMemory`], kept as the expert keeps its
+/// own: seen within 2 s, or 30 s for one standing still, moved on at its last velocity)
+/// and any others in this tick's detections (a collaborator's merged in), obstacles
+/// included. The corridor runs along the route's centre line, not from the ego's centre
+/// (the route point at the ego's progress is the first waypoint less one spacing, and the
+/// last segment is prolonged to [`LEAD_RANGE_M`]); an object is in it when its centre lies
+/// within the ego's half width, half its own smaller extent and the corridor margin, from
+/// half a car length behind the ego's centre (but not one whose far end is more than that
+/// behind the ego's front) to [`LEAD_RANGE_M`] ahead.
+pub fn tracked_lead(obs: &Observation, mem: &EgoMemory) -> Option<Lead> {
+    let car = laco_sim::actors::VehicleParams::CAR;
+    let margin = laco_sim::expert::ExpertParams::default().corridor_margin;
+    let half_len = 0.5 * car.length;
+    let wps: Vec<Vec2> = obs.waypoints.iter().map(|w| Vec2::new(w[0], w[1])).collect();
+    let (first, second) = (*wps.first()?, wps.get(1).copied());
+    let unit = |a: Vec2, b: Vec2| {
+        let d = b - a;
+        (d.norm() > 1e-6).then(|| d / d.norm())
+    };
+    // The route's centre line from 3 m behind the ego's progress (arc length -3) onwards.
+    let u0 = second.and_then(|b| unit(first, b)).or_else(|| unit(Vec2::zeros(), first)).unwrap_or(Vec2::new(1.0, 0.0));
+    let start = first - u0 * WAYPOINT_SPACING_M;
+    let mut path = vec![start - u0 * 3.0, start];
+    path.extend(wps.iter().copied());
+    let ends = wps.len() as f64 * WAYPOINT_SPACING_M;
+    if let (Some(&last), Some(&before)) = (wps.last(), wps.len().checked_sub(2).and_then(|k| wps.get(k)))
+        && let Some(u) = unit(before, last)
+        && ends < LEAD_RANGE_M + 5.0
+    {
+        path.push(last + u * (LEAD_RANGE_M + 5.0 - ends));
+    }
+    let mut objects = mem.objects.objects(obs.time_s);
+    let me = laco_sim::actors::ActorRef::Cav(obs.vehicle);
+    let merged: Vec<ObjectState> = obs.sensor.detections.iter().filter(|o| o.id != me && !objects.iter().any(|m| m.id == o.id)).copied().collect();
+    objects.extend(merged);
+    let mut best: Option<Lead> = None;
+    for o in &objects {
+        if (o.pos() - obs.pose.pos()).norm() > 60.0 {
+            continue;
+        }
+        let p = obs.pose.to_local(o.pos());
+        let mut s0 = -3.0;
+        let mut near: Option<(f64, f64, Vec2)> = None;
+        for w in path.windows(2) {
+            let Some(u) = unit(w[0], w[1]) else { continue };
+            let len = (w[1] - w[0]).norm();
+            let t = (p - w[0]).dot(&u).clamp(0.0, len);
+            let lat = (p - (w[0] + u * t)).norm();
+            if near.is_none_or(|(_, l, _)| lat < l) {
+                near = Some((s0 + t, lat, u));
+            }
+            s0 += len;
+        }
+        let Some((s, lat, u)) = near else { continue };
+        let reach = 0.5 * o.size[0].max(o.size[1]);
+        let gap = s - half_len - reach;
+        let inside = lat < 0.5 * car.width + 0.5 * o.size[0].min(o.size[1]) + margin && s > -half_len && s < LEAD_RANGE_M;
+        if !inside || (s < -0.5 && gap < -half_len) {
+            continue;
+        }
+        let along = obs.pose.dir_to_local(o.vel()).dot(&u).max(0.0);
+        if best.is_none_or(|b| gap < b.gap_m) {
+            best = Some(Lead { gap_m: gap, speed_mps: along, standstill_m: laco_sim::expert::standstill_behind(o) });
+        }
+    }
+    best
+}
+
 /// The route waypoints of `obs` in the world frame.
 pub fn route_world(obs: &Observation) -> Vec<Vec2> {
     obs.waypoints.iter().map(|w| obs.pose.to_world(Vec2::new(w[0], w[1]))).collect()
@@ -588,7 +690,7 @@ pub fn frame(layout: Layout, obs: &Observation, rig: &RigSpec, mem: &EgoMemory) 
     }] = 1.0;
     state.extend_from_slice(&cmd);
     state.push(((obs.route_length - obs.route_s) / 100.0).clamp(0.0, 1.0) as f32);
-    let lead = if layout.lead_fields || layout.root_fields { lead(obs) } else { None };
+    let lead = layout.lead(obs, mem);
     if layout.lead_fields {
         match lead {
             Some(l) => state.extend_from_slice(&[1.0, (l.gap_m / LEAD_RANGE_M).clamp(0.0, 1.0) as f32, (l.speed_mps / 10.0) as f32]),
@@ -727,6 +829,10 @@ mod tests {
         assert_eq!(Layout::V8.state_dim(), Layout::V7.state_dim());
         assert!(Layout::V8.extends(Layout::V6) && Layout::V8.extends(Layout::V4), "v8 appends the binding root distances");
         assert!(!Layout::V8.extends(Layout::V7) && !Layout::V7.extends(Layout::V8), "same widths, other meaning");
+        assert!(Layout::V9.extends(Layout::V4) && Layout::V9.extends(Layout::V5), "v9 appends the expert's lead and stop points");
+        for base in [Layout::V6, Layout::V7, Layout::V8] {
+            assert!(!Layout::V9.extends(base) && !base.extends(Layout::V9), "{}: the lead is found another way", base.name);
+        }
         assert!(Layout::V5.extends(Layout::V4), "v5 appends the kerb fields to v4");
         assert!(Layout::V6.extends(Layout::V5) && Layout::V6.extends(Layout::V4), "v6 appends the lead");
         for (a, b) in [(Layout::V4, Layout::V3), (Layout::V5, Layout::V3), (Layout::V4, Layout::V5), (Layout::V4, Layout::V4), (Layout::V5, Layout::V6), (Layout::V6, Layout::V3)] {
@@ -739,8 +845,8 @@ mod tests {
             let json = serde_json::to_string(&l).unwrap();
             assert_eq!(serde_json::from_str::<Layout>(&json).unwrap(), l);
         }
-        let err = serde_json::from_str::<Layout>("\"laco-world-v9\"").unwrap_err().to_string();
-        assert!(err.contains("laco-world-v9") && err.contains("laco-world-v4"), "{err}");
+        let err = serde_json::from_str::<Layout>("\"laco-world-v99\"").unwrap_err().to_string();
+        assert!(err.contains("laco-world-v99") && err.contains("laco-world-v4"), "{err}");
     }
 
     fn detected(class: laco_sim::actors::ActorClass, at: Vec2, vel: Vec2, n: u32) -> ObjectState {
@@ -845,6 +951,59 @@ mod tests {
         assert!((f7.state[f.state.len() + 1] - (6.9f32 / 40.0).sqrt()).abs() < 1e-6, "a stop line 10 m ahead of the centre: the front stops 6.9 m on");
         assert_eq!((root_distance(-1.0), root_distance(0.0), root_distance(90.0)), (0.0, 0.0, 1.0));
         assert_eq!(frame(Layout::V8, &o, &rig(0), &EgoMemory::default()).state, f7.state, "an unserved stop sign binds");
+    }
+
+    #[test]
+    fn v9_takes_the_sensor_experts_lead() {
+        use laco_sim::actors::ActorClass;
+        let pose = Pose2::new(0.0, 0.0, std::f64::consts::FRAC_PI_2);
+        let world = |ahead: f64, left: f64| pose.to_world(Vec2::new(ahead, left));
+        let mut o = obs_with(pose, Vec::new());
+        let mut car = detected(ActorClass::Vehicle, world(20.0, 0.5), Vec2::new(0.0, 6.0), 1);
+        car.size = [4.6, 2.0];
+        o.sensor.detections = vec![car];
+        let mut mem = EgoMemory::default();
+        mem.update(&o);
+        assert_eq!(tracked_lead(&o, &mem), lead(&o), "a straight route from the ego's centre: both rules agree");
+        // Obstacles are leads (the expert follows them until it pulls out), beyond the
+        // waypoints' 40 m too.
+        let mut cone = detected(ActorClass::Static, world(30.0, 0.0), Vec2::zeros(), 2);
+        cone.size = [1.0, 1.0];
+        let mut far = car;
+        far.pose = Pose2::new(world(46.0, 0.0).x, world(46.0, 0.0).y, pose.yaw);
+        for (what, x, gap) in [("a cone", cone, 30.0 - 2.3 - 0.5), ("a car 46 m ahead", far, 46.0 - 2.3 - 2.3)] {
+            o.sensor.detections = vec![x];
+            assert_eq!(lead(&o), None, "{what}: no lead by the v6-v8 rule");
+            let l = tracked_lead(&o, &EgoMemory::default()).unwrap_or_else(|| panic!("{what}: the expert's lead"));
+            assert!((l.gap_m - gap).abs() < 1e-9 && l.standstill_m == laco_sim::expert::standstill_behind(&x), "{what}: {l:?}");
+        }
+        // Remembered: one second after the car was last seen it is still led, moved on by
+        // its speed; 2 s later it is forgotten.
+        o.sensor.detections.clear();
+        o.time_s = 1.0;
+        mem.update(&o);
+        let l = tracked_lead(&o, &mem).expect("the car, remembered");
+        assert!((l.gap_m - (26.0 - 4.6)).abs() < 1e-9, "{l:?}");
+        assert_eq!(lead(&o), None);
+        o.time_s = 2.5;
+        mem.update(&o);
+        assert_eq!(tracked_lead(&o, &mem), None, "not seen for 2.5 s");
+        // The corridor lies along the route's centre line: with the ego 1.5 m left of it, a
+        // car on the centre line is led, one 2.6 m left of the centre line is not.
+        o.waypoints = (1..=10).map(|k| [4.0 * k as f64, -1.5]).collect();
+        let on = detected(ActorClass::Vehicle, world(15.0, -1.5), Vec2::zeros(), 3);
+        let off = detected(ActorClass::Vehicle, world(15.0, 1.1), Vec2::zeros(), 4);
+        o.sensor.detections = vec![off];
+        assert_eq!(tracked_lead(&o, &EgoMemory::default()), None);
+        o.sensor.detections = vec![on];
+        let l = tracked_lead(&o, &EgoMemory::default()).expect("on the centre line");
+        assert!((l.gap_m - (15.0 - 2.3 - 0.3)).abs() < 1e-9, "{l:?}");
+        // The v9 state token is v8's but for the lead it reads.
+        o.sensor.detections = vec![cone];
+        let (f8, f9) = (frame(Layout::V8, &o, &rig(0), &EgoMemory::default()), frame(Layout::V9, &o, &rig(0), &EgoMemory::default()));
+        let lead_at = Layout::V9.state_fields().iter().position(|&f| f == "lead: seen").unwrap();
+        assert_eq!(f8.state[..lead_at], f9.state[..lead_at]);
+        assert_eq!((f8.state[lead_at], f9.state[lead_at]), (0.0, 1.0), "the cone is seen as a lead by v9 only");
     }
 
     #[test]

@@ -91,7 +91,7 @@ fn bad_training_arguments_are_named() {
         (vec!["train", "--out", o, "--mix", "1,-1,1"], "--mix"),
         (vec!["train", "--out", o, "--mix", "0,0,0"], "--mix"),
         (vec!["train", "--out", o, "--mix", "a,b,c"], "--mix"),
-        (vec!["train", "--out", o, "--features", "laco-world-v9"], "laco-world-v9"),
+        (vec!["train", "--out", o, "--features", "laco-world-v99"], "laco-world-v99"),
         (vec!["train", "--out", o, "--resume", "--routes", "1", "--seeds", "1", "--max-ticks", "20", "--suite-routes", "false"], "no checkpoint"),
     ] {
         let r = laco(&args);

@@ -92,11 +92,68 @@ impl Default for ExpertParams {
 }
 
 /// A remembered object and when it was last seen.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 struct Track {
     state: ObjectState,
     seen_at: f64,
     accel: f64,
+}
+
+/// What a sensor driver remembers of the objects it saw: each one's last state, when it was
+/// seen, and its smoothed acceleration along its heading. The expert keeps one, and so can
+/// a learned driver's features (laco-agent's `EgoMemory`), so both see the same objects.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct ObjectMemory {
+    tracks: Vec<Track>,
+}
+
+impl ObjectMemory {
+    /// Takes in what is known at time `t` (except `me` and what lies beyond 80 m of `ego`),
+    /// then forgets what was not seen for `memory_s` (`still_memory_s` for what stands still,
+    /// since it is still there).
+    pub fn observe(&mut self, fresh: impl IntoIterator<Item = ObjectState>, me: ActorRef, ego: Vec2, t: f64, memory_s: f64, still_memory_s: f64) {
+        let dt = 0.1;
+        for o in fresh {
+            if o.id == me || (o.pos() - ego).norm() > 80.0 {
+                continue;
+            }
+            match self.tracks.iter_mut().find(|tr| tr.state.id == o.id) {
+                Some(tr) => {
+                    let heading = dir(o.pose.yaw);
+                    let a = ((o.vel() - tr.state.vel()).dot(&heading) / (t - tr.seen_at).max(dt)).clamp(-8.0, 4.0);
+                    tr.accel = 0.5 * tr.accel + 0.5 * a;
+                    tr.state = o;
+                    tr.seen_at = t;
+                }
+                None => self.tracks.push(Track { state: o, seen_at: t, accel: 0.0 }),
+            }
+        }
+        self.tracks.retain(|tr| t - tr.seen_at <= if tr.state.speed() < 0.3 { still_memory_s } else { memory_s } + 1e-9);
+        self.tracks.sort_by_key(|tr| tr.state.id);
+    }
+
+    /// Every remembered object at time `t`, in id order; one not seen since is moved on at
+    /// its last velocity.
+    pub fn objects(&self, t: f64) -> Vec<ObjectState> {
+        self.tracks
+            .iter()
+            .map(|tr| {
+                let mut o = tr.state;
+                let age = t - tr.seen_at;
+                if age > 0.0 {
+                    let p = o.pos() + o.vel() * age;
+                    o.pose.x = p.x;
+                    o.pose.y = p.y;
+                }
+                o
+            })
+            .collect()
+    }
+
+    /// The smoothed acceleration of `id` along its heading (0 when it is not remembered).
+    pub fn accel(&self, id: ActorRef) -> f64 {
+        self.tracks.iter().find(|tr| tr.state.id == id).map_or(0.0, |tr| tr.accel)
+    }
 }
 
 /// A shift into the neighbouring lane `lane` around a blocked one: the weight ramps up
@@ -143,7 +200,7 @@ pub struct Expert {
     pub kind: DriverKind,
     pub params: ExpertParams,
     vehicle: VehicleParams,
-    tracks: Vec<Track>,
+    tracks: ObjectMemory,
     /// Stop-sign lines already served (route arc lengths).
     stops_served: Vec<f64>,
     stopped_since: Option<f64>,
@@ -227,7 +284,7 @@ impl Expert {
             kind,
             params: ExpertParams::default(),
             vehicle: VehicleParams::CAR,
-            tracks: Vec::new(),
+            tracks: ObjectMemory::default(),
             stops_served: Vec::new(),
             stopped_since: None,
             light_memory: None,
@@ -242,46 +299,16 @@ impl Expert {
     /// Updates the object memory from this tick's knowledge.
     fn perceive(&mut self, input: &DriverInput, me: ActorRef) -> Vec<ObjectState> {
         let t = input.obs.time_s;
-        let dt = 0.1;
         let fresh: Vec<ObjectState> = match (self.kind, input.truth) {
             (DriverKind::Privileged, Some(truth)) => truth.to_vec(),
             _ => input.obs.sensor.detections.iter().chain(input.shared).copied().collect(),
         };
-        let ego = input.obs.pose.pos();
-        for o in fresh {
-            if o.id == me || (o.pos() - ego).norm() > 80.0 {
-                continue;
-            }
-            match self.tracks.iter_mut().find(|tr| tr.state.id == o.id) {
-                Some(tr) => {
-                    let heading = dir(o.pose.yaw);
-                    let a = ((o.vel() - tr.state.vel()).dot(&heading) / (t - tr.seen_at).max(dt)).clamp(-8.0, 4.0);
-                    tr.accel = 0.5 * tr.accel + 0.5 * a;
-                    tr.state = o;
-                    tr.seen_at = t;
-                }
-                None => self.tracks.push(Track { state: o, seen_at: t, accel: 0.0 }),
-            }
-        }
         // Something standing still is remembered longer than something moving (it is still there).
         let (memory, still_memory) =
             if self.kind == DriverKind::Privileged { (0.0, 0.0) } else { (self.params.memory_s, self.params.still_memory_s) };
-        self.tracks.retain(|tr| t - tr.seen_at <= if tr.state.speed() < 0.3 { still_memory } else { memory } + 1e-9);
-        self.tracks.sort_by_key(|tr| tr.state.id);
+        self.tracks.observe(fresh, me, input.obs.pose.pos(), t, memory, still_memory);
         // Extrapolate what is remembered but not seen now.
-        self.tracks
-            .iter()
-            .map(|tr| {
-                let mut o = tr.state;
-                let age = t - tr.seen_at;
-                if age > 0.0 {
-                    let p = o.pos() + o.vel() * age;
-                    o.pose.x = p.x;
-                    o.pose.y = p.y;
-                }
-                o
-            })
-            .collect()
+        self.tracks.objects(t)
     }
 
     fn light_state(&mut self, input: &DriverInput, stop_lane: usize) -> Option<LightState> {
@@ -542,7 +569,7 @@ impl Expert {
         map: &Map,
     ) -> Option<(f64, f64, f64)> {
         // Speeding up is extrapolated; slowing down is not (it may not slow down to a stop).
-        let accel = self.tracks.iter().find(|tr| tr.state.id == o.id).map_or(0.0, |tr| tr.accel.max(0.0));
+        let accel = self.tracks.accel(o.id).max(0.0);
         let path = predicted_path(o, map, self.kind == DriverKind::Privileged);
         // A privileged driver knows a scripted hazard will not stop.
         let stops_within = if o.threat.is_some() { None } else { will_stop_at_line(o, map, self.now) };
