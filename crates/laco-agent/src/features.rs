@@ -498,25 +498,7 @@ pub fn lead(obs: &Observation) -> Option<Lead> {
     path.extend(obs.waypoints.iter().map(|w| Vec2::new(w[0], w[1])));
     let mut best: Option<Lead> = None;
     for o in road_users(obs) {
-        let p = obs.pose.to_local(o.pos());
-        // The nearest point of the polyline: arc length there and lateral distance.
-        let mut s0 = 0.0;
-        let mut near: Option<(f64, f64, Vec2)> = None;
-        for w in path.windows(2) {
-            let d = w[1] - w[0];
-            let len = d.norm();
-            if len < 1e-9 {
-                continue;
-            }
-            let u = d / len;
-            let t = (p - w[0]).dot(&u).clamp(0.0, len);
-            let lat = (p - (w[0] + u * t)).norm();
-            if near.is_none_or(|(_, l, _)| lat < l) {
-                near = Some((s0 + t, lat, u));
-            }
-            s0 += len;
-        }
-        let Some((s, lat, u)) = near else { continue };
+        let Some((s, lat, u)) = project(&path, 0.0, obs.pose.to_local(o.pos())) else { continue };
         let reach = 0.5 * o.size[0].max(o.size[1]);
         if s <= 0.0 || s > LEAD_RANGE_M || lat > 0.5 * car.width + 0.5 * o.size[0].min(o.size[1]) + margin {
             continue;
@@ -528,6 +510,30 @@ pub fn lead(obs: &Observation) -> Option<Lead> {
         }
     }
     best
+}
+
+/// The nearest point of the polyline `path` (whose first point lies at arc length
+/// `s_start`) to `p`: the arc length there, the lateral distance and the segment's
+/// direction. The projection clamps to the segments and takes the direction of the segment
+/// it lands on.
+fn project(path: &[Vec2], s_start: f64, p: Vec2) -> Option<(f64, f64, Vec2)> {
+    let mut s0 = s_start;
+    let mut near: Option<(f64, f64, Vec2)> = None;
+    for w in path.windows(2) {
+        let d = w[1] - w[0];
+        let len = d.norm();
+        if len < 1e-9 {
+            continue;
+        }
+        let u = d / len;
+        let t = (p - w[0]).dot(&u).clamp(0.0, len);
+        let lat = (p - (w[0] + u * t)).norm();
+        if near.is_none_or(|(_, l, _)| lat < l) {
+            near = Some((s0 + t, lat, u));
+        }
+        s0 += len;
+    }
+    near
 }
 
 /// The sensor expert's lead: the nearest object in its corridor along the route, as
@@ -572,20 +578,7 @@ pub fn tracked_lead(obs: &Observation, mem: &EgoMemory) -> Option<Lead> {
         if (o.pos() - obs.pose.pos()).norm() > 60.0 {
             continue;
         }
-        let p = obs.pose.to_local(o.pos());
-        let mut s0 = -3.0;
-        let mut near: Option<(f64, f64, Vec2)> = None;
-        for w in path.windows(2) {
-            let Some(u) = unit(w[0], w[1]) else { continue };
-            let len = (w[1] - w[0]).norm();
-            let t = (p - w[0]).dot(&u).clamp(0.0, len);
-            let lat = (p - (w[0] + u * t)).norm();
-            if near.is_none_or(|(_, l, _)| lat < l) {
-                near = Some((s0 + t, lat, u));
-            }
-            s0 += len;
-        }
-        let Some((s, lat, u)) = near else { continue };
+        let Some((s, lat, u)) = project(&path, -3.0, obs.pose.to_local(o.pos())) else { continue };
         let reach = 0.5 * o.size[0].max(o.size[1]);
         let gap = s - half_len - reach;
         let inside = lat < 0.5 * car.width + 0.5 * o.size[0].min(o.size[1]) + margin && s > -half_len && s < LEAD_RANGE_M;
