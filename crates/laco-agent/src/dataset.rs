@@ -15,6 +15,7 @@
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
+use laco_bus::payload::CommMode;
 use laco_model::vla::{CollabView, Motion, Sample, Vla, Vocab, special};
 use laco_sim::actors::Control;
 use laco_sim::driver::DriverInput;
@@ -28,6 +29,7 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::comm::{CommAgent, CommOptions, Outgoing, Received};
 use crate::drive::{ModelDriver, control_for};
 use crate::features::{self, EgoMemory, Layout};
 use crate::text;
@@ -62,15 +64,78 @@ pub struct CollectConfig {
     /// 0 (the default) draws nothing, so a collection is what it was without it.
     #[serde(default)]
     pub stall_share: f64,
+    /// How the driving model drives a rollout that it drives (DAgger): `noncollab` (ego
+    /// only) or `laco` (every vehicle sends its LACO payload each tick and fuses the
+    /// others' of the tick before, as `laco run --comm laco` over a lossless channel). With
+    /// several, each route and seed takes one of them by a hash of the two, so a round
+    /// covers the states each mode reaches. Default: `noncollab`.
+    #[serde(default = "ego_only")]
+    pub dagger_comm: Vec<CommMode>,
 }
 
 fn layout_v3() -> Layout {
     Layout::V3
 }
 
+fn ego_only() -> Vec<CommMode> {
+    vec![CommMode::Noncollab]
+}
+
+/// The modes a DAgger rollout can drive in ([`CollectConfig::dagger_comm`]).
+pub const DAGGER_COMM: [CommMode; 2] = [CommMode::Noncollab, CommMode::Laco];
+
+/// The driving model in `laco` mode on every vehicle of a rollout: what each sends at one
+/// tick reaches the others at the next, as `laco run` delivers it over a lossless channel
+/// (the f32 payload decodes to the cache that was sent, so it is handed over as it is).
+struct LacoFleet {
+    agents: Vec<CommAgent>,
+    /// What each vehicle sent last tick.
+    sent: Vec<Option<laco_model::KvCache>>,
+}
+
+impl LacoFleet {
+    fn new(vla: &Arc<Vla>, rig: &RigSpec, n: usize) -> Result<LacoFleet, laco_model::ModelError> {
+        let agents = (0..n).map(|_| CommAgent::new(vla.clone(), rig.clone(), CommMode::Laco, CommOptions::default())).collect::<Result<_, _>>()?;
+        Ok(LacoFleet { agents, sent: vec![None; n] })
+    }
+
+    /// This tick's decision of every active vehicle (`None` for the others), fusing what the
+    /// other active vehicles sent last tick; then what each sends now.
+    fn decide(&mut self, obs: &[laco_sim::observation::Observation], active: &[bool]) -> Result<Vec<Option<Motion>>, laco_model::ModelError> {
+        let n = self.agents.len();
+        let mut sent = vec![None; n];
+        let mut decided = vec![None; n];
+        for i in (0..n).filter(|&i| active[i]) {
+            let received: Vec<(u32, Received)> = (0..n)
+                .filter(|&j| j != i && active[j])
+                .filter_map(|j| self.sent[j].clone().map(|kv| (obs[j].vehicle as u32, Received::Kv(kv))))
+                .collect();
+            let mut tick = self.agents[i].prefill(&obs[i])?;
+            decided[i] = Some(self.agents[i].decide(&mut tick, &received)?);
+            if let Some(Outgoing::Kv(kv)) = self.agents[i].outgoing(&mut tick)? {
+                sent[i] = Some(kv);
+            }
+        }
+        self.sent = sent;
+        Ok(decided)
+    }
+}
+
 impl Default for CollectConfig {
     fn default() -> Self {
-        Self { seeds: vec![1000], every: 2, noise_share: 0.25, rig: RigSpec::front(), vehicles: 2, density: Density::default(), max_ticks: 0, collab: false, layout: Layout::TRAIN, stall_share: 0.0 }
+        Self {
+            seeds: vec![1000],
+            every: 2,
+            noise_share: 0.25,
+            rig: RigSpec::front(),
+            vehicles: 2,
+            density: Density::default(),
+            max_ticks: 0,
+            collab: false,
+            layout: Layout::TRAIN,
+            stall_share: 0.0,
+            dagger_comm: ego_only(),
+        }
     }
 }
 
@@ -235,7 +300,15 @@ pub fn rollout(
     let timeout = world.cavs.iter().map(|c| c.criteria.route_timeout_s()).fold(0.0, f64::max) / ecfg.timing.tick_s() + 10.0;
     let max_ticks = if cfg.max_ticks > 0 { (cfg.max_ticks as f64).min(timeout) } else { timeout };
     let mut controls = vec![Control::STOP; n];
-    let mut models: Vec<ModelDriver> = policy.map(|vla| (0..n).map(|_| ModelDriver::new(vla.clone(), cfg.rig.clone())).collect()).unwrap_or_default();
+    // The model drives (DAgger) ego-only or, with `laco` drawn for this route and seed,
+    // every vehicle in LACO mode.
+    let modes = if cfg.dagger_comm.is_empty() { ego_only() } else { cfg.dagger_comm.clone() };
+    let mode = modes[(route_seed(seed, &entry.name) % modes.len() as u64) as usize];
+    let mut fleet = match (policy, mode) {
+        (Some(vla), CommMode::Laco) => Some(LacoFleet::new(vla, &cfg.rig, n).map_err(|e| EpisodeError::Setup { route: entry.name.clone(), message: format!("the model cannot drive in laco mode: {e}") })?),
+        _ => None,
+    };
+    let mut models: Vec<ModelDriver> = policy.filter(|_| fleet.is_none()).map(|vla| (0..n).map(|_| ModelDriver::new(vla.clone(), cfg.rig.clone())).collect()).unwrap_or_default();
     // Collaboration: a sensor expert per vehicle that sees the collaborators' detections,
     // and every vehicle's observation and memory of the previous tick.
     let mut shared_experts: Vec<Expert> = if cfg.collab { (0..n).map(|_| Expert::new(DriverKind::Sensor)).collect() } else { Vec::new() };
@@ -249,6 +322,9 @@ pub fn rollout(
             .filter(|_| cfg.collab)
             .map(|i| previous.iter().enumerate().filter(|&(j, p)| j != i && p.is_some() && world.cavs[j].active()).flat_map(|(_, p)| p.iter().flat_map(|(o, _)| o.sensor.detections.iter().copied())).collect())
             .collect();
+        // A model error leaves the tick to the expert's control, as for the ego-only model.
+        let active: Vec<bool> = (0..n).map(|i| world.cavs[i].active()).collect();
+        let fleet_decisions = fleet.as_mut().and_then(|f| f.decide(&obs, &active).ok());
         for i in 0..n {
             if !world.cavs[i].active() {
                 controls[i] = Control::STOP;
@@ -266,9 +342,10 @@ pub fn rollout(
             if recording {
                 shown.push((i, trace, experts[i].reason, shared_trace));
             }
-            let executed = match models.get_mut(i) {
-                Some(m) => m.decide(&obs[i]).map(|motion| control_for(&obs[i], &motion)).unwrap_or(c),
-                None => c,
+            let executed = match (&fleet_decisions, models.get_mut(i)) {
+                (Some(d), _) => d[i].map_or(c, |motion| control_for(&obs[i], &motion)),
+                (None, Some(m)) => m.decide(&obs[i]).map(|motion| control_for(&obs[i], &motion)).unwrap_or(c),
+                (None, None) => c,
             };
             let perturbed = noise[i].apply(&mut rng, world.time, cfg.noise_share, &trace, executed);
             controls[i] = stalls[i].apply(&mut rng, world.time, cfg.stall_share, obs[i].speed, &trace, perturbed);
@@ -509,6 +586,26 @@ mod tests {
         let (free, held) = (standing(0.0), standing(1.0));
         // Held at least 1 s (10 ticks) per vehicle, two vehicles.
         assert!(held >= free + 20, "standing ticks where the expert drives off: {free} without stalls, {held} with");
+    }
+
+    #[test]
+    fn a_laco_dagger_rollout_drives_on_the_others_payloads() {
+        // The built-in model drives the smoke route's two vehicles ego-only, then in LACO
+        // mode: the payloads change its decisions, so the vehicles go elsewhere.
+        let map = Arc::new(Map::default_map().unwrap());
+        let suite = laco_sim::suite::Suite::load("smoke", &map).unwrap();
+        let entry = &suite.routes[0];
+        let vla = Arc::new(laco_model::vla::builtin().unwrap());
+        let drive = |mode: CommMode| {
+            let cfg = CollectConfig { seeds: vec![0], every: 1, noise_share: 0.0, max_ticks: 60, dagger_comm: vec![mode], ..CollectConfig::default() };
+            let mut poses = Vec::new();
+            rollout(map.clone(), entry, 0, &cfg, Some(&vla), &mut |views| poses.extend(views.iter().map(|v| (v.vehicle, v.obs.pose.pos())))).unwrap();
+            poses
+        };
+        let (alone, laco) = (drive(CommMode::Noncollab), drive(CommMode::Laco));
+        assert_eq!(alone.len(), laco.len(), "both drive every tick of both vehicles");
+        let apart = alone.iter().zip(&laco).map(|(a, b)| (a.1 - b.1).norm()).fold(0.0, f64::max);
+        assert!(apart > 0.01, "the LACO rollout went where the ego-only one did (at most {apart} m apart)");
     }
 
     #[test]

@@ -92,6 +92,8 @@ fn bad_training_arguments_are_named() {
         (vec!["train", "--out", o, "--mix", "0,0,0"], "--mix"),
         (vec!["train", "--out", o, "--mix", "a,b,c"], "--mix"),
         (vec!["train", "--out", o, "--features", "laco-world-v99"], "laco-world-v99"),
+        (vec!["train", "--out", o, "--dagger-comm", "noncollab,language"], "not language"),
+        (vec!["train", "--out", o, "--dagger-comm", "lacoo"], "lacoo"),
         (vec!["train", "--out", o, "--resume", "--routes", "1", "--seeds", "1", "--max-ticks", "20", "--suite-routes", "false"], "no checkpoint"),
     ] {
         let r = laco(&args);

@@ -92,6 +92,12 @@ pub struct TrainArgs {
     /// run re-collects the rounds it has passed with the model it resumes from.
     #[arg(long, value_delimiter = ',', value_name = "STEPS", default_values_t = [1000, 2000])]
     pub dagger_at: Vec<usize>,
+    /// How the model drives in DAgger rounds: `noncollab` (ego only) or `laco` (every
+    /// vehicle sends and fuses LACO payloads, as `laco run --comm laco`), or both
+    /// (`noncollab,laco`: each route and seed takes one by a hash), so the rounds also show
+    /// the expert's labels in the states a payload-fed model reaches.
+    #[arg(long, value_delimiter = ',', value_name = "MODES", default_values_t = [laco_bus::payload::CommMode::Noncollab], value_parser = parse_dagger_comm)]
+    pub dagger_comm: Vec<laco_bus::payload::CommMode>,
     /// No DAgger rounds (only the noise-injected expert rollouts).
     #[arg(long, conflicts_with = "dagger_at")]
     pub no_dagger: bool,
@@ -385,6 +391,7 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         every: args.every.max(1),
         noise_share: args.noise,
         stall_share: args.stall_share,
+        dagger_comm: args.dagger_comm.clone(),
         rig: RigSpec::front(),
         vehicles: 2,
         density: laco_sim::world::Density { vehicles: args.traffic, pedestrians: args.traffic, cyclists: args.traffic, ..Default::default() },
@@ -525,6 +532,15 @@ fn write_plot(out: &std::path::Path, t: &Trainer, vals: &[Validation]) -> Result
         plot::Series { label: "describe (val)", rgb: (140, 20, 20), points: vals.iter().map(|v| (v.step as f64, v.describe as f64)).collect(), dots: true, spread: Vec::new() },
     ];
     plot::loss_png(&out.join("loss.png"), "laco train: loss", "step", &series).map_err(anyhow::Error::msg)
+}
+
+fn parse_dagger_comm(name: &str) -> Result<laco_bus::payload::CommMode, String> {
+    let mode: laco_bus::payload::CommMode = name.parse()?;
+    if !dataset::DAGGER_COMM.contains(&mode) {
+        let known: Vec<String> = dataset::DAGGER_COMM.iter().map(|m| m.to_string()).collect();
+        return Err(format!("the model drives DAgger rounds in {} only, not {mode}", known.join(" or ")));
+    }
+    Ok(mode)
 }
 
 fn parse_layout(name: &str) -> Result<features::Layout, String> {
