@@ -91,10 +91,11 @@
 //!   ego remembers of its detections, obstacles included, in a corridor along the route's
 //!   centre line prolonged to 50 m. The v6–v8 lead takes this tick's road users only, in a
 //!   corridor from the ego's centre through 40 m of waypoints; where the sensor expert
-//!   stops behind a leader within 6 m, it lies within 2 m of the expert's stop point at
-//!   62 % of the ticks, and finds no lead at 40 % of the misses (`examples/trace
-//!   --summary`, the v8 fine-tune on generated:20:77 seed 11). A v4 or v5 model is widened
-//!   to v9 likewise (v6–v8 models are not: their lead means something else).
+//!   stops behind a leader within 6 m, the v6–v8 lead's stop point lies within 2 m of the
+//!   expert's at 84.8 % of the ticks (394 of 3143 with no lead), v9's at 99.5 % (14)
+//!   (`examples/trace --suite generated:20:77 --seed 11 --route all --summary`, the
+//!   built-in model driving). A v4 or v5 model is widened to v9 likewise (v6–v8 models
+//!   are not: their lead means something else).
 //!
 //! Floats 0..74 mean the same in both kinds of token (what is at a point: its position,
 //! motion and class), so a patch whose nearest hit is a road user resembles that road
