@@ -310,10 +310,12 @@ fn trace_route(
             standing.tick(i, world.time, stands, sensor[i].reason());
             memories[i].update(&obs[i]);
             let stop_behind = |l: laco_agent::features::Lead| l.gap_m - l.standstill_m;
-            leads[0].add(laco_agent::features::lead(&obs[i]).map(stop_behind), &s, sensor[i].reason());
-            leads[1].add(laco_agent::features::tracked_lead(&obs[i], &memories[i]).map(stop_behind), &s, sensor[i].reason());
+            let by_rule = [laco_agent::features::lead(&obs[i]).map(stop_behind), laco_agent::features::tracked_lead(&obs[i], &memories[i]).map(stop_behind)];
+            for (check, lead) in leads.iter_mut().zip(by_rule) {
+                check.add(lead, &s, sensor[i].reason());
+            }
             // The lead of the model's own layout (the v6-v8 rule for layouts without one).
-            let feature_lead = if layout.lead_tracked { laco_agent::features::tracked_lead(&obs[i], &memories[i]) } else { laco_agent::features::lead(&obs[i]) }.map(stop_behind);
+            let feature_lead = by_rule[usize::from(layout.lead_tracked)];
             let me = obs[i].pose.pos();
             let hazard = world.objects().iter().filter(|o| o.threat.is_some()).map(|o| (o.pose.pos() - me).norm()).fold(f64::INFINITY, f64::min);
             let notable = (m.stop_m.is_some() != s.stop_m.is_some() || hazard < 30.0) && world.tick % 2 == 0;
