@@ -19,7 +19,9 @@
 //! 6 m, and how much faster its desired speed is, with a row `(cautious)` for the ticks
 //! where the expert slows down for caution whatever binds it (laco-sim's
 //! `PlanTrace::cautious`), two lines on whether the features hold the lead the expert stops
-//! behind (by the v6-v8 rule and by the v9 one, whatever the model's layout), and a line on where the model stands still while the expert
+//! behind (by the v6-v8 rule and by the v9 one, whatever the model's layout), one on
+//! whether they hold the kerb walker the expert slows for (v10's rule, likewise), and a
+//! line on where the model stands still while the expert
 //! would drive off (spells of 2 s or more, by what the expert had stopped for just before:
 //! a light that turned green, a served stop sign, a lead that left); `--summary` prints
 //! only that table.
@@ -136,6 +138,37 @@ impl LeadCheck {
     }
 }
 
+/// Whether the v10 kerb cap ([`laco_agent::features::kerb_walker`]) holds the speed the
+/// sensor expert slows to for a walker at the kerb.
+#[derive(Default)]
+struct KerbCheck {
+    /// Ticks where the expert's reason is `kerb`.
+    expert: usize,
+    /// Of those, where the features hold a kerb walker, and where its cap is within 0.5
+    /// m/s of the expert's desired speed.
+    seen: usize,
+    matched: usize,
+    /// Ticks where the features hold a kerb walker.
+    features: usize,
+    /// Of those, where the expert's desired speed is at most the cap + 0.5 m/s.
+    expert_slow: usize,
+}
+
+impl KerbCheck {
+    fn add(&mut self, cap: Option<f64>, expert: &Motion, reason: &str) {
+        let v = f64::from(expert.v_des);
+        if reason == "kerb" {
+            self.expert += 1;
+            self.seen += usize::from(cap.is_some());
+            self.matched += usize::from(cap.is_some_and(|c| (c - v).abs() <= 0.5));
+        }
+        if let Some(c) = cap {
+            self.features += 1;
+            self.expert_slow += usize::from(v <= c + 0.5);
+        }
+    }
+}
+
 /// Shorter spells of standing where the expert would go are not counted (a start's reaction).
 const SPELL_S: f64 = 2.0;
 
@@ -222,11 +255,12 @@ fn run(a: Args) -> Result<(), String> {
     let mut infractions: BTreeMap<String, usize> = BTreeMap::new();
     let mut standing = Standing::default();
     let mut leads = [LeadCheck::default(), LeadCheck::default()];
+    let mut kerb = KerbCheck::default();
     for entry in chosen {
         if chosen_many(&a) && !a.summary {
             println!("# route {}", entry.name);
         }
-        trace_route(&a, map.clone(), entry, &vla, &mut tally, &mut infractions, &mut standing, &mut leads)?;
+        trace_route(&a, map.clone(), entry, &vla, &mut tally, &mut infractions, &mut standing, &mut leads, &mut kerb)?;
     }
     println!("sensor expert's reason | ticks | stop agrees | stops < {NEAR_M} m: model stops, its point beyond the expert's (m) | desired speed, model − expert (m/s)");
     for (why, t) in &tally {
@@ -249,6 +283,14 @@ fn run(a: Args) -> Result<(), String> {
             leads.features
         );
     }
+    println!(
+        "kerb walker in the features, v10 (features::kerb_walker): where the expert slows for a walker at the kerb, the features hold one at {} of {} ticks, their cap within 0.5 m/s of the expert's desired speed at {}; where they hold one, the expert's desired speed is at most the cap + 0.5 m/s at {} of {}",
+        pct(kerb.seen, kerb.expert),
+        kerb.expert,
+        pct(kerb.matched, kerb.expert),
+        pct(kerb.expert_slow, kerb.features),
+        kerb.features
+    );
     println!("standing while the sensor expert would go, spells of {SPELL_S} s or more: {secs:.1} s in {spells}; by the expert's reason before: {}", after.join(", "));
     Ok(())
 }
@@ -269,6 +311,7 @@ fn trace_route(
     infractions: &mut BTreeMap<String, usize>,
     standing: &mut Standing,
     leads: &mut [LeadCheck; 2],
+    kerb: &mut KerbCheck,
 ) -> Result<(), String> {
     let cfg = EpisodeConfig { driver: DriverKind::Sensor, seed: a.seed, share_perception: a.share, ..EpisodeConfig::default() };
     let mut world = build_world(map, entry, &cfg).map_err(|e| format!("route {}: {e}", entry.name))?;
@@ -314,6 +357,13 @@ fn trace_route(
             for (check, lead) in leads.iter_mut().zip(by_rule) {
                 check.add(lead, &s, sensor[i].reason());
             }
+            // The kerb walker from what the ego remembers of its own detections and this
+            // tick's shared ones, as training's late-fusion frames have it (the sensor
+            // expert also remembers the shared ones, so with --share-perception the two
+            // differ once a collaborator has lost sight of a walker).
+            let mut known = obs[i].clone();
+            known.sensor.detections.extend(shared.iter().copied());
+            kerb.add(laco_agent::features::kerb_walker(&known, &memories[i]).map(|k| k.cap_mps), &s, sensor[i].reason());
             // The lead of the model's own layout (the v6-v8 rule for layouts without one).
             let feature_lead = by_rule[usize::from(layout.lead_tracked)];
             let me = obs[i].pose.pos();

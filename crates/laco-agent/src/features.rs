@@ -96,6 +96,16 @@
 //!   (`examples/trace --suite generated:20:77 --seed 11 --route all --summary`, the
 //!   built-in model driving). A v4 or v5 model is widened to v9 likewise (v6–v8 models
 //!   are not: their lead means something else).
+//! * `laco-world-v10`: v9 and, in the state token, the sensor expert's speed cap for
+//!   passing a walker standing at the kerb ahead ([`kerb_walker`]). From the walkers'
+//!   world positions and kerb fields the models trained on v5–v9 do not learn that
+//!   caution: where the sensor expert slows for a kerb walker, their desired speed is
+//!   2.5–3.6 m/s above the expert's (`examples/trace … --summary`, rows "kerb" and
+//!   "(cautious)"), and given the collaborator's detections they still brake at only
+//!   15–18 % of the moments where the expert given them brakes (`laco bench collab`).
+//!   The field is computed from what the ego knows, a collaborator's merged detections
+//!   included, so late fusion gives it; a LACO receiver has to take it from the payload.
+//!   A v4, v5 or v9 model is widened to v10 likewise.
 //!
 //! Floats 0..74 mean the same in both kinds of token (what is at a point: its position,
 //! motion and class), so a patch whose nearest hit is a road user resembles that road
@@ -112,7 +122,10 @@
 //! none), speed along the route / 10 m/s (3) (`laco-world-v9`: the sensor expert's lead,
 //! [`tracked_lead`]); `laco-world-v7` also: the expert's stop
 //! point at the traffic light's line, at the stop sign's line and behind the lead as
-//! [`root_distance`] (1 when there is none; `laco-world-v8`: also when it does not bind) (3). These are measured from the ego, which is why they sit in the state token:
+//! [`root_distance`] (1 when there is none; `laco-world-v8`: also when it does not bind) (3);
+//! `laco-world-v10` also: a walker at the kerb ahead ([`kerb_walker`]) seen, and the
+//! expert's speed cap for passing it / 10 m/s, at most 1 (1 when none) (2). These are
+//! measured from the ego, which is why they sit in the state token:
 //! it is never part of a payload.
 //!
 //! # Route tokens ([`ROUTE_DIM`], one per waypoint, 4 m apart)
@@ -144,6 +157,10 @@ const KERB_SCALE_M: f64 = 5.0;
 const LEAD_FIELDS: usize = 3;
 /// Floats of [`Layout::root_fields`]: the light's line, the stop sign's line, the lead's gap.
 const ROOT_FIELDS: usize = 3;
+/// Floats of [`Layout::kerb_cap`]: a walker at the kerb ahead is seen, the speed to pass it.
+const KERB_CAP_FIELDS: usize = 2;
+/// The kerb cap's speed field reads cap / this, at most 1 (1: none).
+const KERB_CAP_SCALE_MPS: f64 = 10.0;
 /// How far ahead along the route [`lead`] looks, m.
 pub const LEAD_RANGE_M: f64 = 50.0;
 /// Floats of the state token without the lead fields.
@@ -177,17 +194,21 @@ pub struct Layout {
     /// ([`tracked_lead`]); else among this tick's road users in a corridor from the ego's
     /// centre ([`lead`]).
     pub lead_tracked: bool,
+    /// Whether the state token also carries the sensor expert's speed cap for passing a
+    /// walker standing at the kerb ahead ([`kerb_walker`]), after every other field.
+    pub kerb_cap: bool,
 }
 
 impl Layout {
-    pub const V3: Layout = Layout { name: "laco-world-v3", object_tokens: 6, observer_fields: true, kerb_fields: false, lead_fields: false, root_fields: false, root_binding: false, lead_tracked: false };
-    pub const V4: Layout = Layout { name: "laco-world-v4", object_tokens: 12, observer_fields: false, kerb_fields: false, lead_fields: false, root_fields: false, root_binding: false, lead_tracked: false };
+    pub const V3: Layout = Layout { name: "laco-world-v3", object_tokens: 6, observer_fields: true, kerb_fields: false, lead_fields: false, root_fields: false, root_binding: false, lead_tracked: false, kerb_cap: false };
+    pub const V4: Layout = Layout { name: "laco-world-v4", object_tokens: 12, observer_fields: false, kerb_fields: false, lead_fields: false, root_fields: false, root_binding: false, lead_tracked: false, kerb_cap: false };
     pub const V5: Layout = Layout { kerb_fields: true, name: "laco-world-v5", ..Layout::V4 };
     pub const V6: Layout = Layout { lead_fields: true, name: "laco-world-v6", ..Layout::V5 };
     pub const V7: Layout = Layout { root_fields: true, name: "laco-world-v7", ..Layout::V6 };
     pub const V8: Layout = Layout { root_binding: true, name: "laco-world-v8", ..Layout::V7 };
     pub const V9: Layout = Layout { lead_tracked: true, name: "laco-world-v9", ..Layout::V8 };
-    pub const ALL: [Layout; 7] = [Layout::V3, Layout::V4, Layout::V5, Layout::V6, Layout::V7, Layout::V8, Layout::V9];
+    pub const V10: Layout = Layout { kerb_cap: true, name: "laco-world-v10", ..Layout::V9 };
+    pub const ALL: [Layout; 8] = [Layout::V3, Layout::V4, Layout::V5, Layout::V6, Layout::V7, Layout::V8, Layout::V9, Layout::V10];
     /// The layout `laco train` gives a new model.
     pub const TRAIN: Layout = Layout::V4;
 
@@ -214,21 +235,21 @@ impl Layout {
 
     /// Floats of the state token.
     pub const fn state_dim(self) -> usize {
-        STATE_DIM + if self.lead_fields { LEAD_FIELDS } else { 0 } + if self.root_fields { ROOT_FIELDS } else { 0 }
+        STATE_DIM + if self.lead_fields { LEAD_FIELDS } else { 0 } + if self.root_fields { ROOT_FIELDS } else { 0 } + if self.kerb_cap { KERB_CAP_FIELDS } else { 0 }
     }
 
     /// Whether `self` is `base` with fields appended to its observation or state tokens
     /// (and nothing else changed): a model trained on `base` reads `self` unchanged once its
     /// input weights for the new fields are 0 ([`laco_model::vla::Vla::widen`]).
     pub fn extends(self, base: Layout) -> bool {
-        // The kerb, lead and root fields are the ones a layout appends, each after the ones
-        // before it in this list (no layout has root fields without lead fields).
+        // The kerb, lead, root and kerb-cap fields are the ones a layout appends, each after
+        // the ones before it in this list (no layout has root fields without lead fields).
         let same_tokens = self.object_tokens == base.object_tokens && self.observer_fields == base.observer_fields;
         // Root fields that read differently are not an extension, whatever the widths.
         let same_roots = !base.root_fields || self.root_binding == base.root_binding;
         // Nor is a lead found another way.
         let same_lead = !base.lead_fields || self.lead_tracked == base.lead_tracked;
-        let flags = |l: Layout| [l.kerb_fields, l.lead_fields, l.root_fields];
+        let flags = |l: Layout| [l.kerb_fields, l.lead_fields, l.root_fields, l.kerb_cap];
         let (mine, theirs) = (flags(self), flags(base));
         let keeps = mine.iter().zip(&theirs).all(|(m, t)| *m || !*t);
         let adds = mine.iter().zip(&theirs).any(|(m, t)| *m && !*t);
@@ -264,6 +285,9 @@ impl Layout {
         }
         if self.root_fields {
             v.extend(["stop point: light's line", "stop point: stop sign's line", "stop point: behind the lead"]);
+        }
+        if self.kerb_cap {
+            v.extend(["kerb walker: seen", "kerb walker: speed to pass it"]);
         }
         debug_assert_eq!(v.len(), self.state_dim());
         v
@@ -552,6 +576,32 @@ pub fn tracked_lead(obs: &Observation, mem: &EgoMemory) -> Option<Lead> {
     let car = laco_sim::actors::VehicleParams::CAR;
     let margin = laco_sim::expert::ExpertParams::default().corridor_margin;
     let half_len = 0.5 * car.length;
+    let path = centre_line(obs)?;
+    let mut best: Option<Lead> = None;
+    for o in &known_objects(obs, mem) {
+        if (o.pos() - obs.pose.pos()).norm() > 60.0 {
+            continue;
+        }
+        let Some((s, lat, u)) = project(&path, -3.0, obs.pose.to_local(o.pos())) else { continue };
+        let reach = 0.5 * o.size[0].max(o.size[1]);
+        let gap = s - half_len - reach;
+        let inside = lat < 0.5 * car.width + 0.5 * o.size[0].min(o.size[1]) + margin && s > -half_len && s < LEAD_RANGE_M;
+        if !inside || (s < -0.5 && gap < -half_len) {
+            continue;
+        }
+        let along = obs.pose.dir_to_local(o.vel()).dot(&u).max(0.0);
+        if best.is_none_or(|b| gap < b.gap_m) {
+            best = Some(Lead { gap_m: gap, speed_mps: along, standstill_m: laco_sim::expert::standstill_behind(o) });
+        }
+    }
+    best
+}
+
+/// The route's centre line in the ego's frame, as [`tracked_lead`] lays it: from arc
+/// length -3 m (the route point at the ego's progress is the first waypoint less one
+/// spacing) through the waypoints, the last segment prolonged to [`LEAD_RANGE_M`] + 5 m.
+/// `None` without waypoints.
+fn centre_line(obs: &Observation) -> Option<Vec<Vec2>> {
     let wps: Vec<Vec2> = obs.waypoints.iter().map(|w| Vec2::new(w[0], w[1])).collect();
     let (first, second) = (*wps.first()?, wps.get(1).copied());
     let unit = |a: Vec2, b: Vec2| {
@@ -570,25 +620,55 @@ pub fn tracked_lead(obs: &Observation, mem: &EgoMemory) -> Option<Lead> {
     {
         path.push(last + u * (LEAD_RANGE_M + 5.0 - ends));
     }
+    Some(path)
+}
+
+/// What the ego knows of the objects around it: what it remembers ([`EgoMemory`]) and
+/// any others in this tick's detections (a collaborator's merged in).
+fn known_objects(obs: &Observation, mem: &EgoMemory) -> Vec<ObjectState> {
     let mut objects = mem.objects.objects(obs.time_s);
     let me = laco_sim::actors::ActorRef::Cav(obs.vehicle);
     let merged: Vec<ObjectState> = obs.sensor.detections.iter().filter(|o| o.id != me && !objects.iter().any(|m| m.id == o.id)).copied().collect();
     objects.extend(merged);
-    let mut best: Option<Lead> = None;
-    for o in &objects {
-        if (o.pos() - obs.pose.pos()).norm() > 60.0 {
+    objects
+}
+
+/// A walker standing at the kerb ahead, as the sensor expert slows down for it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct KerbWalker {
+    /// From the ego's front to the walker, along the route, m.
+    pub ahead_m: f64,
+    /// The expert's speed cap for passing it (laco-sim's `expert::kerb_cap`), m/s.
+    pub cap_mps: f64,
+}
+
+/// The walker standing at the kerb ahead that caps the sensor expert's speed most, among
+/// what the ego knows ([`tracked_lead`]'s objects): a pedestrian or cyclist moving no
+/// faster than `expert::KERB_STANDING_MPS`, off the carriageway but within the expert's
+/// kerb band of it ([`ObjectState::kerb_m`]), whose position projects onto the route's
+/// centre line ahead of the ego's progress, less than `expert::KERB_AHEAD_M` on and
+/// within `expert::KERB_LATERAL_M` of it. The expert measures the band to the road its
+/// route runs on there, this to the nearest carriageway: they differ only where two roads'
+/// kerbs meet. Measured from the ego, so only in its own state token.
+pub fn kerb_walker(obs: &Observation, mem: &EgoMemory) -> Option<KerbWalker> {
+    use laco_sim::actors::ActorClass;
+    use laco_sim::expert::{KERB_AHEAD_M, KERB_LATERAL_M, KERB_STANDING_MPS, kerb_cap};
+    let p = laco_sim::expert::ExpertParams::default();
+    let half_len = 0.5 * laco_sim::actors::VehicleParams::CAR.length;
+    let path = centre_line(obs)?;
+    let mut best: Option<KerbWalker> = None;
+    for o in &known_objects(obs, mem) {
+        let at_kerb = o.kerb_m.is_some_and(|k| k > 0.0 && k < p.kerb_band_m);
+        if !matches!(o.class, ActorClass::Pedestrian | ActorClass::Cyclist) || o.speed() > KERB_STANDING_MPS || !at_kerb {
             continue;
         }
-        let Some((s, lat, u)) = project(&path, -3.0, obs.pose.to_local(o.pos())) else { continue };
-        let reach = 0.5 * o.size[0].max(o.size[1]);
-        let gap = s - half_len - reach;
-        let inside = lat < 0.5 * car.width + 0.5 * o.size[0].min(o.size[1]) + margin && s > -half_len && s < LEAD_RANGE_M;
-        if !inside || (s < -0.5 && gap < -half_len) {
+        let Some((s, lat, _)) = project(&path, -3.0, obs.pose.to_local(o.pos())) else { continue };
+        if s <= 0.0 || s >= KERB_AHEAD_M || lat > KERB_LATERAL_M {
             continue;
         }
-        let along = obs.pose.dir_to_local(o.vel()).dot(&u).max(0.0);
-        if best.is_none_or(|b| gap < b.gap_m) {
-            best = Some(Lead { gap_m: gap, speed_mps: along, standstill_m: laco_sim::expert::standstill_behind(o) });
+        let walker = KerbWalker { ahead_m: s - half_len, cap_mps: kerb_cap(s - half_len, &p) };
+        if best.is_none_or(|b| walker.cap_mps < b.cap_mps) {
+            best = Some(walker);
         }
     }
     best
@@ -709,6 +789,12 @@ pub fn frame(layout: Layout, obs: &Observation, rig: &RigSpec, mem: &EgoMemory) 
         state.push(root(sign.map(line)));
         state.push(root(lead.map(|l| l.gap_m - l.standstill_m)));
     }
+    if layout.kerb_cap {
+        match kerb_walker(obs, mem) {
+            Some(k) => state.extend_from_slice(&[1.0, (k.cap_mps / KERB_CAP_SCALE_MPS).min(1.0) as f32]),
+            None => state.extend_from_slice(&[0.0, 1.0]),
+        }
+    }
     debug_assert_eq!(state.len(), layout.state_dim());
 
     let wps = route_world(obs);
@@ -826,6 +912,11 @@ mod tests {
         assert!(Layout::V9.extends(Layout::V4) && Layout::V9.extends(Layout::V5), "v9 appends the expert's lead and stop points");
         for base in [Layout::V6, Layout::V7, Layout::V8] {
             assert!(!Layout::V9.extends(base) && !base.extends(Layout::V9), "{}: the lead is found another way", base.name);
+        }
+        assert_eq!(Layout::V10.state_dim(), Layout::V9.state_dim() + 2);
+        assert!(Layout::V10.extends(Layout::V9) && Layout::V10.extends(Layout::V5) && Layout::V10.extends(Layout::V4), "v10 appends the kerb cap");
+        for base in [Layout::V6, Layout::V8, Layout::V10] {
+            assert!(!Layout::V10.extends(base), "v10 does not extend {}", base.name);
         }
         assert!(Layout::V5.extends(Layout::V4), "v5 appends the kerb fields to v4");
         assert!(Layout::V6.extends(Layout::V5) && Layout::V6.extends(Layout::V4), "v6 appends the lead");
@@ -998,6 +1089,72 @@ mod tests {
         let lead_at = Layout::V9.state_fields().iter().position(|&f| f == "lead: seen").unwrap();
         assert_eq!(f8.state[..lead_at], f9.state[..lead_at]);
         assert_eq!((f8.state[lead_at], f9.state[lead_at]), (0.0, 1.0), "the cone is seen as a lead by v9 only");
+    }
+
+    #[test]
+    fn v10_gives_the_sensor_experts_speed_cap_for_a_walker_at_the_kerb() {
+        use laco_sim::actors::ActorClass;
+        let pose = Pose2::new(0.0, 0.0, std::f64::consts::FRAC_PI_2);
+        let world = |ahead: f64, left: f64| pose.to_world(Vec2::new(ahead, left));
+        let mut o = obs_with(pose, Vec::new());
+        let at_kerb = |ahead: f64, left: f64, kerb: f64, n: u32| {
+            let mut w = detected(ActorClass::Pedestrian, world(ahead, left), Vec2::zeros(), n);
+            w.kerb_m = Some(kerb);
+            w
+        };
+        let p = laco_sim::expert::ExpertParams::default();
+        let fields = |o: &Observation, mem: &EgoMemory| {
+            let f = frame(Layout::V10, o, &rig(0), mem);
+            [f.state[f.state.len() - 2], f.state[f.state.len() - 1]]
+        };
+        assert_eq!(fields(&o, &EgoMemory::default()), [0.0, 1.0], "none");
+        // 20 m ahead of the centre, 4 m left, 1 m from the carriageway: the expert's cap
+        // with the front 17.7 m from it (sqrt(2² + 2·3·14.7) = 9.6 m/s).
+        o.sensor.detections = vec![at_kerb(20.0, 4.0, 1.0, 0)];
+        let k = kerb_walker(&o, &EgoMemory::default()).expect("a walker at the kerb");
+        assert!((k.ahead_m - 17.7).abs() < 1e-9 && (k.cap_mps - laco_sim::expert::kerb_cap(17.7, &p)).abs() < 1e-12, "{k:?}");
+        assert!((k.cap_mps - (4.0f64 + 6.0 * 14.7).sqrt()).abs() < 1e-9);
+        assert_eq!(fields(&o, &EgoMemory::default()), [1.0, (k.cap_mps / 10.0) as f32]);
+        // The nearer of two caps harder; a far one reads 1.
+        o.sensor.detections = vec![at_kerb(20.0, 4.0, 1.0, 0), at_kerb(8.0, -3.0, 0.5, 1)];
+        let k = kerb_walker(&o, &EgoMemory::default()).unwrap();
+        assert!((k.ahead_m - 5.7).abs() < 1e-9 && (k.cap_mps - (4.0f64 + 6.0 * 2.7).sqrt()).abs() < 1e-9, "{k:?}");
+        o.sensor.detections = vec![at_kerb(29.0, 0.0, 1.0, 0)];
+        assert_eq!(fields(&o, &EgoMemory::default())[0], 1.0);
+        assert_eq!(fields(&o, &EgoMemory::default())[1], 1.0, "capped at 10 m/s");
+        // Not at the kerb: on the carriageway, beyond the band, walking, behind, too far
+        // ahead or aside, a vehicle.
+        let mut walking = at_kerb(15.0, 3.0, 1.0, 0);
+        walking.velocity = [0.8, 0.0];
+        let mut car = at_kerb(15.0, 3.0, 1.0, 0);
+        car.class = ActorClass::Vehicle;
+        for (what, w) in [
+            ("on the carriageway", at_kerb(15.0, 3.0, 0.0, 0)),
+            ("2 m from it", at_kerb(15.0, 3.0, 2.0, 0)),
+            ("walking", walking),
+            ("behind", at_kerb(-2.0, 3.0, 1.0, 0)),
+            ("31 m ahead", at_kerb(31.0, 3.0, 1.0, 0)),
+            ("13 m aside", at_kerb(15.0, 13.0, 1.0, 0)),
+            ("a vehicle", car),
+        ] {
+            o.sensor.detections = vec![w];
+            assert_eq!(kerb_walker(&o, &EgoMemory::default()), None, "{what}");
+        }
+        // Remembered once out of sight (the expert's memory), and given by a collaborator's
+        // detection merged in.
+        o.sensor.detections = vec![at_kerb(20.0, 4.0, 1.0, 0)];
+        let mut mem = EgoMemory::default();
+        mem.update(&o);
+        o.sensor.detections.clear();
+        o.time_s = 1.0;
+        mem.update(&o);
+        assert!(kerb_walker(&o, &mem).is_some(), "remembered");
+        assert_eq!(kerb_walker(&o, &EgoMemory::default()), None);
+        // The rest of the v10 state token is v9's.
+        o.sensor.detections = vec![at_kerb(20.0, 4.0, 1.0, 0)];
+        let (f9, f10) = (frame(Layout::V9, &o, &rig(0), &EgoMemory::default()), frame(Layout::V10, &o, &rig(0), &EgoMemory::default()));
+        assert_eq!(f10.state[..f9.state.len()], f9.state[..]);
+        assert_eq!(f10.obs, f9.obs);
     }
 
     #[test]

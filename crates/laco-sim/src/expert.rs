@@ -274,6 +274,21 @@ pub fn line_stop_point(front_m: f64) -> f64 {
     (front_m - LINE_GAP_M).max(0.02) - LINE_S0_M
 }
 
+/// A walker at the kerb is passed slowly when it lies this far ahead along the route, m, ...
+pub const KERB_AHEAD_M: f64 = 30.0;
+/// ... within this distance of the route's centre line, m, ...
+pub const KERB_LATERAL_M: f64 = 12.0;
+/// ... and moves no faster than this, m/s (it stands: it may step out).
+pub const KERB_STANDING_MPS: f64 = 0.6;
+
+/// The speed cap for passing a walker standing at the kerb whose position lies `front_m`
+/// ahead of the front bumper along the route: slow enough to stop 3 m short of it should
+/// it step out, and at least [`ExpertParams::kerb_pass_mps`].
+pub fn kerb_cap(front_m: f64, p: &ExpertParams) -> f64 {
+    let d = (front_m - 3.0).max(0.0);
+    (p.kerb_pass_mps.powi(2) + 2.0 * p.plan_decel * d).sqrt()
+}
+
 /// How far below the route's speed (m/s) caution must lower `v_des` to count as
 /// [`PlanTrace::cautious`].
 pub const CAUTION_MPS: f64 = 0.5;
@@ -415,20 +430,17 @@ impl Expert {
 
         // Pedestrians and cyclists standing at the kerb ahead may step out: pass them slowly.
         for o in objects.iter().filter(|o| matches!(o.class, ActorClass::Pedestrian | ActorClass::Cyclist)) {
-            if o.speed() > 0.6 || map.road_lane_at(o.pos()).is_some() {
+            if o.speed() > KERB_STANDING_MPS || map.road_lane_at(o.pos()).is_some() {
                 continue;
             }
-            let on = route.path.project_window(o.pos(), s, s + 30.0);
-            if on.s <= s || on.s >= s + 30.0 || on.lateral.abs() > 12.0 {
+            let on = route.path.project_window(o.pos(), s, s + KERB_AHEAD_M);
+            if on.s <= s || on.s >= s + KERB_AHEAD_M || on.lateral.abs() > KERB_LATERAL_M {
                 continue;
             }
             let lane = route.lane_at(on.s);
             let Some(road) = map.lanes[lane].road() else { continue };
             if map.roads[road].area.distance(o.pos()) < p.kerb_band_m {
-                // Slow enough to stop 3 m short of it should it step out.
-                let d = (on.s - s - half_len - 3.0).max(0.0);
-                let cap = (p.kerb_pass_mps.powi(2) + 2.0 * p.plan_decel * d).sqrt();
-                plan.cap(&idm, v, cap.min(v_cap), "kerb");
+                plan.cap(&idm, v, kerb_cap(on.s - s - half_len, &p).min(v_cap), "kerb");
             }
         }
 
