@@ -268,6 +268,11 @@ pub struct CollabTick<'a> {
     /// The decision of a sensor expert on this vehicle's sensor alone (likewise): where
     /// the two differ, collaboration changes what to do.
     pub alone: PlanTrace,
+    /// What this vehicle remembers with the collaborators' detections merged in every
+    /// tick, as a late-fusion receiver's agent keeps it (the features' lead and kerb
+    /// walker of [`Sample::shared_frame`] come from it, as the sensor expert given those
+    /// detections remembers them too).
+    pub fused_memory: &'a EgoMemory,
     /// The nearest active collaborator's observation and memory of the previous tick.
     pub sender: Option<(usize, &'a laco_sim::observation::Observation, &'a EgoMemory)>,
     /// The scenarios' hazards at this tick (ground truth: actors scripted to cross a
@@ -314,6 +319,7 @@ pub fn rollout(
     let mut shared_experts: Vec<Expert> = if cfg.collab { (0..n).map(|_| Expert::new(DriverKind::Sensor)).collect() } else { Vec::new() };
     let mut alone_experts: Vec<Expert> = if cfg.collab { (0..n).map(|_| Expert::new(DriverKind::Sensor)).collect() } else { Vec::new() };
     let mut previous: Vec<Option<(laco_sim::observation::Observation, EgoMemory)>> = vec![None; n];
+    let mut fused_memories = vec![EgoMemory::default(); if cfg.collab { n } else { 0 }];
     while !world.done() && (world.tick as f64) < max_ticks {
         let recording = world.tick % cfg.every.max(1) == 0;
         let obs: Vec<_> = (0..n).map(|i| world.observe(i, &cfg.rig)).collect();
@@ -331,6 +337,9 @@ pub fn rollout(
                 continue;
             }
             memories[i].update(&obs[i]);
+            if let Some(fused) = fused_memories.get_mut(i) {
+                fused.update(&fused_observation(&obs[i], &shared_with[i]));
+            }
             let input = DriverInput { obs: &obs[i], map: &map, route: &world.cavs[i].route, truth: Some(world.objects()), shared: &[] };
             let c = experts[i].drive(&input);
             let trace = experts[i].trace;
@@ -361,7 +370,7 @@ pub fn rollout(
                             .filter(|&j| j != i && world.cavs[j].active())
                             .filter_map(|j| previous[j].as_ref().map(|(o, m)| (j, o, m)))
                             .min_by(|a, b| (a.1.pose.pos() - me).norm().total_cmp(&(b.1.pose.pos() - me).norm()));
-                        CollabTick { shared: &shared_with[i], trace, alone, sender, hazards: &hazards }
+                        CollabTick { shared: &shared_with[i], trace, alone, fused_memory: &fused_memories[i], sender, hazards: &hazards }
                     });
                     TickView { vehicle: i, obs: &obs[i], memory: &memories[i], trace, reason, collab }
                 })
@@ -378,12 +387,19 @@ pub fn rollout(
     Ok(())
 }
 
-/// The ego's frame with `shared` detections merged into its object tokens (late fusion,
-/// [`crate::late_fusion::merge`]), when they change them.
-fn shared_frame(layout: Layout, obs: &laco_sim::observation::Observation, shared: &[laco_sim::actors::ObjectState], rig: &RigSpec, memory: &EgoMemory) -> Option<laco_model::vla::Frame> {
+/// `obs` with `shared` detections merged into its own (late fusion,
+/// [`crate::late_fusion::merge`]).
+fn fused_observation(obs: &laco_sim::observation::Observation, shared: &[laco_sim::actors::ObjectState]) -> laco_sim::observation::Observation {
     let me = laco_sim::actors::ActorRef::Cav(obs.vehicle);
     let mut fused = obs.clone();
     fused.sensor.detections = crate::late_fusion::merge(&obs.sensor.detections, shared, me, obs.pose.pos());
+    fused
+}
+
+/// The ego's frame with `shared` detections merged into its object tokens (late fusion),
+/// when they change them; `memory` is what the vehicle remembers with them merged in.
+fn shared_frame(layout: Layout, obs: &laco_sim::observation::Observation, shared: &[laco_sim::actors::ObjectState], rig: &RigSpec, memory: &EgoMemory) -> Option<laco_model::vla::Frame> {
+    let fused = fused_observation(obs, shared);
     let tokens = |o: &laco_sim::observation::Observation| -> Vec<_> { layout.object_users(o).iter().map(|o| o.id).collect() };
     (tokens(obs) != tokens(&fused)).then(|| features::frame(layout, &fused, rig, memory))
 }
@@ -421,7 +437,7 @@ pub fn collect_episode(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &Colle
                 sample.alone_motion = Some(motion_label(&c.alone));
                 sample.caution.shared = c.trace.cautious;
                 sample.caution.alone = c.alone.cautious;
-                sample.shared_frame = shared_frame(cfg.layout, v.obs, c.shared, &cfg.rig, v.memory);
+                sample.shared_frame = shared_frame(cfg.layout, v.obs, c.shared, &cfg.rig, c.fused_memory);
                 sample.collab = c.sender.map(|(j, o, m)| CollabView { sender: j as u32, frame: features::frame(cfg.layout, o, &cfg.rig, m), instruction: vocab.encode(text::instruction(o.command)) });
             }
             out.push(sample);
@@ -628,5 +644,17 @@ mod tests {
         }
         let cautious = samples.iter().filter(|s| s.caution.shared || s.caution.alone || s.caution.privileged).count();
         assert!(cautious * 2 < samples.len(), "{cautious} of {} samples cautious", samples.len());
+        // In laco-world-v10 the late-fusion frame's state token holds the walker the
+        // shared label slows for (the collaborator's detections merged in and remembered),
+        // the ego's own frame does not.
+        let cfg = CollectConfig { layout: Layout::V10, ..cfg };
+        let samples = collect_episode(Arc::new(Map::default_map().unwrap()), entry, 0, &cfg, &vocab, None).unwrap();
+        let seen_at = Layout::V10.state_fields().iter().position(|&f| f == "kerb walker: seen").unwrap();
+        let only_shared: Vec<&Sample> = samples.iter().filter(|s| s.caution.shared && !s.caution.alone).collect();
+        let in_shared = only_shared.iter().filter(|s| s.shared_frame.as_ref().is_some_and(|f| f.state[seen_at] == 1.0)).count();
+        let in_own = only_shared.iter().filter(|s| s.frame.state[seen_at] == 1.0).count();
+        eprintln!("{} only-shared samples: kerb walker in the shared frame {in_shared}, in the own {in_own}", only_shared.len());
+        assert!(in_shared * 10 >= only_shared.len() * 9, "the shared frame holds the kerb walker at {in_shared} of {}", only_shared.len());
+        assert_eq!(in_own, 0);
     }
 }
