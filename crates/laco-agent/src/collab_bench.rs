@@ -77,13 +77,58 @@ pub struct Moment {
     pub alone_label: Motion,
 }
 
-/// The moments of one route driven with `seed`.
-pub fn moments(map: Arc<Map>, entry: &RouteEntry, seed: u64, rig: &RigSpec) -> Result<Vec<Moment>, EpisodeError> {
+/// Where the knowledge comes from at the ticks where only the collaborators' detections
+/// make the sensor expert cautious (it slows for a walker at the kerb it knows of them and
+/// would not alone): a moment needs the hazard in the previous tick's shared detections,
+/// but the walker a collaborator saw may be one only remembered by then.
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct CautionSources {
+    /// Ticks where the sensor expert given the collaborators' detections is cautious and
+    /// the one alone is not.
+    pub ticks: usize,
+    /// Of those, where the features find the kerb walker ([`features::kerb_walker`]) in what
+    /// the vehicle remembers with the shared detections merged in.
+    pub walker_known: usize,
+    /// Of those, where that walker is in the previous tick's shared detections.
+    pub walker_shared_now: usize,
+    /// ... and in the nearest collaborator's object tokens of the previous tick, in
+    /// `laco-world-v10` (its detections) and `laco-world-v11` (what it remembers too).
+    pub walker_in_sender_tokens_v10: usize,
+    pub walker_in_sender_tokens_v11: usize,
+}
+
+impl CautionSources {
+    pub fn add(&mut self, other: &CautionSources) {
+        self.ticks += other.ticks;
+        self.walker_known += other.walker_known;
+        self.walker_shared_now += other.walker_shared_now;
+        self.walker_in_sender_tokens_v10 += other.walker_in_sender_tokens_v10;
+        self.walker_in_sender_tokens_v11 += other.walker_in_sender_tokens_v11;
+    }
+}
+
+/// The moments of one route driven with `seed`, and where the knowledge comes from at the
+/// ticks only the shared detections make cautious.
+pub fn moments(map: Arc<Map>, entry: &RouteEntry, seed: u64, rig: &RigSpec) -> Result<(Vec<Moment>, CautionSources), EpisodeError> {
     let cfg = CollectConfig { seeds: vec![seed], every: 1, noise_share: 0.0, rig: rig.clone(), collab: true, ..CollectConfig::default() };
     let mut out = Vec::new();
+    let mut caution = CautionSources::default();
     dataset::rollout(map, entry, seed, &cfg, None, &mut |views| {
         for v in views {
             let Some(c) = &v.collab else { continue };
+            if c.trace.cautious && !c.alone.cautious {
+                caution.ticks += 1;
+                let mut fused = v.obs.clone();
+                fused.sensor.detections = crate::late_fusion::merge(&v.obs.sensor.detections, c.shared, ActorRef::Cav(v.vehicle as u32), v.obs.pose.pos());
+                if let Some(w) = features::kerb_walker(&fused, c.fused_memory) {
+                    caution.walker_known += 1;
+                    caution.walker_shared_now += usize::from(c.shared.iter().any(|d| d.id == w.id));
+                    if let Some((_, so, sm)) = c.sender {
+                        caution.walker_in_sender_tokens_v10 += usize::from(features::Layout::V10.in_object_tokens(so, sm, w.id));
+                        caution.walker_in_sender_tokens_v11 += usize::from(features::Layout::V11.in_object_tokens(so, sm, w.id));
+                    }
+                }
+            }
             let Some((j, so, sm)) = c.sender else { continue };
             let ego = v.obs.pose.pos();
             let hidden = c
@@ -110,7 +155,7 @@ pub fn moments(map: Arc<Map>, entry: &RouteEntry, seed: u64, rig: &RigSpec) -> R
             }
         }
     })?;
-    Ok(out)
+    Ok((out, caution))
 }
 
 /// One mode's scores over the moments (see the module docs).
@@ -231,8 +276,8 @@ pub fn bench_collab(vla: &Arc<Vla>, moments: &[Moment], rig: &RigSpec, opts: &Co
         shared_label_brakes,
         alone_label_brakes: alone_label.iter().filter(|&&b| b).count(),
         collab_brakes,
-        hazard_in_merged_tokens: share(&|m| layout.in_object_tokens(&merged(m), m.hazard)),
-        hazard_in_sender_tokens: share(&|m| layout.in_object_tokens(&m.sender.1, m.hazard)),
+        hazard_in_merged_tokens: share(&|m| layout.in_object_tokens(&merged(m), &m.memory, m.hazard)),
+        hazard_in_sender_tokens: share(&|m| layout.in_object_tokens(&m.sender.1, &m.sender.2, m.hazard)),
         modes,
     })
 }
@@ -248,7 +293,7 @@ mod tests {
         let map = Arc::new(Map::default_map().unwrap());
         let suite = laco_sim::suite::Suite::load("full", &map).unwrap();
         let entry = suite.routes.iter().find(|r| r.name == "r00").unwrap();
-        let ms = moments(map, entry, 0, &RigSpec::front()).unwrap();
+        let (ms, caution) = moments(map, entry, 0, &RigSpec::front()).unwrap();
         assert!(!ms.is_empty(), "r00 hides its walker from the vehicle it threatens");
         for m in &ms {
             assert!(m.sender.0 != m.vehicle && m.sender.1.tick + 1 == m.obs.tick, "the collaborator's view of the previous tick");
@@ -264,5 +309,10 @@ mod tests {
         let more = ms.iter().filter(|m| push(m, &m.shared_label) < push(m, &m.alone_label) - 1e-6).count();
         let less = ms.iter().filter(|m| push(m, &m.shared_label) > push(m, &m.alone_label) + 1e-6).count();
         assert!(more > 0 && less == 0, "of {} moments, the shared label is more cautious at {more}, less at {less}", ms.len());
+        // Every tick the shared detections make cautious has its kerb walker in the
+        // vehicle's memory of them; by then the collaborator no longer sees it, so only
+        // v11's tokens (what it remembers) can carry it.
+        assert!(caution.ticks > 0 && caution.walker_known == caution.ticks, "{caution:?}");
+        assert!(caution.walker_shared_now <= caution.walker_known && caution.walker_in_sender_tokens_v10 < caution.walker_in_sender_tokens_v11, "{caution:?}");
     }
 }

@@ -398,10 +398,10 @@ fn fused_observation(obs: &laco_sim::observation::Observation, shared: &[laco_si
 
 /// The ego's frame with `shared` detections merged into its object tokens (late fusion),
 /// when they change them; `memory` is what the vehicle remembers with them merged in.
-fn shared_frame(layout: Layout, obs: &laco_sim::observation::Observation, shared: &[laco_sim::actors::ObjectState], rig: &RigSpec, memory: &EgoMemory) -> Option<laco_model::vla::Frame> {
+fn shared_frame(layout: Layout, obs: &laco_sim::observation::Observation, own: &EgoMemory, shared: &[laco_sim::actors::ObjectState], rig: &RigSpec, memory: &EgoMemory) -> Option<laco_model::vla::Frame> {
     let fused = fused_observation(obs, shared);
-    let tokens = |o: &laco_sim::observation::Observation| -> Vec<_> { layout.object_users(o).iter().map(|o| o.id).collect() };
-    (tokens(obs) != tokens(&fused)).then(|| features::frame(layout, &fused, rig, memory))
+    let tokens = |o: &laco_sim::observation::Observation, m: &EgoMemory| -> Vec<_> { layout.object_users(o, m).iter().map(|o| o.id).collect() };
+    (tokens(obs, own) != tokens(&fused, memory)).then(|| features::frame(layout, &fused, rig, memory))
 }
 
 /// One episode's samples, or why it could not be driven.
@@ -437,7 +437,7 @@ pub fn collect_episode(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &Colle
                 sample.alone_motion = Some(motion_label(&c.alone));
                 sample.caution.shared = c.trace.cautious;
                 sample.caution.alone = c.alone.cautious;
-                sample.shared_frame = shared_frame(cfg.layout, v.obs, c.shared, &cfg.rig, c.fused_memory);
+                sample.shared_frame = shared_frame(cfg.layout, v.obs, v.memory, c.shared, &cfg.rig, c.fused_memory);
                 sample.collab = c.sender.map(|(j, o, m)| CollabView { sender: j as u32, frame: features::frame(cfg.layout, o, &cfg.rig, m), instruction: vocab.encode(text::instruction(o.command)) });
             }
             out.push(sample);

@@ -106,6 +106,18 @@
 //!   The field is computed from what the ego knows, a collaborator's merged detections
 //!   included, so late fusion gives it; a LACO receiver has to take it from the payload.
 //!   A v4, v5 or v9 model is widened to v10 likewise.
+//! * `laco-world-v11`: v10, with object tokens for the road users the ego knows, as the
+//!   sensor expert perceives them: what it remembers of its detections (2 s, 30 s for one
+//!   standing still, moved on at its last velocity) and this tick's, a collaborator's
+//!   merged in ([`known_objects`]). Where the sensor expert given the collaborators'
+//!   detections slows for caution and the one alone does not, the walker is in the
+//!   collaborators' detections of the previous tick at none of 429 ticks: the
+//!   collaborator saw it earlier and the expert remembers it. A LACO payload is cut from
+//!   the sender's frame, so only a sender whose tokens hold what it remembers can tell of
+//!   that walker: the nearest collaborator's v10 tokens hold it at none of the 429, its
+//!   v11 tokens at 365 (`laco bench collab --suite full --seeds 7,8`, the line "ticks
+//!   where only the collaborators' detections make the sensor expert cautious"). Same
+//!   widths as v10, other meaning: no layout extends to v11.
 //!
 //! Floats 0..74 mean the same in both kinds of token (what is at a point: its position,
 //! motion and class), so a patch whose nearest hit is a road user resembles that road
@@ -197,18 +209,24 @@ pub struct Layout {
     /// Whether the state token also carries the sensor expert's speed cap for passing a
     /// walker standing at the kerb ahead ([`kerb_walker`]), after every other field.
     pub kerb_cap: bool,
+    /// Whether the object tokens list the road users the ego knows, as the sensor expert
+    /// perceives them: what it remembers of its detections (2 s, 30 s for one standing
+    /// still, moved on at its last velocity) and this tick's ([`known_objects`]); else this
+    /// tick's detections only.
+    pub remembered_objects: bool,
 }
 
 impl Layout {
-    pub const V3: Layout = Layout { name: "laco-world-v3", object_tokens: 6, observer_fields: true, kerb_fields: false, lead_fields: false, root_fields: false, root_binding: false, lead_tracked: false, kerb_cap: false };
-    pub const V4: Layout = Layout { name: "laco-world-v4", object_tokens: 12, observer_fields: false, kerb_fields: false, lead_fields: false, root_fields: false, root_binding: false, lead_tracked: false, kerb_cap: false };
+    pub const V3: Layout = Layout { name: "laco-world-v3", object_tokens: 6, observer_fields: true, kerb_fields: false, lead_fields: false, root_fields: false, root_binding: false, lead_tracked: false, kerb_cap: false, remembered_objects: false };
+    pub const V4: Layout = Layout { name: "laco-world-v4", object_tokens: 12, observer_fields: false, kerb_fields: false, lead_fields: false, root_fields: false, root_binding: false, lead_tracked: false, kerb_cap: false, remembered_objects: false };
     pub const V5: Layout = Layout { kerb_fields: true, name: "laco-world-v5", ..Layout::V4 };
     pub const V6: Layout = Layout { lead_fields: true, name: "laco-world-v6", ..Layout::V5 };
     pub const V7: Layout = Layout { root_fields: true, name: "laco-world-v7", ..Layout::V6 };
     pub const V8: Layout = Layout { root_binding: true, name: "laco-world-v8", ..Layout::V7 };
     pub const V9: Layout = Layout { lead_tracked: true, name: "laco-world-v9", ..Layout::V8 };
     pub const V10: Layout = Layout { kerb_cap: true, name: "laco-world-v10", ..Layout::V9 };
-    pub const ALL: [Layout; 8] = [Layout::V3, Layout::V4, Layout::V5, Layout::V6, Layout::V7, Layout::V8, Layout::V9, Layout::V10];
+    pub const V11: Layout = Layout { remembered_objects: true, name: "laco-world-v11", ..Layout::V10 };
+    pub const ALL: [Layout; 9] = [Layout::V3, Layout::V4, Layout::V5, Layout::V6, Layout::V7, Layout::V8, Layout::V9, Layout::V10, Layout::V11];
     /// The layout `laco train` gives a new model.
     pub const TRAIN: Layout = Layout::V4;
 
@@ -244,7 +262,7 @@ impl Layout {
     pub fn extends(self, base: Layout) -> bool {
         // The kerb, lead, root and kerb-cap fields are the ones a layout appends, each after
         // the ones before it in this list (no layout has root fields without lead fields).
-        let same_tokens = self.object_tokens == base.object_tokens && self.observer_fields == base.observer_fields;
+        let same_tokens = self.object_tokens == base.object_tokens && self.observer_fields == base.observer_fields && self.remembered_objects == base.remembered_objects;
         // Root fields that read differently are not an extension, whatever the widths.
         let same_roots = !base.root_fields || self.root_binding == base.root_binding;
         // Nor is a lead found another way.
@@ -320,16 +338,24 @@ impl Layout {
         }
     }
 
-    /// The road users of `obs` that get an object token, nearest first.
-    pub fn object_users(self, obs: &Observation) -> Vec<&ObjectState> {
-        let mut v = road_users(obs);
+    /// The road users that get an object token, nearest first: those of `obs`, or with
+    /// [`Layout::remembered_objects`] those the ego knows (`mem` and `obs`).
+    pub fn object_users(self, obs: &Observation, mem: &EgoMemory) -> Vec<ObjectState> {
+        let mut v: Vec<ObjectState> = if self.remembered_objects {
+            let ego = obs.pose.pos();
+            let mut known: Vec<ObjectState> = known_objects(obs, mem).into_iter().filter(|o| o.class != laco_sim::actors::ActorClass::Static).collect();
+            known.sort_by(|a, b| (a.pos() - ego).norm().total_cmp(&(b.pos() - ego).norm()));
+            known
+        } else {
+            road_users(obs).into_iter().copied().collect()
+        };
         v.truncate(self.object_tokens);
         v
     }
 
-    /// Whether `id` is among the road users of `obs` that get an object token.
-    pub fn in_object_tokens(self, obs: &Observation, id: laco_sim::actors::ActorRef) -> bool {
-        self.object_users(obs).iter().any(|o| o.id == id)
+    /// Whether `id` is among the road users that get an object token ([`Layout::object_users`]).
+    pub fn in_object_tokens(self, obs: &Observation, mem: &EgoMemory, id: laco_sim::actors::ActorRef) -> bool {
+        self.object_users(obs, mem).iter().any(|o| o.id == id)
     }
 }
 
@@ -636,6 +662,7 @@ fn known_objects(obs: &Observation, mem: &EgoMemory) -> Vec<ObjectState> {
 /// A walker standing at the kerb ahead, as the sensor expert slows down for it.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct KerbWalker {
+    pub id: laco_sim::actors::ActorRef,
     /// From the ego's front to the walker, along the route, m.
     pub ahead_m: f64,
     /// The expert's speed cap for passing it (laco-sim's `expert::kerb_cap`), m/s.
@@ -666,7 +693,7 @@ pub fn kerb_walker(obs: &Observation, mem: &EgoMemory) -> Option<KerbWalker> {
         if s <= 0.0 || s >= KERB_AHEAD_M || lat > KERB_LATERAL_M {
             continue;
         }
-        let walker = KerbWalker { ahead_m: s - half_len, cap_mps: kerb_cap(s - half_len, &p) };
+        let walker = KerbWalker { id: o.id, ahead_m: s - half_len, cap_mps: kerb_cap(s - half_len, &p) };
         if best.is_none_or(|b| walker.cap_mps < b.cap_mps) {
             best = Some(walker);
         }
@@ -725,9 +752,9 @@ pub fn frame(layout: Layout, obs: &Observation, rig: &RigSpec, mem: &EgoMemory) 
             n_obs += 1;
         }
     }
-    let users = layout.object_users(obs);
+    let users = layout.object_users(obs, mem);
     for k in 0..layout.object_tokens {
-        push_object(&mut obs_f, layout, k, users.get(k).copied(), pose.pos());
+        push_object(&mut obs_f, layout, k, users.get(k), pose.pos());
         n_obs += 1;
     }
 
@@ -917,6 +944,10 @@ mod tests {
         assert!(Layout::V10.extends(Layout::V9) && Layout::V10.extends(Layout::V5) && Layout::V10.extends(Layout::V4), "v10 appends the kerb cap");
         for base in [Layout::V6, Layout::V8, Layout::V10] {
             assert!(!Layout::V10.extends(base), "v10 does not extend {}", base.name);
+        }
+        assert_eq!((Layout::V11.obs_dim(), Layout::V11.state_dim()), (Layout::V10.obs_dim(), Layout::V10.state_dim()));
+        for base in Layout::ALL {
+            assert!(!Layout::V11.extends(base) && !base.extends(Layout::V11), "{}: v11's object tokens mean something else", base.name);
         }
         assert!(Layout::V5.extends(Layout::V4), "v5 appends the kerb fields to v4");
         assert!(Layout::V6.extends(Layout::V5) && Layout::V6.extends(Layout::V4), "v6 appends the lead");
@@ -1155,6 +1186,47 @@ mod tests {
         let (f9, f10) = (frame(Layout::V9, &o, &rig(0), &EgoMemory::default()), frame(Layout::V10, &o, &rig(0), &EgoMemory::default()));
         assert_eq!(f10.state[..f9.state.len()], f9.state[..]);
         assert_eq!(f10.obs, f9.obs);
+    }
+
+    #[test]
+    fn v11_object_tokens_hold_what_the_ego_remembers() {
+        use laco_sim::actors::ActorClass;
+        let pose = Pose2::new(0.0, 0.0, 0.0);
+        let mut o = obs_with(pose, Vec::new());
+        let mut walker = detected(ActorClass::Pedestrian, Vec2::new(20.0, 4.0), Vec2::zeros(), 0);
+        walker.kerb_m = Some(1.0);
+        let runner = detected(ActorClass::Pedestrian, Vec2::new(10.0, -3.0), Vec2::new(0.0, 2.0), 1);
+        let near_car = detected(ActorClass::Vehicle, Vec2::new(6.0, 0.0), Vec2::new(5.0, 0.0), 2);
+        let cone = detected(ActorClass::Static, Vec2::new(8.0, 0.0), Vec2::zeros(), 3);
+        o.sensor.detections = vec![walker, runner, near_car, cone];
+        let mut mem = EgoMemory::default();
+        mem.update(&o);
+        let ids = |l: Layout, o: &Observation, mem: &EgoMemory| l.object_users(o, mem).iter().map(|u| u.id).collect::<Vec<_>>();
+        // Seen now: the same tokens as v10's, nearest first, no statics.
+        assert_eq!(ids(Layout::V11, &o, &mem), ids(Layout::V10, &o, &mem));
+        assert_eq!(ids(Layout::V11, &o, &mem), vec![near_car.id, runner.id, walker.id]);
+        assert_eq!(frame(Layout::V11, &o, &rig(0), &mem), frame(Layout::V10, &o, &rig(0), &mem));
+        // 1.5 s later nothing is detected: v10 has no road user, v11 the three it
+        // remembers, the moving ones moved on at their velocities.
+        o.sensor.detections.clear();
+        o.time_s = 1.5;
+        mem.update(&o);
+        assert!(ids(Layout::V10, &o, &mem).is_empty());
+        let users = Layout::V11.object_users(&o, &mem);
+        assert_eq!(users.len(), 3);
+        let at = |id| users.iter().find(|u| u.id == id).unwrap().pos();
+        assert!((at(runner.id) - Vec2::new(10.0, 0.0)).norm() < 1e-9 && (at(near_car.id) - Vec2::new(13.5, 0.0)).norm() < 1e-9);
+        let f = frame(Layout::V11, &o, &rig(0), &mem);
+        assert_eq!(f.n_obs, Layout::V11.object_tokens);
+        assert_eq!(f.obs[69], 1.0, "the first token: a pedestrian (the runner, now nearest)");
+        // 2.5 s on the moving ones are forgotten, the standing walker is not (30 s); a
+        // collaborator's detection merged in this tick is listed as well.
+        o.time_s = 2.6;
+        mem.update(&o);
+        let other = detected(ActorClass::Cyclist, Vec2::new(30.0, 2.0), Vec2::zeros(), 4);
+        o.sensor.detections = vec![other];
+        assert_eq!(ids(Layout::V11, &o, &EgoMemory::default()), vec![other.id]);
+        assert_eq!(ids(Layout::V11, &o, &mem), vec![walker.id, other.id]);
     }
 
     #[test]

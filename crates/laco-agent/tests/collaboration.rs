@@ -145,7 +145,7 @@ fn late_fusion_puts_the_hidden_hazard_into_the_models_object_tokens() {
         .iter()
         .position(|o| o.id == id);
         let layout = features::Layout::of(&vla);
-        assert!(!layout.in_object_tokens(&a, id), "tick {}: V0 does not see the hazard itself", a.tick);
+        assert!(!layout.in_object_tokens(&a, &features::EgoMemory::default(), id), "tick {}: V0 does not see the hazard itself", a.tick);
         assert!(rank.is_some_and(|r| r < layout.object_tokens), "tick {}: the hazard is in V0's object tokens after the merge ({rank:?})", a.tick);
         assert!(m_alone != m_fused, "tick {}: the merged tokens reach the decision", a.tick);
         alone.push(push(&a, &m_alone));

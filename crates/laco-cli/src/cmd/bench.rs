@@ -138,9 +138,12 @@ fn bench_collab(a: CollabBenchArgs) -> Result<ExitCode> {
     let suite = super::sim::load_suite(&a.suite, &map)?;
     let rig = laco_sim::sensors::RigSpec::front();
     let mut moments = Vec::new();
+    let mut caution = laco_agent::collab_bench::CautionSources::default();
     let progress = super::sim::Progress::new((suite.routes.len() * a.seeds.len()) as u64, "routes driven for moments");
     for (k, (r, &seed)) in suite.routes.iter().flat_map(|r| a.seeds.iter().map(move |s| (r, s))).enumerate() {
-        moments.extend(laco_agent::collab_bench::moments(map.clone(), r, seed, &rig).with_context(|| format!("route {} seed {seed}", r.name))?);
+        let (found, sources) = laco_agent::collab_bench::moments(map.clone(), r, seed, &rig).with_context(|| format!("route {} seed {seed}", r.name))?;
+        moments.extend(found);
+        caution.add(&sources);
         progress.set(k as u64 + 1, (suite.routes.len() * a.seeds.len()) as u64);
     }
     progress.finish();
@@ -152,6 +155,7 @@ fn bench_collab(a: CollabBenchArgs) -> Result<ExitCode> {
         v["suite"] = serde_json::Value::String(suite.name.clone());
         v["seeds"] = serde_json::to_value(&a.seeds)?;
         v["routes_with_moments"] = serde_json::to_value(&routes)?;
+        v["caution_sources"] = serde_json::to_value(caution)?;
         serde_json::to_string_pretty(&v)? + "
 "
     } else {
@@ -175,6 +179,11 @@ fn bench_collab(a: CollabBenchArgs) -> Result<ExitCode> {
             o,
             "observable labels: the sensor expert given the collaborators' detections brakes at {} (recall against it: \"vs shared\"), on its own sensor at {}; only the detections make it brake at {} (\"collab\")",
             r.shared_label_brakes, r.alone_label_brakes, r.collab_brakes
+        );
+        let _ = writeln!(
+            o,
+            "ticks where only the collaborators' detections make the sensor expert cautious: {}; its kerb walker is in what the vehicle remembers of them at {}, in the previous tick's shared detections at {}, in the nearest collaborator's object tokens at {} (laco-world-v10: its detections) and {} (laco-world-v11: what it remembers)",
+            caution.ticks, caution.walker_known, caution.walker_shared_now, caution.walker_in_sender_tokens_v10, caution.walker_in_sender_tokens_v11
         );
         let _ = writeln!(o, "{:<11} {:>12} {:>10} {:>8} {:>12} {:>12} {:>18}", "mode", "brake recall", "vs shared", "collab", "false brakes", "pedal error", "caution vs alone");
         for m in &r.modes {
