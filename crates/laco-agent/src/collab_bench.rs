@@ -10,7 +10,8 @@
 //! **Decisions.** At each moment the vehicle decides in every mode from its own
 //! observation and what its collaborator sent at the previous tick (as the runtime
 //! delivers it one tick later): `noncollab` (alone), `perception` (the collaborator's
-//! detections merged into its object tokens, late fusion), and the model's paradigms
+//! detections merged into its object tokens, late fusion, with the memory of every tick's
+//! merged detections an agent in that mode keeps), and the model's paradigms
 //! (`language`, `visual`, `naive-kv`, `laco`) through [`CommAgent`], exactly as an agent
 //! process does. Each decision is turned into pedals by the controller the agents use.
 //!
@@ -64,6 +65,9 @@ pub struct Moment {
     pub vehicle: usize,
     pub obs: Observation,
     pub memory: EgoMemory,
+    /// What the vehicle remembers with its collaborators' detections merged in every tick
+    /// (a late-fusion receiver's memory, [`dataset::CollabTick::fused_memory`]).
+    pub fused_memory: EgoMemory,
     /// The collaborator's observation and memory of the previous tick.
     pub sender: (usize, Observation, EgoMemory),
     /// The collaborators' detections of the previous tick.
@@ -145,6 +149,7 @@ pub fn moments(map: Arc<Map>, entry: &RouteEntry, seed: u64, rig: &RigSpec) -> R
                     vehicle: v.vehicle,
                     obs: v.obs.clone(),
                     memory: v.memory.clone(),
+                    fused_memory: c.fused_memory.clone(),
                     sender: (j, so.clone(), sm.clone()),
                     shared: c.shared.to_vec(),
                     hazard,
@@ -205,8 +210,8 @@ fn decide(vla: &Arc<Vla>, rig: &RigSpec, mode: CommMode, opts: &CommOptions, m: 
     let inst = |o: &Observation| vla.vocab().encode(text::instruction(o.command));
     if matches!(mode, CommMode::Noncollab | CommMode::Perception) {
         let agent = CommAgent::ego_only(vla.clone(), rig.clone());
-        let obs = if mode == CommMode::Perception { merged(m) } else { m.obs.clone() };
-        let mut tick = agent.prefill_frame(&features::frame(agent.layout(), &obs, rig, &m.memory), &inst(&obs))?;
+        let (obs, memory) = if mode == CommMode::Perception { (merged(m), &m.fused_memory) } else { (m.obs.clone(), &m.memory) };
+        let mut tick = agent.prefill_frame(&features::frame(agent.layout(), &obs, rig, memory), &inst(&obs))?;
         return agent.ego_decision(&mut tick);
     }
     let (j, so, sm) = &m.sender;
@@ -276,7 +281,7 @@ pub fn bench_collab(vla: &Arc<Vla>, moments: &[Moment], rig: &RigSpec, opts: &Co
         shared_label_brakes,
         alone_label_brakes: alone_label.iter().filter(|&&b| b).count(),
         collab_brakes,
-        hazard_in_merged_tokens: share(&|m| layout.in_object_tokens(&merged(m), &m.memory, m.hazard)),
+        hazard_in_merged_tokens: share(&|m| layout.in_object_tokens(&merged(m), &m.fused_memory, m.hazard)),
         hazard_in_sender_tokens: share(&|m| layout.in_object_tokens(&m.sender.1, &m.sender.2, m.hazard)),
         modes,
     })
