@@ -122,9 +122,7 @@ pub fn moments(map: Arc<Map>, entry: &RouteEntry, seed: u64, rig: &RigSpec) -> R
             let Some(c) = &v.collab else { continue };
             if c.trace.cautious && !c.alone.cautious {
                 caution.ticks += 1;
-                let mut fused = v.obs.clone();
-                fused.sensor.detections = crate::late_fusion::merge(&v.obs.sensor.detections, c.shared, ActorRef::Cav(v.vehicle as u32), v.obs.pose.pos());
-                if let Some(w) = features::kerb_walker(&fused, c.fused_memory) {
+                if let Some(w) = features::kerb_walker(c.fused, c.fused_memory) {
                     caution.walker_known += 1;
                     caution.walker_shared_now += usize::from(c.shared.iter().any(|d| d.id == w.id));
                     if let Some((_, so, sm)) = c.sender {

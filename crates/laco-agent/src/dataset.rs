@@ -273,6 +273,8 @@ pub struct CollabTick<'a> {
     /// walker of [`Sample::shared_frame`] come from it, as the sensor expert given those
     /// detections remembers them too).
     pub fused_memory: &'a EgoMemory,
+    /// This vehicle's observation with `shared` merged into its detections (late fusion).
+    pub fused: &'a laco_sim::observation::Observation,
     /// The nearest active collaborator's observation and memory of the previous tick.
     pub sender: Option<(usize, &'a laco_sim::observation::Observation, &'a EgoMemory)>,
     /// The scenarios' hazards at this tick (ground truth: actors scripted to cross a
@@ -330,6 +332,7 @@ pub fn rollout(
             .collect();
         // A model error leaves the tick to the expert's control, as for the ego-only model.
         let active: Vec<bool> = (0..n).map(|i| world.cavs[i].active()).collect();
+        let fused_obs: Vec<laco_sim::observation::Observation> = shared_with.iter().zip(&obs).map(|(shared, o)| fused_observation(o, shared)).collect();
         let fleet_decisions = fleet.as_mut().and_then(|f| f.decide(&obs, &active).ok());
         for i in 0..n {
             if !world.cavs[i].active() {
@@ -338,7 +341,7 @@ pub fn rollout(
             }
             memories[i].update(&obs[i]);
             if let Some(fused) = fused_memories.get_mut(i) {
-                fused.update(&fused_observation(&obs[i], &shared_with[i]));
+                fused.update(&fused_obs[i]);
             }
             let input = DriverInput { obs: &obs[i], map: &map, route: &world.cavs[i].route, truth: Some(world.objects()), shared: &[] };
             let c = experts[i].drive(&input);
@@ -370,7 +373,7 @@ pub fn rollout(
                             .filter(|&j| j != i && world.cavs[j].active())
                             .filter_map(|j| previous[j].as_ref().map(|(o, m)| (j, o, m)))
                             .min_by(|a, b| (a.1.pose.pos() - me).norm().total_cmp(&(b.1.pose.pos() - me).norm()));
-                        CollabTick { shared: &shared_with[i], trace, alone, fused_memory: &fused_memories[i], sender, hazards: &hazards }
+                        CollabTick { shared: &shared_with[i], trace, alone, fused_memory: &fused_memories[i], fused: &fused_obs[i], sender, hazards: &hazards }
                     });
                     TickView { vehicle: i, obs: &obs[i], memory: &memories[i], trace, reason, collab }
                 })
@@ -396,12 +399,12 @@ fn fused_observation(obs: &laco_sim::observation::Observation, shared: &[laco_si
     fused
 }
 
-/// The ego's frame with `shared` detections merged into its object tokens (late fusion),
-/// when they change them; `memory` is what the vehicle remembers with them merged in.
-fn shared_frame(layout: Layout, obs: &laco_sim::observation::Observation, own: &EgoMemory, shared: &[laco_sim::actors::ObjectState], rig: &RigSpec, memory: &EgoMemory) -> Option<laco_model::vla::Frame> {
-    let fused = fused_observation(obs, shared);
+/// The ego's frame of `fused` (its observation with the shared detections merged in, late
+/// fusion) when they change its object tokens; `memory` is what the vehicle remembers
+/// with them merged in.
+fn shared_frame(layout: Layout, obs: &laco_sim::observation::Observation, own: &EgoMemory, fused: &laco_sim::observation::Observation, rig: &RigSpec, memory: &EgoMemory) -> Option<laco_model::vla::Frame> {
     let tokens = |o: &laco_sim::observation::Observation, m: &EgoMemory| -> Vec<_> { layout.object_users(o, m).iter().map(|o| o.id).collect() };
-    (tokens(obs, own) != tokens(&fused, memory)).then(|| features::frame(layout, &fused, rig, memory))
+    (tokens(obs, own) != tokens(fused, memory)).then(|| features::frame(layout, fused, rig, memory))
 }
 
 /// One episode's samples, or why it could not be driven.
@@ -437,7 +440,7 @@ pub fn collect_episode(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &Colle
                 sample.alone_motion = Some(motion_label(&c.alone));
                 sample.caution.shared = c.trace.cautious;
                 sample.caution.alone = c.alone.cautious;
-                sample.shared_frame = shared_frame(cfg.layout, v.obs, v.memory, c.shared, &cfg.rig, c.fused_memory);
+                sample.shared_frame = shared_frame(cfg.layout, v.obs, v.memory, c.fused, &cfg.rig, c.fused_memory);
                 sample.collab = c.sender.map(|(j, o, m)| CollabView { sender: j as u32, frame: features::frame(cfg.layout, o, &cfg.rig, m), instruction: vocab.encode(text::instruction(o.command)) });
             }
             out.push(sample);
@@ -653,7 +656,6 @@ mod tests {
         let only_shared: Vec<&Sample> = samples.iter().filter(|s| s.caution.shared && !s.caution.alone).collect();
         let in_shared = only_shared.iter().filter(|s| s.shared_frame.as_ref().is_some_and(|f| f.state[seen_at] == 1.0)).count();
         let in_own = only_shared.iter().filter(|s| s.frame.state[seen_at] == 1.0).count();
-        eprintln!("{} only-shared samples: kerb walker in the shared frame {in_shared}, in the own {in_own}", only_shared.len());
         assert!(in_shared * 10 >= only_shared.len() * 9, "the shared frame holds the kerb walker at {in_shared} of {}", only_shared.len());
         assert_eq!(in_own, 0);
     }
