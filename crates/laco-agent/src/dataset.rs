@@ -414,7 +414,7 @@ type EpisodeSamples = Result<Vec<Sample>, EpisodeError>;
 pub fn collect_episode(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &CollectConfig, vocab: &Vocab, policy: Option<&Arc<Vla>>) -> Result<Vec<Sample>, EpisodeError> {
     let mut out = Vec::new();
     rollout(map, entry, seed, cfg, policy, &mut |views| {
-        let descs: Vec<String> = views.iter().map(|v| text::describe(v.obs, v.memory, v.reason)).collect();
+        let descs: Vec<String> = views.iter().map(|v| text::describe(cfg.layout, v.obs, v.memory, v.reason)).collect();
         for (k, v) in views.iter().enumerate() {
             if v.obs.sensor.rays.is_empty() {
                 continue;

@@ -49,7 +49,7 @@ pub fn scenes(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &CollectConfig)
                 vehicle: v.vehicle,
                 obs: v.obs.clone(),
                 memory: v.memory.clone(),
-                template: text::describe(v.obs, v.memory, v.reason),
+                template: text::describe(cfg.layout, v.obs, v.memory, v.reason),
             });
         }
     })?;
@@ -79,10 +79,11 @@ pub fn generate(vla: &Vla, scene: &Scene, rig: &laco_sim::sensors::RigSpec) -> R
     vla.describe(&Prompt { frame: &frame, instruction: &inst, context: &[], visual: &[] }, crate::comm::options::CommOptions::default().max_words)
 }
 
-/// Counts one scene into `acc` (one entry per class of [`text::CLASS_WORDS`]).
-pub fn count(acc: &mut [ClassRecall], scene: &Scene, generated: &str) {
+/// Counts one scene into `acc` (one entry per class of [`text::CLASS_WORDS`]), with the
+/// objects its template in `layout` mentions.
+pub fn count(acc: &mut [ClassRecall], scene: &Scene, layout: features::Layout, generated: &str) {
     for (k, class) in text::CLASS_WORDS.iter().enumerate() {
-        let mentioned = text::mentioned(&scene.obs).iter().filter(|o| text::class_word(o.class) == Some(class)).count();
+        let mentioned = text::mentioned(layout, &scene.obs, &scene.memory).iter().filter(|o| text::class_word(o.class) == Some(class)).count();
         let named = generated.split_whitespace().filter(|w| w == class).count();
         acc[k].class = class.to_string();
         acc[k].mentioned += mentioned;
@@ -95,7 +96,7 @@ pub fn description_recall(vla: &Vla, scenes: &[Scene], rig: &laco_sim::sensors::
     let mut acc = vec![ClassRecall::default(); text::CLASS_WORDS.len()];
     for s in scenes {
         let g = generate(vla, s, rig)?;
-        count(&mut acc, s, &g);
+        count(&mut acc, s, features::Layout::of(vla), &g);
     }
     Ok(acc)
 }

@@ -338,17 +338,23 @@ impl Layout {
         }
     }
 
-    /// The road users that get an object token, nearest first: those of `obs`, or with
-    /// [`Layout::remembered_objects`] those the ego knows (`mem` and `obs`).
-    pub fn object_users(self, obs: &Observation, mem: &EgoMemory) -> Vec<ObjectState> {
-        let mut v: Vec<ObjectState> = if self.remembered_objects {
+    /// Every road user the ego's object tokens and its descriptions are drawn from, nearest
+    /// first: those of `obs`, or with [`Layout::remembered_objects`] those the ego knows
+    /// (`mem` and `obs`).
+    pub fn users(self, obs: &Observation, mem: &EgoMemory) -> Vec<ObjectState> {
+        if self.remembered_objects {
             let ego = obs.pose.pos();
             let mut known: Vec<ObjectState> = known_objects(obs, mem).into_iter().filter(|o| o.class != laco_sim::actors::ActorClass::Static).collect();
             known.sort_by(|a, b| (a.pos() - ego).norm().total_cmp(&(b.pos() - ego).norm()));
             known
         } else {
             road_users(obs).into_iter().copied().collect()
-        };
+        }
+    }
+
+    /// The road users that get an object token, nearest first: the first of [`Layout::users`].
+    pub fn object_users(self, obs: &Observation, mem: &EgoMemory) -> Vec<ObjectState> {
+        let mut v = self.users(obs, mem);
         v.truncate(self.object_tokens);
         v
     }

@@ -18,7 +18,7 @@ use laco_sim::geom::Vec2;
 use laco_sim::map::LightState;
 use laco_sim::observation::{Command, Observation};
 
-use crate::features::{EgoMemory, road_users, route_world};
+use crate::features::{EgoMemory, Layout, route_world};
 
 /// At most this many objects are described (the nearest ones).
 pub const MAX_OBJECTS: usize = 6;
@@ -65,10 +65,12 @@ fn grid(x: f64) -> i32 {
     g.clamp(-COORD_MAX, COORD_MAX)
 }
 
-/// The objects a description mentions: the nearest detected road users, nearest first.
-/// (They are the first of the model's object tokens, `features::road_users`.)
-pub fn mentioned(obs: &Observation) -> Vec<&ObjectState> {
-    let mut v = road_users(obs);
+/// The objects a description in `layout` mentions: the nearest road users the ego's
+/// object tokens list, nearest first (the first of [`Layout::object_users`], so the k-th
+/// mentioned object is the k-th object token: this tick's detections, or in a layout with
+/// remembered objects what the ego knows).
+pub fn mentioned(layout: Layout, obs: &Observation, mem: &EgoMemory) -> Vec<ObjectState> {
+    let mut v = layout.users(obs, mem);
     v.truncate(MAX_OBJECTS);
     v
 }
@@ -122,9 +124,8 @@ fn risk(intents: &[Option<&'static str>], light: Option<LightState>, stop_sign: 
     }
 }
 
-/// "3 vehicles 1 pedestrian": every detected road user by class (the traffic conditions).
-fn traffic(obs: &Observation) -> String {
-    let users = road_users(obs);
+/// "3 vehicles 1 pedestrian": every road user of `users` by class (the traffic conditions).
+fn traffic(users: &[ObjectState]) -> String {
     let mut parts = Vec::new();
     for (class, word) in [(ActorClass::Vehicle, "vehicle"), (ActorClass::Pedestrian, "pedestrian"), (ActorClass::Cyclist, "cyclist")] {
         let n = users.iter().filter(|o| o.class == class).count();
@@ -174,9 +175,12 @@ fn light_word(state: LightState) -> &'static str {
 /// The templated description of what `obs` shows, after the paper's reasoning prompt: the
 /// objects (type, position, motion), the scene (road structure, traffic, risk), every
 /// mentioned object's intent, and the action with its reason (`reason` is the expert's).
-pub fn describe(obs: &Observation, mem: &EgoMemory, reason: &str) -> String {
+/// The objects and the traffic are the road users of `layout`'s object tokens
+/// ([`Layout::users`]): for a layout without remembered objects, this tick's detections.
+pub fn describe(layout: Layout, obs: &Observation, mem: &EgoMemory, reason: &str) -> String {
     let route = route_world(obs);
-    let objs = mentioned(obs);
+    let users = layout.users(obs, mem);
+    let objs = mentioned(layout, obs, mem);
     let mut s = String::from("objects :");
     if objs.is_empty() {
         s.push_str(" none");
@@ -209,7 +213,7 @@ pub fn describe(obs: &Observation, mem: &EgoMemory, reason: &str) -> String {
     if let Some(d) = obs.stop_sign_m {
         s.push_str(&format!(" , stop sign {} m", grid(d.clamp(0.0, 60.0))));
     }
-    s.push_str(&format!(" , traffic {} , risk {}", traffic(obs), risk(&intents, light.map(|l| l.0), obs.stop_sign_m.is_some())));
+    s.push_str(&format!(" , traffic {} , risk {}", traffic(&users), risk(&intents, light.map(|l| l.0), obs.stop_sign_m.is_some())));
     s.push_str(" . intent :");
     let named: Vec<(usize, &'static str, Option<&'static str>)> =
         objs.iter().zip(&intents).enumerate().map(|(k, (o, &i))| (k, class_word(o.class).unwrap_or("object"), i)).collect();
@@ -290,7 +294,7 @@ mod tests {
         let reasons = ["leader", "crossing", "kerb", "threat", "light", "stop_sign", "stop_priority", "stop_busy", "stop_exit", "yield", "cruise"];
         let mut seen = std::collections::HashSet::new();
         for r in reasons {
-            let t = describe(&empty, &EgoMemory::default(), r);
+            let t = describe(Layout::V3, &empty, &EgoMemory::default(), r);
             let why = t.split(" because ").nth(1).unwrap_or_else(|| panic!("no reason in `{t}`"));
             assert!(why.ends_with(" ."), "{t}");
             assert!(why.split_whitespace().count() >= 2, "{t}");
@@ -301,7 +305,47 @@ mod tests {
         }
         // Without objects each family of reasons has its own explanation.
         assert!(seen.len() >= 7, "{seen:?}");
-        assert!(describe(&empty, &EgoMemory::default(), "cruise").contains("objects : none . scene : road ahead , traffic none , risk low . intent : none ."));
+        assert!(describe(Layout::V3, &empty, &EgoMemory::default(), "cruise").contains("objects : none . scene : road ahead , traffic none , risk low . intent : none ."));
+    }
+
+    #[test]
+    fn a_layout_with_remembered_objects_describes_its_object_tokens_in_their_order() {
+        use laco_sim::actors::ActorRef;
+        use laco_sim::geom::Pose2;
+        let mut obs = crate::features::tests_support::observation(Pose2::new(0.0, 0.0, 0.0));
+        let walker = ObjectState {
+            id: ActorRef::Walker(3),
+            class: ActorClass::Pedestrian,
+            pose: Pose2::new(20.0, 6.0, 0.0),
+            velocity: [0.0, 0.0],
+            size: [0.5, 0.5],
+            lane: None,
+            intent: None,
+            hazard_lights: false,
+            waiting_since: None,
+            threat: None,
+            kerb_m: Some(1.0),
+        };
+        let car = ObjectState { id: ActorRef::Vehicle(1), class: ActorClass::Vehicle, pose: Pose2::new(30.0, -3.5, 0.0), size: [4.5, 1.9], kerb_m: None, ..walker };
+        obs.sensor.detections = vec![walker, car];
+        let mut mem = EgoMemory::default();
+        mem.update(&obs);
+        // A second later the walker is hidden (remembered, it stands) and the car still seen.
+        obs.time_s = 1.0;
+        obs.sensor.detections = vec![car];
+        mem.update(&obs);
+        let ids = |l: Layout| mentioned(l, &obs, &mem).iter().map(|o| o.id).collect::<Vec<_>>();
+        assert_eq!(ids(Layout::V10), vec![car.id], "this tick's detections only");
+        assert_eq!(ids(Layout::V11), vec![walker.id, car.id], "what the ego knows, nearest first");
+        // The k-th mentioned object is the k-th object token.
+        let tokens: Vec<ActorRef> = Layout::V11.object_users(&obs, &mem).iter().map(|o| o.id).collect();
+        assert_eq!(ids(Layout::V11), tokens);
+        let v11 = describe(Layout::V11, &obs, &mem, "kerb");
+        assert!(v11.starts_with("objects : first pedestrian at 20 6 standing ; second vehicle at 30 -4 standing ."), "{v11}");
+        assert!(v11.contains("traffic 1 vehicle 1 pedestrian"), "{v11}");
+        assert!(v11.ends_with("because first pedestrian near our path ."), "{v11}");
+        let v10 = describe(Layout::V10, &obs, &mem, "kerb");
+        assert!(v10.starts_with("objects : first vehicle at 30 -4 standing ."), "{v10}");
     }
 
     fn describe_fixture() -> String {
@@ -324,7 +368,7 @@ mod tests {
         let car = ObjectState { id: ActorRef::Vehicle(1), class: ActorClass::Vehicle, pose: Pose2::new(30.3, 3.5, std::f64::consts::PI), velocity: [-6.0, 0.0], size: [4.5, 1.9], ..walker };
         obs.sensor.detections = vec![car, walker];
         obs.stop_sign_m = Some(17.0);
-        let text = describe(&obs, &EgoMemory::default(), "crossing");
+        let text = describe(Layout::V3, &obs, &EgoMemory::default(), "crossing");
         assert_eq!(
             text,
             "objects : first pedestrian at 12 6 moving south 2 ; second vehicle at 30 4 moving west 6 . \

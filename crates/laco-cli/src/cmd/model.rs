@@ -145,14 +145,16 @@ fn describe(args: DescribeArgs) -> Result<ExitCode> {
     if !args.route.is_empty() {
         suite.routes.retain(|r| args.route.contains(&r.name));
     }
-    let cfg = CollectConfig { every: (args.every_s / 0.1).round().max(1.0) as u64, ..CollectConfig::default() };
+    // The templates mention the objects of the model's own object tokens.
+    let layout = laco_agent::features::Layout::of(&vla);
+    let cfg = CollectConfig { every: (args.every_s / 0.1).round().max(1.0) as u64, layout, ..CollectConfig::default() };
     let mut acc = vec![eval::ClassRecall::default(); laco_agent::text::CLASS_WORDS.len()];
     let mut out = Vec::new();
     let mut stdout = std::io::stdout().lock();
     for r in &suite.routes {
         for scene in eval::scenes(map.clone(), r, args.seed, &cfg)? {
             let generated = eval::generate(&vla, &scene, &cfg.rig)?;
-            eval::count(&mut acc, &scene, &generated);
+            eval::count(&mut acc, &scene, layout, &generated);
             if !args.json {
                 writeln!(stdout, "{} V{} t={:.1}s\n  template:  {}\n  generated: {}", r.name, scene.vehicle, scene.obs.time_s, scene.template, generated)?;
             }
