@@ -426,8 +426,10 @@ pub fn collect_episode(map: Arc<Map>, entry: &RouteEntry, seed: u64, cfg: &Colle
                 .find(|(o, _)| o.vehicle != v.vehicle)
                 .map(|(o, d)| context_ids(vocab, o.vehicle as u32, d))
                 .unwrap_or_default();
+            let frame = features::frame(cfg.layout, v.obs, &cfg.rig, v.memory);
             let mut sample = Sample {
-                frame: features::frame(cfg.layout, v.obs, &cfg.rig, v.memory),
+                describe_marks: features::describe_marks(cfg.layout, &frame),
+                frame,
                 instruction: vocab.encode(text::instruction(v.obs.command)),
                 context,
                 description: vocab.encode(&descs[k]),

@@ -74,7 +74,9 @@ impl ClassRecall {
 
 /// The model's description of a scene.
 pub fn generate(vla: &Vla, scene: &Scene, rig: &laco_sim::sensors::RigSpec) -> Result<String, laco_model::ModelError> {
-    let frame = features::frame(features::Layout::of(vla), &scene.obs, rig, &scene.memory);
+    let layout = features::Layout::of(vla);
+    let frame = features::frame(layout, &scene.obs, rig, &scene.memory);
+    let frame = features::describing(&frame, &features::describe_marks(layout, &frame));
     let inst = vla.vocab().encode(text::instruction(scene.obs.command));
     vla.describe(&Prompt { frame: &frame, instruction: &inst, context: &[], visual: &[] }, crate::comm::options::CommOptions::default().max_words)
 }

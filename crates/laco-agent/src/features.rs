@@ -118,6 +118,15 @@
 //!   v11 tokens at 365 (`laco bench collab --suite full --seeds 7,8`, the line "ticks
 //!   where only the collaborators' detections make the sensor expert cautious"). Same
 //!   widths as v10, other meaning: no layout extends to v11.
+//! * `laco-world-v12`: v11, and six floats at the end of every observation token: an
+//!   object token's slot in a description (one-hot, the k-th road user a description
+//!   mentions), set only in a frame the model describes from ([`describe_marks`]), 0 in
+//!   every frame it drives from and so in every payload. Without them a v4–v11 model has
+//!   no field that tells its k-th object token from the others (v3's rank one-hot is
+//!   measured from the observer, so they dropped it), and no such model learnt to describe:
+//!   validation describe loss 0.47–0.51 in every run, against 0.19 for the v3 model; the
+//!   v11 candidate names pedestrians at 66 % recall with 60 % of its class words right
+//!   (`laco model describe --suite quick --seed 7`). A v11 model is widened to v12.
 //!
 //! Floats 0..74 mean the same in both kinds of token (what is at a point: its position,
 //! motion and class), so a patch whose nearest hit is a road user resembles that road
@@ -165,6 +174,9 @@ const OBJECT_OWN: usize = 7;
 const KERB_FIELDS: usize = 2;
 /// Beyond this distance from the carriageway a walker's kerb field reads 1.
 const KERB_SCALE_M: f64 = 5.0;
+/// The description slots of `laco-world-v12` (one per object a description mentions,
+/// `text::MAX_OBJECTS`).
+pub const DESCRIBE_SLOTS: usize = 6;
 /// Floats of [`Layout::lead_fields`]: a lead is seen, its gap, its speed.
 const LEAD_FIELDS: usize = 3;
 /// Floats of [`Layout::root_fields`]: the light's line, the stop sign's line, the lead's gap.
@@ -214,11 +226,13 @@ pub struct Layout {
     /// still, moved on at its last velocity) and this tick's ([`known_objects`]); else this
     /// tick's detections only.
     pub remembered_objects: bool,
+    /// Whether observation tokens end in the description slots ([`describe_marks`]).
+    pub describe_slots: bool,
 }
 
 impl Layout {
-    pub const V3: Layout = Layout { name: "laco-world-v3", object_tokens: 6, observer_fields: true, kerb_fields: false, lead_fields: false, root_fields: false, root_binding: false, lead_tracked: false, kerb_cap: false, remembered_objects: false };
-    pub const V4: Layout = Layout { name: "laco-world-v4", object_tokens: 12, observer_fields: false, kerb_fields: false, lead_fields: false, root_fields: false, root_binding: false, lead_tracked: false, kerb_cap: false, remembered_objects: false };
+    pub const V3: Layout = Layout { name: "laco-world-v3", object_tokens: 6, observer_fields: true, kerb_fields: false, lead_fields: false, root_fields: false, root_binding: false, lead_tracked: false, kerb_cap: false, remembered_objects: false, describe_slots: false };
+    pub const V4: Layout = Layout { name: "laco-world-v4", object_tokens: 12, observer_fields: false, kerb_fields: false, lead_fields: false, root_fields: false, root_binding: false, lead_tracked: false, kerb_cap: false, remembered_objects: false, describe_slots: false };
     pub const V5: Layout = Layout { kerb_fields: true, name: "laco-world-v5", ..Layout::V4 };
     pub const V6: Layout = Layout { lead_fields: true, name: "laco-world-v6", ..Layout::V5 };
     pub const V7: Layout = Layout { root_fields: true, name: "laco-world-v7", ..Layout::V6 };
@@ -226,7 +240,8 @@ impl Layout {
     pub const V9: Layout = Layout { lead_tracked: true, name: "laco-world-v9", ..Layout::V8 };
     pub const V10: Layout = Layout { kerb_cap: true, name: "laco-world-v10", ..Layout::V9 };
     pub const V11: Layout = Layout { remembered_objects: true, name: "laco-world-v11", ..Layout::V10 };
-    pub const ALL: [Layout; 9] = [Layout::V3, Layout::V4, Layout::V5, Layout::V6, Layout::V7, Layout::V8, Layout::V9, Layout::V10, Layout::V11];
+    pub const V12: Layout = Layout { describe_slots: true, name: "laco-world-v12", ..Layout::V11 };
+    pub const ALL: [Layout; 10] = [Layout::V3, Layout::V4, Layout::V5, Layout::V6, Layout::V7, Layout::V8, Layout::V9, Layout::V10, Layout::V11, Layout::V12];
     /// The layout `laco train` gives a new model.
     pub const TRAIN: Layout = Layout::V4;
 
@@ -248,7 +263,8 @@ impl Layout {
     pub const fn obs_dim(self) -> usize {
         let observer = if self.observer_fields { 1 + self.object_tokens } else { 0 };
         let kerb = if self.kerb_fields { KERB_FIELDS } else { 0 };
-        PATCH_DIM + OBJECT_OWN + observer + kerb
+        let slots = if self.describe_slots { DESCRIBE_SLOTS } else { 0 };
+        PATCH_DIM + OBJECT_OWN + observer + kerb + slots
     }
 
     /// Floats of the state token.
@@ -260,14 +276,15 @@ impl Layout {
     /// (and nothing else changed): a model trained on `base` reads `self` unchanged once its
     /// input weights for the new fields are 0 ([`laco_model::vla::Vla::widen`]).
     pub fn extends(self, base: Layout) -> bool {
-        // The kerb, lead, root and kerb-cap fields are the ones a layout appends, each after
-        // the ones before it in this list (no layout has root fields without lead fields).
+        // The kerb, lead, root, kerb-cap fields and the description slots are the ones a
+        // layout appends, each after the ones before it in this list in its token (no
+        // layout has root fields without lead fields).
         let same_tokens = self.object_tokens == base.object_tokens && self.observer_fields == base.observer_fields && self.remembered_objects == base.remembered_objects;
         // Root fields that read differently are not an extension, whatever the widths.
         let same_roots = !base.root_fields || self.root_binding == base.root_binding;
         // Nor is a lead found another way.
         let same_lead = !base.lead_fields || self.lead_tracked == base.lead_tracked;
-        let flags = |l: Layout| [l.kerb_fields, l.lead_fields, l.root_fields, l.kerb_cap];
+        let flags = |l: Layout| [l.kerb_fields, l.lead_fields, l.root_fields, l.kerb_cap, l.describe_slots];
         let (mine, theirs) = (flags(self), flags(base));
         let keeps = mine.iter().zip(&theirs).all(|(m, t)| *m || !*t);
         let adds = mine.iter().zip(&theirs).any(|(m, t)| *m && !*t);
@@ -324,6 +341,10 @@ impl Layout {
             v.push(("object: kerb distance", at..at + 1));
             v.push(("object: on the carriageway", at + 1..at + KERB_FIELDS));
             at += KERB_FIELDS;
+        }
+        if self.describe_slots {
+            v.push(("object: its slot in a description", at..at + DESCRIBE_SLOTS));
+            at += DESCRIBE_SLOTS;
         }
         debug_assert_eq!(at, self.obs_dim());
         v
@@ -707,6 +728,33 @@ pub fn kerb_walker(obs: &Observation, mem: &EgoMemory) -> Option<KerbWalker> {
     best
 }
 
+/// The floats of `frame` (indices into [`Frame::obs`]) that a frame the model describes
+/// from sets to 1, in a layout with description slots (else none): slot k of the k-th
+/// object token, for the road users a description mentions (the first
+/// [`DESCRIBE_SLOTS`] object tokens that hold one, in token order, as `text::mentioned`
+/// lists them). Frames the model drives from, and so payloads, leave them at 0.
+pub fn describe_marks(layout: Layout, frame: &Frame) -> Vec<u32> {
+    if !layout.describe_slots || frame.n_obs < layout.object_tokens {
+        return Vec::new();
+    }
+    let d = layout.obs_dim();
+    let first = frame.n_obs - layout.object_tokens;
+    // An empty object token's class is "none" (the first class slot after the positions).
+    let holds_one = |t: usize| frame.obs.get(t * d + POS + FOURIER).is_some_and(|&none| none == 0.0);
+    (first..frame.n_obs).filter(|&t| holds_one(t)).take(DESCRIBE_SLOTS).enumerate().map(|(k, t)| (t * d + d - DESCRIBE_SLOTS + k) as u32).collect()
+}
+
+/// `frame` with `marks` ([`describe_marks`]) set: the frame the model describes from.
+pub fn describing(frame: &Frame, marks: &[u32]) -> Frame {
+    let mut f = frame.clone();
+    for &m in marks {
+        if let Some(x) = f.obs.get_mut(m as usize) {
+            *x = 1.0;
+        }
+    }
+    f
+}
+
 /// The route waypoints of `obs` in the world frame.
 pub fn route_world(obs: &Observation) -> Vec<Vec2> {
     obs.waypoints.iter().map(|w| obs.pose.to_world(Vec2::new(w[0], w[1]))).collect()
@@ -953,7 +1001,9 @@ mod tests {
         }
         assert_eq!((Layout::V11.obs_dim(), Layout::V11.state_dim()), (Layout::V10.obs_dim(), Layout::V10.state_dim()));
         for base in Layout::ALL {
-            assert!(!Layout::V11.extends(base) && !base.extends(Layout::V11), "{}: v11's object tokens mean something else", base.name);
+            assert!(!Layout::V11.extends(base), "{}: v11's object tokens mean something else", base.name);
+            assert_eq!(base.extends(Layout::V11), base == Layout::V12, "{}", base.name);
+            assert_eq!(Layout::V12.extends(base), base == Layout::V11, "v12 appends the description slots to v11 only, not to {}", base.name);
         }
         assert!(Layout::V5.extends(Layout::V4), "v5 appends the kerb fields to v4");
         assert!(Layout::V6.extends(Layout::V5) && Layout::V6.extends(Layout::V4), "v6 appends the lead");
@@ -1192,6 +1242,39 @@ mod tests {
         let (f9, f10) = (frame(Layout::V9, &o, &rig(0), &EgoMemory::default()), frame(Layout::V10, &o, &rig(0), &EgoMemory::default()));
         assert_eq!(f10.state[..f9.state.len()], f9.state[..]);
         assert_eq!(f10.obs, f9.obs);
+    }
+
+    #[test]
+    fn v12_marks_the_description_slots_of_the_mentioned_objects_only_where_it_describes() {
+        use laco_sim::actors::ActorClass;
+        let pose = Pose2::new(0.0, 0.0, 0.0);
+        let mut o = obs_with(pose, Vec::new());
+        o.sensor.detections = (0..8).map(|k| detected(ActorClass::Pedestrian, Vec2::new(5.0 + 3.0 * k as f64, 4.0), Vec2::zeros(), k)).collect();
+        let mem = EgoMemory::default();
+        let (v11, v12) = (frame(Layout::V11, &o, &rig(0), &mem), frame(Layout::V12, &o, &rig(0), &mem));
+        assert!(Layout::V12.extends(Layout::V11) && !Layout::V11.extends(Layout::V12));
+        let (d11, d12) = (Layout::V11.obs_dim(), Layout::V12.obs_dim());
+        assert_eq!(d12, d11 + DESCRIBE_SLOTS);
+        // Driving: v11's frame with the slots at 0 (a widened v11 model reads it as before).
+        assert_eq!(v12.n_obs, v11.n_obs);
+        for t in 0..v12.n_obs {
+            assert_eq!(&v12.obs[t * d12..t * d12 + d11], &v11.obs[t * d11..(t + 1) * d11]);
+            assert!(v12.obs[t * d12 + d11..(t + 1) * d12].iter().all(|&x| x == 0.0));
+        }
+        assert!(describe_marks(Layout::V11, &v11).is_empty());
+        // Describing: slot k of the k-th object token, for the six a description mentions.
+        let marks = describe_marks(Layout::V12, &v12);
+        let first = v12.n_obs - Layout::V12.object_tokens;
+        let want: Vec<u32> = (0..DESCRIBE_SLOTS).map(|k| ((first + k) * d12 + d11 + k) as u32).collect();
+        assert_eq!(marks, want);
+        assert_eq!(DESCRIBE_SLOTS, crate::text::MAX_OBJECTS);
+        let described = describing(&v12, &marks);
+        assert_eq!(described.obs.iter().zip(&v12.obs).filter(|(a, b)| a != b).count(), DESCRIBE_SLOTS);
+        // Two road users: two marks; none: none.
+        o.sensor.detections.truncate(2);
+        assert_eq!(describe_marks(Layout::V12, &frame(Layout::V12, &o, &rig(0), &mem)).len(), 2);
+        o.sensor.detections.clear();
+        assert!(describe_marks(Layout::V12, &frame(Layout::V12, &o, &rig(0), &mem)).is_empty());
     }
 
     #[test]

@@ -58,6 +58,22 @@ fn every_parameter_gets_a_gradient_from_the_tasks() {
 }
 
 #[test]
+fn description_marks_are_read_by_describe_batches_only() {
+    let (lm, vc) = config();
+    let (vla, _) = Vla::new_trainable(lm, vc, 3).unwrap();
+    let plain: Vec<Sample> = (0..3).map(|k| sample(k, 3)).collect();
+    let marked: Vec<Sample> = plain.iter().map(|s| Sample { describe_marks: vec![(OBS + 1) as u32, (2 * OBS + 2) as u32], ..s.clone() }).collect();
+    let loss = |data: &[Sample], task: Task| vla.batch_loss(&Batch { samples: data.iter().collect(), task, labels: Default::default() }).map(|(_, parts)| parts.total);
+    assert_ne!(loss(&plain, Task::Describe).unwrap(), loss(&marked, Task::Describe).unwrap(), "describing reads the marks");
+    for task in [Task::Drive, Task::DriveWithContext] {
+        assert_eq!(loss(&plain, task).unwrap(), loss(&marked, task).unwrap(), "{task:?} does not");
+    }
+    let outside = vec![Sample { describe_marks: vec![(3 * OBS) as u32], ..plain[0].clone() }];
+    let err = loss(&outside, Task::Describe).unwrap_err().to_string();
+    assert!(err.contains("description mark 15 lies outside its 15 observation floats"), "{err}");
+}
+
+#[test]
 fn the_batched_path_decides_like_a_single_prefill() {
     let (lm, vc) = config();
     let (vla, _) = Vla::new_trainable(lm, vc, 4).unwrap();

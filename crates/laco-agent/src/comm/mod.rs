@@ -70,6 +70,8 @@ pub struct Tick {
     prefix: PromptLayout,
     obs_tokens: Tensor,
     ego: Option<EgoStep>,
+    /// The instruction's words (a description from a frame of its own needs them).
+    instruction: Vec<u32>,
 }
 
 impl Tick {
@@ -157,14 +159,14 @@ impl CommAgent {
         let frame = features::frame(self.layout, obs, &self.rig, &self.memory);
         let inst = self.vla.vocab().encode(text::instruction(obs.command));
         let p = self.vla.prefill_prefix(&frame, &inst)?;
-        Ok(Tick { frame, prefix_cache: p.cache, prefix: p.layout, obs_tokens: p.obs_tokens, ego: None })
+        Ok(Tick { frame, prefix_cache: p.cache, prefix: p.layout, obs_tokens: p.obs_tokens, ego: None, instruction: inst })
     }
 
     /// Step 1 from a frame and instruction already computed (a recorded training sample):
     /// the ego prefix, without touching the agent's memory.
     pub fn prefill_frame(&self, frame: &Frame, instruction: &[u32]) -> Result<Tick> {
         let p = self.vla.prefill_prefix(frame, instruction)?;
-        Ok(Tick { frame: frame.clone(), prefix_cache: p.cache, prefix: p.layout, obs_tokens: p.obs_tokens, ego: None })
+        Ok(Tick { frame: frame.clone(), prefix_cache: p.cache, prefix: p.layout, obs_tokens: p.obs_tokens, ego: None, instruction: instruction.to_vec() })
     }
 
     fn ego_step(&self, tick: &mut Tick) -> Result<EgoStep> {
@@ -232,8 +234,16 @@ impl CommAgent {
             CommMode::Noncollab | CommMode::Perception => Ok(None),
             CommMode::Visual => Ok(Some(Outgoing::Visual(tick.obs_tokens.clone()))),
             CommMode::Language => {
-                let mut cache = tick.prefix_cache.clone();
-                let ids = self.vla.describe_after_prefix(&mut cache, &tick.prefix, &tick.frame, self.opts.max_words)?;
+                let marks = features::describe_marks(self.layout, &tick.frame);
+                let ids = if marks.is_empty() {
+                    let mut cache = tick.prefix_cache.clone();
+                    self.vla.describe_after_prefix(&mut cache, &tick.prefix, &tick.frame, self.opts.max_words)?
+                } else {
+                    // The description slots are set only where the model describes, so the
+                    // driving prefix cannot be reused: a prefill of its own.
+                    let frame = features::describing(&tick.frame, &marks);
+                    self.vla.describe_ids(&Prompt { frame: &frame, instruction: &tick.instruction, context: &[], visual: &[] }, self.opts.max_words)?
+                };
                 Ok(Some(Outgoing::Text(ids)))
             }
             CommMode::NaiveKv => {

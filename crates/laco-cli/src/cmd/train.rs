@@ -126,10 +126,11 @@ pub struct TrainArgs {
     /// field only where it binds; `laco-world-v9`: v8 with the sensor expert's lead, from
     /// what the ego remembers, obstacles included; `laco-world-v10`: v9 and the sensor
     /// expert's speed cap for passing a walker at the kerb ahead; `laco-world-v11`: v10
-    /// with object tokens for what the ego remembers too). A resumed model keeps its own;
-    /// so does a fine-tuned one, unless this names a layout that extends it (v4 → v5 …
-    /// v10, v5 → v6 … v10, v6 → v7 or v8, v9 → v10): the model is then widened, the new
-    /// fields' input weights starting at 0.
+    /// with object tokens for what the ego remembers too; `laco-world-v12`: v11 with
+    /// description slots, set only where the model describes). A resumed model keeps its
+    /// own; so does a fine-tuned one, unless this names a layout that extends it (v4 → v5
+    /// … v10, v5 → v6 … v10, v6 → v7 or v8, v9 → v10, v11 → v12): the model is then
+    /// widened, the new fields' input weights starting at 0.
     #[arg(long, value_name = "NAME", value_parser = parse_layout)]
     pub features: Option<features::Layout>,
     /// Relative frequency, beside --mix, of the collaboration tasks: late fusion (the

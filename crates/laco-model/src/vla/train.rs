@@ -100,6 +100,11 @@ pub struct Sample {
     /// Which of the labels slow down for caution (laco-sim's `PlanTrace::cautious`).
     #[serde(default)]
     pub caution: Caution,
+    /// Floats of [`Sample::frame`]'s observation rows that a describing prompt sets to 1
+    /// (the feature layout's description slots; empty where it has none): describe batches
+    /// read the frame with them set, every other task without.
+    #[serde(default)]
+    pub describe_marks: Vec<u32>,
 }
 
 /// Which of a sample's labels lower the desired speed for caution (a walker at the kerb,
@@ -246,19 +251,33 @@ impl Vla {
         }
         for s in &batch.samples {
             self.check_frame(s.frame_for(task))?;
+            let len = s.frame_for(task).obs.len();
+            if let Some(m) = s.describe_marks.iter().find(|&&m| m as usize >= len) {
+                return Err(ModelError::Input(format!("a sample's description mark {m} lies outside its {len} observation floats")));
+            }
         }
+        let with_context = batch.task == Task::DriveWithContext;
+        let describe = batch.task == Task::Describe;
         // Project every sample's features at once.
         let cat_rows = |get: &dyn Fn(&Sample) -> &[f32], width: usize| -> Result<Tensor> {
             let data: Vec<f32> = batch.samples.iter().flat_map(|s| get(s).iter().copied()).collect();
             let rows = data.len() / width;
             Ok(Tensor::from_vec(data, (rows, width), &dev)?)
         };
-        let obs = self.obs_proj.forward(&cat_rows(&|s| &s.frame_for(task).obs, c.obs_dim)?)?;
+        let mut obs_rows: Vec<f32> = batch.samples.iter().flat_map(|s| s.frame_for(task).obs.iter().copied()).collect();
+        if describe {
+            let mut at = 0;
+            for s in &batch.samples {
+                for &m in &s.describe_marks {
+                    obs_rows[at + m as usize] = 1.0;
+                }
+                at += s.frame_for(task).obs.len();
+            }
+        }
+        let n_rows = obs_rows.len() / c.obs_dim;
+        let obs = self.obs_proj.forward(&Tensor::from_vec(obs_rows, (n_rows, c.obs_dim), &dev)?)?;
         let state = self.state_proj.forward(&cat_rows(&|s| &s.frame_for(task).state, c.state_dim)?)?;
         let route = self.route_proj.forward(&cat_rows(&|s| &s.frame_for(task).route, c.route_dim)?)?;
-
-        let with_context = batch.task == Task::DriveWithContext;
-        let describe = batch.task == Task::Describe;
         let tail = if describe { special::DESC } else { special::ACT };
         let mut seqs = Vec::with_capacity(n);
         let mut tails = Vec::with_capacity(n);
