@@ -44,8 +44,14 @@ fn check_rows_with(v: &Value, labels: &[&str], vehicles: &[usize]) {
 fn main_experiment_has_every_paradigm() {
     let dir = tempfile::tempdir().unwrap();
     let v = suite("main", dir.path());
-    check_rows(&v, &["noncollab", "language", "visual", "naive-kv", "laco", "late fusion (model)", "late fusion (sensor expert)"]);
+    check_rows(&v, &["noncollab", "language", "visual", "naive-kv", "laco", "late fusion (model)", "late fusion (sensor expert)", "noncollab (ego-only model)", "laco (ego-only model)"]);
     let rows = v["rows"].as_array().unwrap();
+    // The training-free rows drive the ego-only model, written out beside the runs.
+    let ego = dir.path().join("models").join("ego-only");
+    for r in &rows[7..] {
+        assert!(r["command"].as_str().unwrap().ends_with(&format!("--model {}", ego.display())), "{r}");
+    }
+    assert!(ego.join("config.json").is_file() && ego.join("model.safetensors").is_file());
     let kb = |i: usize| rows[i]["payload_kb"]["mean"].as_f64().unwrap();
     assert_eq!(kb(0), 0.0, "noncollab sends nothing");
     assert!(kb(4) < kb(2) && kb(2) < kb(3), "laco < visual < naive-kv in size");

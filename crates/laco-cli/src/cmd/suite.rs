@@ -98,10 +98,40 @@ pub struct Config {
     pub x: Option<f64>,
     /// `laco run` arguments (suite and seed are added per run).
     pub args: Vec<String>,
+    /// Whether it drives the ego-only model ([`laco_model::vla::ego_only_files`]), one that
+    /// never saw a collaborator's payload in training, instead of the model under test.
+    #[serde(default)]
+    pub ego_only: bool,
 }
 
 fn cfg(label: &str, x: Option<f64>, args: &[&str]) -> Config {
-    Config { label: label.to_string(), x, args: args.iter().map(|s| s.to_string()).collect() }
+    Config { label: label.to_string(), x, args: args.iter().map(|s| s.to_string()).collect(), ego_only: false }
+}
+
+/// The driving models a sweep's runs take: the one under test (`--model`, `None`: the
+/// built-in one) and, for the configurations that ask for it, the ego-only model as
+/// written out by [`write_ego_only`].
+#[derive(Clone, Copy, Debug, Default)]
+struct Models<'a> {
+    main: Option<&'a Path>,
+    ego_only: Option<&'a Path>,
+}
+
+/// Writes the ego-only model compiled into the binary into `OUT/models/ego-only/` (unless
+/// it is there already) and returns that folder.
+fn write_ego_only(out: &Path) -> Result<PathBuf> {
+    let Some((config, weights)) = laco_model::vla::ego_only_files() else {
+        bail!("this build has no ego-only model (crates/laco-model/weights/ego-only/ was empty when it was compiled); the experiment's rows of a model that never saw a payload need it")
+    };
+    let dir = out.join("models").join("ego-only");
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    for (name, bytes) in [("config.json", config.as_bytes()), ("model.safetensors", weights)] {
+        let path = dir.join(name);
+        if std::fs::read(&path).ok().as_deref() != Some(bytes) {
+            std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()))?;
+        }
+    }
+    Ok(dir)
 }
 
 impl Config {
@@ -122,6 +152,10 @@ pub fn configs(exp: Experiment, smoke: bool) -> Vec<Config> {
             // detections in its own object tokens.
             v.push(cfg("late fusion (model)", None, &["--comm", "perception", "--driver", "model"]));
             v.push(cfg("late fusion (sensor expert)", None, &["--comm", "perception"]));
+            // The paper's training-free claim: LACO with a model trained ego-centrically only.
+            for m in ["noncollab", "laco"] {
+                v.push(Config { ego_only: true, ..cfg(&format!("{m} (ego-only model)"), None, &["--comm", m]) });
+            }
             v
         }
         Experiment::Ablation => vec![
@@ -267,10 +301,10 @@ struct RunLine {
     run: RunArgs,
 }
 
-fn command_line(c: &Config, suite: &str, seed: u64, model: Option<&Path>) -> Vec<String> {
+fn command_line(c: &Config, suite: &str, seed: u64, models: Models) -> Vec<String> {
     let mut a = vec!["--suite".to_string(), suite.to_string(), "--seed".to_string(), seed.to_string()];
     a.extend(c.args.iter().cloned());
-    if let Some(m) = model {
+    if let Some(m) = if c.ego_only { models.ego_only } else { models.main } {
         a.extend(["--model".to_string(), m.display().to_string()]);
     }
     a
@@ -284,8 +318,11 @@ struct Prepared {
 }
 
 impl Prepared {
-    fn new(c: &Config, suite: &str, seed: u64, model: Option<&Path>) -> Result<Prepared> {
-        let args = command_line(c, suite, seed, model);
+    fn new(c: &Config, suite: &str, seed: u64, models: Models) -> Result<Prepared> {
+        if c.ego_only && models.ego_only.is_none() {
+            bail!("configuration `{}` drives the ego-only model, and none was given", c.label);
+        }
+        let args = command_line(c, suite, seed, models);
         let line = RunLine::try_parse_from(std::iter::once("laco-run".to_string()).chain(args.iter().cloned())).map_err(|e| anyhow::anyhow!("configuration `{}`: {e}", c.label))?;
         let (opts, suite) = super::run::options(&line.run).with_context(|| format!("configuration `{}`", c.label))?;
         Ok(Prepared { args, opts, suite })
@@ -333,11 +370,12 @@ fn run_one(c: &Config, p: &Prepared, seed: u64) -> Result<RunSummary> {
 
 /// The file a finished run is kept in.
 fn run_file(out: &Path, exp: Experiment, c: &Config, seed: u64) -> PathBuf {
-    let key: String = format!("{}-{}", exp.name(), c.args.join("_")).chars().map(|ch| if ch.is_ascii_alphanumeric() || ch == '-' || ch == '.' { ch } else { '_' }).collect();
+    let model = if c.ego_only { "-ego-only" } else { "" };
+    let key: String = format!("{}{model}-{}", exp.name(), c.args.join("_")).chars().map(|ch| if ch.is_ascii_alphanumeric() || ch == '-' || ch == '.' { ch } else { '_' }).collect();
     out.join("runs").join(format!("{key}-seed{seed}.json"))
 }
 
-fn rows(configs: &[Config], runs: &[RunSummary], suite: &str, model: Option<&Path>) -> Vec<Row> {
+fn rows(configs: &[Config], runs: &[RunSummary], suite: &str, models: Models) -> Vec<Row> {
     configs
         .iter()
         .map(|c| {
@@ -354,7 +392,7 @@ fn rows(configs: &[Config], runs: &[RunSummary], suite: &str, model: Option<&Pat
             Row {
                 label: c.label.clone(),
                 x: c.x,
-                command: format!("laco run {}", command_line(c, suite, 0, model).join(" ").replace("--seed 0", "--seed K")),
+                command: format!("laco run {}", command_line(c, suite, 0, models).join(" ").replace("--seed 0", "--seed K")),
                 seeds: mine.len(),
                 ds: over(&|r| r.ds),
                 rc: over(&|r| r.rc),
@@ -550,6 +588,8 @@ pub fn run(a: SuiteArgs) -> Result<ExitCode> {
     let smoke = a.suite == "smoke";
     let configs = configs(a.experiment, smoke);
     std::fs::create_dir_all(a.out.join("runs")).with_context(|| format!("creating {}", a.out.display()))?;
+    let ego_only = if configs.iter().any(|c| c.ego_only) { Some(write_ego_only(&a.out)?) } else { None };
+    let models = Models { main: a.model.as_deref(), ego_only: ego_only.as_deref() };
     let work: Vec<(usize, u64)> = (0..configs.len()).flat_map(|c| (0..a.seeds).map(move |s| (c, s))).collect();
     let jobs = a.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).clamp(1, work.len().max(1));
     let progress = Progress::new(work.len() as u64, "runs");
@@ -570,7 +610,7 @@ pub fn run(a: SuiteArgs) -> Result<ExitCode> {
                     let (ci, seed) = work[k];
                     let c = &configs[ci];
                     let file = run_file(&a.out, a.experiment, c, seed);
-                    let res = Prepared::new(c, &a.suite, seed, a.model.as_deref()).and_then(|p| match kept_run(&file, c, &p.model()) {
+                    let res = Prepared::new(c, &a.suite, seed, models).and_then(|p| match kept_run(&file, c, &p.model()) {
                         Some(r) => {
                             progress.kept();
                             Ok(r)
@@ -611,7 +651,7 @@ pub fn run(a: SuiteArgs) -> Result<ExitCode> {
     let mut runs = results.into_inner().map_err(|_| anyhow::anyhow!("a run thread panicked"))?;
     runs.sort_by(|x, y| (&x.label, x.x.unwrap_or(f64::NAN).to_bits(), x.seed).cmp(&(&y.label, y.x.unwrap_or(f64::NAN).to_bits(), y.seed)));
     let model = super::sim::load_vla(a.model.as_deref())?.fingerprint()?;
-    let report = ExperimentReport { experiment: a.experiment, suite: a.suite.clone(), seeds: a.seeds, model, rows: rows(&configs, &runs, &a.suite, a.model.as_deref()), runs };
+    let report = ExperimentReport { experiment: a.experiment, suite: a.suite.clone(), seeds: a.seeds, model, rows: rows(&configs, &runs, &a.suite, models), runs };
     let name = a.experiment.name();
     let json = serde_json::to_string_pretty(&report)? + "\n";
     std::fs::write(a.out.join(format!("{name}.json")), &json)?;
@@ -627,12 +667,15 @@ mod tests {
 
     #[test]
     fn every_configuration_is_a_valid_laco_run_command() {
+        let dir = tempfile::tempdir().unwrap();
+        let ego_only = write_ego_only(dir.path()).unwrap();
+        let models = Models { main: None, ego_only: Some(&ego_only) };
         for exp in [Experiment::Main, Experiment::Ablation, Experiment::Depth, Experiment::Ratio, Experiment::LatentSteps, Experiment::Channel, Experiment::Scale] {
             for smoke in [true, false] {
                 let cs = configs(exp, smoke);
                 assert!(!cs.is_empty());
                 for c in &cs {
-                    Prepared::new(c, if smoke { "smoke" } else { "quick" }, 1, None).unwrap_or_else(|e| panic!("{} {:?}: {e:#}", exp.name(), c.args));
+                    Prepared::new(c, if smoke { "smoke" } else { "quick" }, 1, models).unwrap_or_else(|e| panic!("{} {:?}: {e:#}", exp.name(), c.args));
                 }
                 // Rows are told apart by label and x.
                 for (i, a) in cs.iter().enumerate() {

@@ -688,6 +688,21 @@ pub fn builtin() -> Result<Vla> {
 /// Whether this build carries the shipped model.
 pub const HAS_BUILTIN: bool = cfg!(laco_builtin_model);
 
+/// The configuration and weights of the ego-only model compiled into the binary
+/// (`crates/laco-model/weights/ego-only/`): a model trained ego-centrically only, which
+/// never saw a collaborator's payload, for the experiments' training-free rows (write
+/// them into a folder and load it as any `--model DIR`). `None` in a build without it.
+pub fn ego_only_files() -> Option<(&'static str, &'static [u8])> {
+    #[cfg(laco_ego_only_model)]
+    {
+        Some((include_str!("../../weights/ego-only/config.json"), include_bytes!("../../weights/ego-only/model.safetensors")))
+    }
+    #[cfg(not(laco_ego_only_model))]
+    {
+        None
+    }
+}
+
 fn argmax(v: &[f32]) -> u32 {
     let mut best = (0usize, f32::NEG_INFINITY);
     for (i, &x) in v.iter().enumerate() {
