@@ -313,19 +313,7 @@ mod tests {
         use laco_sim::actors::ActorRef;
         use laco_sim::geom::Pose2;
         let mut obs = crate::features::tests_support::observation(Pose2::new(0.0, 0.0, 0.0));
-        let walker = ObjectState {
-            id: ActorRef::Walker(3),
-            class: ActorClass::Pedestrian,
-            pose: Pose2::new(20.0, 6.0, 0.0),
-            velocity: [0.0, 0.0],
-            size: [0.5, 0.5],
-            lane: None,
-            intent: None,
-            hazard_lights: false,
-            waiting_since: None,
-            threat: None,
-            kerb_m: Some(1.0),
-        };
+        let walker = ObjectState { kerb_m: Some(1.0), ..walker_3(Pose2::new(20.0, 6.0, 0.0), [0.0, 0.0]) };
         let car = ObjectState { id: ActorRef::Vehicle(1), class: ActorClass::Vehicle, pose: Pose2::new(30.0, -3.5, 0.0), size: [4.5, 1.9], kerb_m: None, ..walker };
         obs.sensor.detections = vec![walker, car];
         let mut mem = EgoMemory::default();
@@ -348,15 +336,13 @@ mod tests {
         assert!(v10.starts_with("objects : first vehicle at 30 -4 standing ."), "{v10}");
     }
 
-    fn describe_fixture() -> String {
-        use laco_sim::actors::ActorRef;
-        use laco_sim::geom::Pose2;
-        let mut obs = crate::features::tests_support::observation(Pose2::new(0.0, 0.0, 0.0));
-        let walker = ObjectState {
-            id: ActorRef::Walker(3),
+    /// Pedestrian `Walker(3)` at `pose`, moving at `velocity`.
+    fn walker_3(pose: laco_sim::geom::Pose2, velocity: [f64; 2]) -> ObjectState {
+        ObjectState {
+            id: laco_sim::actors::ActorRef::Walker(3),
             class: ActorClass::Pedestrian,
-            pose: Pose2::new(12.0, 6.0, -1.57),
-            velocity: [0.0, -1.5],
+            pose,
+            velocity,
             size: [0.5, 0.5],
             lane: None,
             intent: None,
@@ -364,7 +350,14 @@ mod tests {
             waiting_since: None,
             threat: None,
             kerb_m: None,
-        };
+        }
+    }
+
+    fn describe_fixture() -> String {
+        use laco_sim::actors::ActorRef;
+        use laco_sim::geom::Pose2;
+        let mut obs = crate::features::tests_support::observation(Pose2::new(0.0, 0.0, 0.0));
+        let walker = walker_3(Pose2::new(12.0, 6.0, -1.57), [0.0, -1.5]);
         let car = ObjectState { id: ActorRef::Vehicle(1), class: ActorClass::Vehicle, pose: Pose2::new(30.3, 3.5, std::f64::consts::PI), velocity: [-6.0, 0.0], size: [4.5, 1.9], ..walker };
         obs.sensor.detections = vec![car, walker];
         obs.stop_sign_m = Some(17.0);
