@@ -119,7 +119,7 @@ pub struct CollabBenchArgs {
     #[arg(long, default_value = "quick")]
     pub suite: String,
     /// World seeds, comma-separated.
-    #[arg(long, value_delimiter = ',', default_values_t = [0, 1, 2])]
+    #[arg(long, value_delimiter = ',', default_value = "0,1,2")]
     pub seeds: Vec<u64>,
     #[command(flatten)]
     pub laco: super::run::LacoArgs,

@@ -74,7 +74,7 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Relative frequency of the tasks: drive, describe, drive with a text context.
-    #[arg(long, value_delimiter = ',', value_name = "DRIVE,DESCRIBE,CONTEXT", default_values_t = TrainConfig::default().mix)]
+    #[arg(long, value_delimiter = ',', value_name = "DRIVE,DESCRIBE,CONTEXT", default_value = "0.45,0.35,0.2")]
     pub mix: Vec<f64>,
     /// Backbone: hidden size, layers, attention heads, KV heads, MLP width.
     #[arg(long, default_value_t = 128)]
@@ -90,7 +90,7 @@ pub struct TrainArgs {
     /// DAgger: at these steps the model so far drives the training routes (one new seed) while
     /// the expert labels what it sees, and those samples join the training set. A resumed
     /// run re-collects the rounds it has passed with the model it resumes from.
-    #[arg(long, value_delimiter = ',', value_name = "STEPS", default_values_t = [1000, 2000])]
+    #[arg(long, value_delimiter = ',', value_name = "STEPS", default_value = "1000,2000")]
     pub dagger_at: Vec<usize>,
     /// How the model drives in DAgger rounds: `noncollab` (ego only) or `laco` (every
     /// vehicle sends and fuses LACO payloads, as `laco run --comm laco`), or both
@@ -137,11 +137,11 @@ pub struct TrainArgs {
     /// collaborators' detections in the ego's object tokens) and a collaborator's LACO
     /// payload of the previous tick, made by the model being trained; both labelled by a
     /// sensor expert given the collaborators' detections. 0,0: ego-only training.
-    #[arg(long, value_delimiter = ',', value_name = "SHARED,PAYLOAD", default_values_t = [0.0, 0.0])]
+    #[arg(long, value_delimiter = ',', value_name = "SHARED,PAYLOAD", default_value = "0,0")]
     pub collab_mix: Vec<f64>,
     /// SSKD depths (layers) the payloads of collaboration batches are cut to, one per
     /// sample, drawn evenly.
-    #[arg(long, value_delimiter = ',', value_name = "LAYERS", default_values_t = [1, 2, 3, 6])]
+    #[arg(long, value_delimiter = ',', value_name = "LAYERS", default_value = "1,2,3,6")]
     pub collab_depths: Vec<usize>,
     /// Collaboration batches draw a sample where the collaborators' detections change the
     /// sensor expert's decision this many times as often as the others.
@@ -551,4 +551,30 @@ fn parse_layout(name: &str) -> Result<features::Layout, String> {
         let known: Vec<&str> = features::Layout::ALL.iter().map(|l| l.name).collect();
         format!("unknown feature layout `{name}` (known: {})", known.join(", "))
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::{CommandFactory, Parser};
+
+    #[derive(Parser)]
+    struct Line {
+        #[command(flatten)]
+        args: super::TrainArgs,
+    }
+
+    #[test]
+    fn comma_list_defaults_read_in_help_as_they_parse() {
+        // clap prints a list default given as values space-separated ("1000 2000"), which
+        // the parser refuses; given as one comma-separated string, it prints what parses.
+        let a = Line::try_parse_from(["train", "--out", "x"]).unwrap().args;
+        assert_eq!(a.mix, laco_model::vla::TrainConfig::default().mix.to_vec());
+        assert_eq!((a.dagger_at, a.collab_mix, a.collab_depths), (vec![1000, 2000], vec![0.0, 0.0], vec![1, 2, 3, 6]));
+        let help = Line::command().render_long_help().to_string();
+        for d in ["[default: 0.45,0.35,0.2]", "[default: 1000,2000]", "[default: 0,0]", "[default: 1,2,3,6]"] {
+            assert!(help.contains(d), "{d} not in the help");
+        }
+        let again = Line::try_parse_from(["train", "--out", "x", "--dagger-at", "1000,2000", "--mix", "0.45,0.35,0.2"]).unwrap().args;
+        assert_eq!((again.dagger_at, again.mix), (vec![1000, 2000], laco_model::vla::TrainConfig::default().mix.to_vec()));
+    }
 }
