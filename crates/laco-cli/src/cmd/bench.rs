@@ -224,7 +224,8 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
                 serde_json::to_string_pretty(&r)? + "\n"
             } else {
                 use std::fmt::Write;
-                let mut o = format!("communication modes, shipped model, {} calls each (p50 / p95)\n", r.calls);
+                let which = a.model.as_ref().map_or_else(|| "the built-in model".to_string(), |d| format!("model {}", d.display()));
+                let mut o = format!("communication modes, {which} ({}), {} calls each (p50 / p95)\n", vla.fingerprint()?, r.calls);
                 let _ = writeln!(o, "{:<10} {:>19} {:>19} {:>19} {:>10}", "mode", "comm latency ms", "decision ms", "tick ms", "payload KB");
                 for m in &r.modes {
                     let _ = writeln!(
