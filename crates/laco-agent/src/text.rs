@@ -180,7 +180,8 @@ fn light_word(state: LightState) -> &'static str {
 pub fn describe(layout: Layout, obs: &Observation, mem: &EgoMemory, reason: &str) -> String {
     let route = route_world(obs);
     let users = layout.users(obs, mem);
-    let objs = mentioned(layout, obs, mem);
+    // The first of them, as `mentioned` lists them (the users are sorted once).
+    let objs = &users[..users.len().min(MAX_OBJECTS)];
     let mut s = String::from("objects :");
     if objs.is_empty() {
         s.push_str(" none");
