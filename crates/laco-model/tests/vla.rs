@@ -216,3 +216,78 @@ fn bad_frames_and_configs_are_named() {
     let e = Vla::load(dir.path()).unwrap_err().to_string();
     assert!(e.contains("laco_vla") && e.contains("plain language model"), "{e}");
 }
+
+#[test]
+fn training_only_the_lm_head_on_descriptions_leaves_every_other_parameter_as_it_was() {
+    let (lm, vc) = config();
+    let data: Vec<Sample> = (0..16).map(|k| sample(k, 3)).collect();
+    let (vla, varmap) = Vla::new_trainable(lm.clone(), vc.clone(), 7).unwrap();
+    let before = vla.named_parameters();
+    let cfg = TrainConfig { steps: 6, batch: 4, lr: 1e-2, warmup_steps: 1, mix: [0.0, 1.0, 0.0], train_only: vec!["lm_head".into()], ..TrainConfig::default() };
+    let mut t = Trainer::new(vla, varmap, cfg.clone()).unwrap();
+    for _ in 0..6 {
+        assert_eq!(t.train_step(&data).unwrap().task, Task::Describe);
+    }
+    for ((name, a), (_, b)) in before.iter().zip(t.vla.named_parameters()) {
+        let d = (a - &b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        if name == "lm_head.weight" {
+            assert!(d > 0.0, "the LM head did not train");
+        } else {
+            assert_eq!(d, 0.0, "{name} moved although frozen");
+        }
+    }
+
+    // A task that cannot reach what is trained, and a name that selects nothing, are refused.
+    let refuse = |cfg: TrainConfig| {
+        let (vla, varmap) = Vla::new_trainable(lm.clone(), vc.clone(), 7).unwrap();
+        Trainer::new(vla, varmap, cfg).err().expect("refused").to_string()
+    };
+    let err = refuse(TrainConfig { mix: [0.5, 0.5, 0.0], ..cfg.clone() });
+    assert!(err.contains("Drive batches") && err.contains("lm_head"), "{err}");
+    let err = refuse(TrainConfig { train_only: vec!["lm_head.weight".into(), "model.layer".into()], ..cfg.clone() });
+    assert!(err.contains("`model.layer`") && err.contains("lm_head, model, vla"), "{err}");
+    let err = refuse(TrainConfig { train_only: vec!["vla.obs_proj.fc1.weight[cols=4..9]".into()], ..cfg.clone() });
+    assert!(err.contains("columns of a parameter of shape [32, 5] hold no index 8"), "{err}");
+    for (bad, why) in [("lm_head[rows=3..3]", "the range 3..3 is empty"), ("lm_head[3]", "a slice is [rows=SPANS] or [cols=SPANS]"), ("lm_head[rows=x]", "`x` is not an index"), ("lm_head[rows=1", "a slice ends with `]`")] {
+        let err = refuse(TrainConfig { train_only: vec![bad.into()], ..cfg.clone() });
+        assert!(err.contains(&format!("train only `{bad}`: {why}")), "{err}");
+    }
+
+    // Rows and columns of a matrix: only those elements move, the rest of it stays bit-identical.
+    let (vla, varmap) = Vla::new_trainable(lm.clone(), vc.clone(), 7).unwrap();
+    let before = vla.named_parameters();
+    let sliced = vec!["model.embed_tokens.weight[rows=13+15..18]".to_string(), "vla.obs_proj.fc1.weight[cols=4]".to_string(), "lm_head".to_string()];
+    let mut t = Trainer::new(vla, varmap, TrainConfig { train_only: sliced, ..cfg.clone() }).unwrap();
+    assert_eq!(t.trained_elements().unwrap(), 4 * 32 + 32 + 23 * 32);
+    for _ in 0..4 {
+        t.train_step(&data).unwrap();
+    }
+    for ((name, a), (_, b)) in before.iter().zip(t.vla.named_parameters()) {
+        let moved = (a - &b).unwrap().abs().unwrap().ne(0f32).unwrap();
+        let (rows, cols) = (a.dims()[0], a.dims().get(1).copied().unwrap_or(1));
+        let moved: Vec<u8> = moved.flatten_all().unwrap().to_vec1().unwrap();
+        for (i, m) in moved.iter().enumerate() {
+            let (r, c) = (i / cols, i % cols);
+            let may = match name.as_str() {
+                "model.embed_tokens.weight" => [13, 15, 16, 17].contains(&r),
+                "vla.obs_proj.fc1.weight" => c == 4,
+                "lm_head.weight" => true,
+                _ => false,
+            };
+            assert!(*m == 0 || may, "{name}[{r}, {c}] of {rows}x{cols} moved");
+        }
+        if ["model.embed_tokens.weight", "vla.obs_proj.fc1.weight"].contains(&name.as_str()) {
+            assert!(moved.iter().any(|m| *m == 1), "{name} did not train");
+        }
+    }
+
+    // A dotted group selects every parameter under it, and only those.
+    let (vla, varmap) = Vla::new_trainable(lm, vc, 7).unwrap();
+    let before = vla.named_parameters();
+    let mut t = Trainer::new(vla, varmap, TrainConfig { mix: [1.0, 0.0, 0.0], train_only: vec!["model.layers.1".into()], ..cfg }).unwrap();
+    t.train_step(&data).unwrap();
+    for ((name, a), (_, b)) in before.iter().zip(t.vla.named_parameters()) {
+        let d = (a - &b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert_eq!(d > 0.0, name.starts_with("model.layers.1."), "{name}: moved by {d}");
+    }
+}

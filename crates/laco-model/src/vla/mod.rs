@@ -49,7 +49,7 @@ use crate::error::{ModelError, Result};
 use crate::io::{read_named_tensors, weights_from_bytes};
 use crate::model::{Exec, ForwardOptions, ForwardOutput, InitKind, Model, TensorSpec, tensor_specs};
 
-pub use train::{AdamW, Batch, CollabView, Labels, LossParts, PayloadFn, SHIFT_SAMPLE_M, Sample, StepRecord, Task, TrainConfig, TrainPayload, Trainer};
+pub use train::{AdamW, Batch, CollabView, Labels, LossParts, PayloadFn, SHIFT_SAMPLE_M, Sample, StepRecord, Task, TrainConfig, TrainPayload, TrainedPart, Trainer};
 pub use vocab::{SPECIALS, Vocab, special};
 
 /// Width of the motion head's output (see [`Motion`]).
@@ -390,6 +390,64 @@ impl Vla {
             }
         }
         Self::trainable(self.lm.config().clone(), cfg, params)
+    }
+
+    /// A copy of this model whose parameters that `only` touches ([`TrainedPart`]) are
+    /// fresh variables, the ones the returned map holds, and whose other parameters are
+    /// constants, so a backward pass stops at them; with, for each variable trained only in
+    /// some rows or columns, its mask (`u8`, 1 where it trains) for [`AdamW::masked`]. An
+    /// entry that touches nothing, or a slice outside its matrix, is refused, naming it.
+    pub fn trainable_only(&self, only: &[String]) -> Result<(Vla, VarMap, Vec<(String, Tensor)>)> {
+        let params = self.named_parameters();
+        let parts = only.iter().map(|o| TrainedPart::parse(o)).collect::<Result<Vec<_>>>()?;
+        for (text, part) in only.iter().zip(&parts) {
+            let Some((_, t)) = params.iter().find(|(k, _)| part.selects(k)) else {
+                let mut groups: Vec<&str> = params.iter().map(|(k, _)| k.split('.').next().unwrap_or(k)).collect();
+                groups.sort_unstable();
+                groups.dedup();
+                return Err(ModelError::Input(format!("train only `{text}`: the model has no parameter of that name or under it (its parameters start with {})", groups.join(", "))));
+            };
+            if let Some((axis, idx)) = &part.slice {
+                let what = if *axis == 0 { "rows" } else { "columns" };
+                match (t.dims().get(*axis), idx.last()) {
+                    (Some(&n), Some(&last)) if t.rank() == 2 && last < n => {}
+                    _ => return Err(ModelError::Input(format!("train only `{text}`: {} {what} of a parameter of shape {:?} hold no index {}", part.name, t.dims(), idx.last().copied().unwrap_or(0)))),
+                }
+            }
+        }
+        let varmap = VarMap::new();
+        let mut tensors = HashMap::new();
+        let mut masks = Vec::new();
+        {
+            let mut data = varmap.data().lock().map_err(|_| ModelError::Input("VarMap lock poisoned".into()))?;
+            for (name, t) in params {
+                let touching: Vec<&TrainedPart> = parts.iter().filter(|p| p.selects(&name)).collect();
+                if touching.is_empty() {
+                    tensors.insert(name, t.detach());
+                    continue;
+                }
+                if touching.iter().all(|p| p.slice.is_some()) {
+                    let dims = t.dims().to_vec();
+                    let mut mask = vec![0u8; dims.iter().product()];
+                    for (axis, idx) in touching.iter().filter_map(|p| p.slice.as_ref()) {
+                        for &i in idx {
+                            if *axis == 0 {
+                                mask[i * dims[1]..(i + 1) * dims[1]].fill(1);
+                            } else {
+                                (0..dims[0]).for_each(|r| mask[r * dims[1] + i] = 1);
+                            }
+                        }
+                    }
+                    masks.push((name.clone(), Tensor::from_vec(mask, dims.as_slice(), &Device::Cpu)?));
+                }
+                // (A variable given to `Var::from_tensor` would be shared, not copied.)
+                let var = candle_core::Var::from_tensor(&t.detach())?;
+                tensors.insert(name.clone(), var.as_tensor().clone());
+                data.insert(name, var);
+            }
+        }
+        let vla = Self::from_parts(self.lm.config().clone(), self.cfg.clone(), tensors)?;
+        Ok((vla, varmap, masks))
     }
 
     /// A VLA whose parameters are fresh variables holding `params`' values.

@@ -50,6 +50,15 @@ impl Task {
             Task::DriveWithPayload => s.collab.is_some() && s.shared_motion.is_some(),
         }
     }
+
+    /// Whether this task's loss reaches the parameter `name`: descriptions end in the LM
+    /// head and never read the motion head, driving the other way round.
+    pub fn reaches(self, name: &str) -> bool {
+        match self {
+            Task::Describe => !selects("vla.motion_head", name),
+            _ => !selects("lm_head", name),
+        }
+    }
 }
 
 /// A collaborator's view of the previous tick: what its payload is made from.
@@ -470,6 +479,8 @@ fn motion_loss(raw: &Tensor, tg: &Tensor) -> Result<Tensor> {
 /// global gradient-norm clipping. Its moments are tensors it can save and restore.
 pub struct AdamW {
     vars: Vec<(String, Var)>,
+    /// Per variable, where it trains (`u8`, 1: trained) when only part of it does.
+    masks: Vec<Option<Tensor>>,
     m: Vec<Tensor>,
     v: Vec<Tensor>,
     pub steps: u64,
@@ -489,18 +500,55 @@ impl AdamW {
         let zeros = |v: &Var| Tensor::zeros(v.as_tensor().shape(), DType::F32, &Device::Cpu);
         let m = vars.iter().map(|(_, v)| zeros(v)).collect::<candle_core::Result<Vec<_>>>()?;
         let v2 = vars.iter().map(|(_, v)| zeros(v)).collect::<candle_core::Result<Vec<_>>>()?;
-        Ok(AdamW { vars, m, v: v2, steps: 0, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay, clip_norm: 1.0 })
+        let masks = vec![None; vars.len()];
+        Ok(AdamW { vars, masks, m, v: v2, steps: 0, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay, clip_norm: 1.0 })
+    }
+
+    /// [`AdamW::new`], with the variables named in `masks` trained only where their mask
+    /// (`u8`, their shape) is 1: elsewhere the gradient counts as 0 and the value stays
+    /// bit-identical, weight decay included.
+    pub fn masked(varmap: &VarMap, weight_decay: f64, masks: &[(String, Tensor)]) -> Result<AdamW> {
+        let mut opt = AdamW::new(varmap, weight_decay)?;
+        for (name, mask) in masks {
+            let i = opt.vars.iter().position(|(n, _)| n == name).ok_or_else(|| ModelError::Input(format!("a training mask for `{name}`, which is not trained")))?;
+            if mask.dims() != opt.vars[i].1.as_tensor().dims() {
+                return Err(ModelError::ShapeMismatch { path: "<training mask>".into(), name: name.clone(), expected: opt.vars[i].1.as_tensor().dims().to_vec(), found: mask.dims().to_vec() });
+            }
+            opt.masks[i] = Some(mask.to_dtype(DType::U8)?);
+        }
+        Ok(opt)
+    }
+
+    /// How many elements of the parameters it updates (a masked variable counts where its
+    /// mask is 1).
+    pub fn trained_elements(&self) -> Result<usize> {
+        let mut n = 0;
+        for ((_, var), mask) in self.vars.iter().zip(&self.masks) {
+            n += match mask {
+                Some(m) => m.to_dtype(DType::U32)?.sum_all()?.to_scalar::<u32>()? as usize,
+                None => var.as_tensor().elem_count(),
+            };
+        }
+        Ok(n)
     }
 
     /// One update from the gradients of `loss`; returns the gradient norm before clipping.
     /// Parameters the loss does not reach (the LM head in a driving batch) are left as they
-    /// are, moments included, as PyTorch does for a parameter without a gradient.
+    /// are, moments included, as PyTorch does for a parameter without a gradient. A loss
+    /// that reaches none of them is refused: the step would train nothing.
     pub fn backward_step(&mut self, loss: &Tensor, lr: f64) -> Result<f32> {
         let grads = loss.backward()?;
+        if !self.vars.iter().any(|(_, v)| grads.get(v.as_tensor()).is_some()) {
+            let names: Vec<&str> = self.vars.iter().map(|(n, _)| n.as_str()).collect();
+            return Err(ModelError::Input(format!("the loss reaches none of the trained parameters ({})", names.join(", "))));
+        }
         let mut sq = 0.0f64;
         let mut gs = Vec::with_capacity(self.vars.len());
-        for (_, var) in &self.vars {
-            let g = grads.get(var.as_tensor()).cloned();
+        for ((_, var), mask) in self.vars.iter().zip(&self.masks) {
+            let g = match (grads.get(var.as_tensor()), mask) {
+                (Some(g), Some(mask)) => Some(mask.where_cond(g, &g.zeros_like()?)?),
+                (g, _) => g.cloned(),
+            };
             if let Some(g) = &g {
                 sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
             }
@@ -521,7 +569,11 @@ impl AdamW {
             let update = ((&self.m[i] / bc1)? / ((&self.v[i] / bc2)?.sqrt()? + self.eps)?)?;
             let w = var.as_tensor();
             let decayed = if w.rank() >= 2 && self.weight_decay > 0.0 { (w * (1.0 - lr * self.weight_decay))? } else { w.clone() };
-            var.set(&(decayed - (update * lr)?)?)?;
+            let next = (decayed - (update * lr)?)?;
+            match &self.masks[i] {
+                Some(mask) => var.set(&mask.where_cond(&next, w)?)?,
+                None => var.set(&next)?,
+            }
         }
         Ok(norm as f32)
     }
@@ -548,6 +600,64 @@ impl AdamW {
             }
         }
         Ok(())
+    }
+}
+
+/// Whether the parameter name `only` selects `name`: the name itself or a dotted group above
+/// it (`lm_head` selects `lm_head.weight`, `model.layers.5` every parameter of layer 5).
+pub fn selects(only: &str, name: &str) -> bool {
+    name == only || name.strip_prefix(only).is_some_and(|rest| rest.starts_with('.'))
+}
+
+/// One entry of [`TrainConfig::train_only`]: a parameter name or dotted group, or some rows
+/// or columns of one matrix, `NAME[rows=SPANS]` / `NAME[cols=SPANS]`, where SPANS joins
+/// indices and half-open ranges with `+` (`model.embed_tokens.weight[rows=10+13..583]`,
+/// `vla.obs_proj.fc1.weight[cols=139..145]`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainedPart {
+    pub name: String,
+    /// `None`: every element; `Some((axis, indices))`: rows (axis 0) or columns (axis 1).
+    pub slice: Option<(usize, Vec<usize>)>,
+}
+
+impl TrainedPart {
+    /// Parses one entry; the error names it and what is wrong.
+    pub fn parse(text: &str) -> Result<TrainedPart> {
+        let bad = |why: &str| ModelError::Input(format!("train only `{text}`: {why}"));
+        let Some((name, rest)) = text.split_once('[') else {
+            if text.is_empty() {
+                return Err(bad("empty name"));
+            }
+            return Ok(TrainedPart { name: text.to_string(), slice: None });
+        };
+        let inner = rest.strip_suffix(']').ok_or_else(|| bad("a slice ends with `]`"))?;
+        let (axis, spans) = match inner.split_once('=') {
+            Some(("rows", s)) => (0, s),
+            Some(("cols", s)) => (1, s),
+            _ => return Err(bad("a slice is [rows=SPANS] or [cols=SPANS]")),
+        };
+        let mut indices = Vec::new();
+        for span in spans.split('+') {
+            let num = |t: &str| t.trim().parse::<usize>().map_err(|_| bad(&format!("`{t}` is not an index")));
+            match span.split_once("..") {
+                Some((a, b)) => {
+                    let (a, b) = (num(a)?, num(b)?);
+                    if a >= b {
+                        return Err(bad(&format!("the range {a}..{b} is empty")));
+                    }
+                    indices.extend(a..b);
+                }
+                None => indices.push(num(span)?),
+            }
+        }
+        indices.sort_unstable();
+        indices.dedup();
+        Ok(TrainedPart { name: name.to_string(), slice: Some((axis, indices)) })
+    }
+
+    /// Whether this part touches the parameter `name` (a slice names one parameter exactly).
+    pub fn selects(&self, name: &str) -> bool {
+        if self.slice.is_some() { self.name == name } else { selects(&self.name, name) }
     }
 }
 
@@ -623,6 +733,12 @@ pub struct TrainConfig {
     /// like the collaboration tasks' labels.
     #[serde(default)]
     pub sensor_labels: bool,
+    /// Train only these parts ([`TrainedPart`]: names, dotted groups, rows or columns of a
+    /// matrix); the rest of the model is frozen. Empty: every parameter. `["lm_head"]` with describe-only batches
+    /// teaches descriptions while every driving output stays bit-identical (the LM head is
+    /// read by descriptions alone when the embeddings are not tied).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub train_only: Vec<String>,
 }
 
 /// A driving label whose lateral shift exceeds this (metres) counts as a lane change.
@@ -634,7 +750,7 @@ fn one() -> usize {
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        TrainConfig { steps: 3000, batch: 24, lr: 1e-3, warmup_steps: 100, final_lr_frac: 0.05, weight_decay: 0.01, seed: 0, mix: [0.45, 0.35, 0.2], shift_repeat: 1, collab_mix: [0.0, 0.0], collab_repeat: 1, caution_repeat: 1, sensor_labels: false }
+        TrainConfig { steps: 3000, batch: 24, lr: 1e-3, warmup_steps: 100, final_lr_frac: 0.05, weight_decay: 0.01, seed: 0, mix: [0.45, 0.35, 0.2], shift_repeat: 1, collab_mix: [0.0, 0.0], collab_repeat: 1, caution_repeat: 1, sensor_labels: false, train_only: Vec::new() }
     }
 }
 
@@ -690,8 +806,17 @@ const OPTIMIZER: &str = "optimizer.safetensors";
 const MODEL_DIR: &str = "model";
 
 impl Trainer {
+    /// With [`TrainConfig::train_only`], the other parameters become constants
+    /// ([`Vla::trainable_only`]), so a backward pass stops at them. Refuses a `config` with
+    /// a task (of share above 0) whose loss reaches none of the parameters it trains.
     pub fn new(vla: Vla, varmap: VarMap, config: TrainConfig) -> Result<Trainer> {
-        let opt = AdamW::new(&varmap, config.weight_decay)?;
+        let (vla, varmap, masks) = if config.train_only.is_empty() { (vla, varmap, Vec::new()) } else { vla.trainable_only(&config.train_only)? };
+        let opt = AdamW::masked(&varmap, config.weight_decay, &masks)?;
+        let shares = [config.mix[0], config.mix[1], config.mix[2], config.collab_mix[0], config.collab_mix[1]];
+        let tasks = [Task::Drive, Task::Describe, Task::DriveWithContext, Task::DriveShared, Task::DriveWithPayload];
+        if let Some((task, _)) = tasks.iter().zip(shares).find(|(t, w)| *w > 0.0 && !opt.vars.iter().any(|(n, _)| t.reaches(n))) {
+            return Err(ModelError::Input(format!("{task:?} batches (share above 0) would train none of the parameters trained ({}): give that task a share of 0", config.train_only.join(", "))));
+        }
         let rng = SplitMix64(config.seed ^ 0x7261_696E);
         Ok(Trainer { vla, varmap, opt, config, rng, step: 0, history: Vec::new() })
     }
@@ -735,7 +860,10 @@ impl Trainer {
             return Err(ModelError::Input(format!("loss became {} at step {}", parts.total, self.step)));
         }
         let lr = self.config.lr_at(self.step);
-        let grad_norm = self.opt.backward_step(&loss, lr)?;
+        let grad_norm = self.opt.backward_step(&loss, lr).map_err(|e| match e {
+            ModelError::Input(m) => ModelError::Input(format!("step {} ({task:?} batch): {m}", self.step)),
+            e => e,
+        })?;
         let rec = StepRecord { step: self.step, task, loss: parts, lr, grad_norm };
         self.history.push(rec);
         self.step += 1;
@@ -783,10 +911,16 @@ impl Trainer {
             state.config.steps = s;
         }
         let (vla, varmap) = Vla::load_trainable(dir.join(MODEL_DIR))?;
-        let mut opt = AdamW::new(&varmap, state.config.weight_decay)?;
+        let (vla, varmap, masks) = if state.config.train_only.is_empty() { (vla, varmap, Vec::new()) } else { vla.trainable_only(&state.config.train_only)? };
+        let mut opt = AdamW::masked(&varmap, state.config.weight_decay, &masks)?;
         opt.load_state(&dir.join(OPTIMIZER))?;
         opt.steps = state.step as u64;
         Ok(Trainer { vla, varmap, opt, config: state.config, rng: SplitMix64(state.rng), step: state.step, history: state.history })
+    }
+
+    /// How many parameter elements the optimiser updates ([`TrainConfig::train_only`]).
+    pub fn trained_elements(&self) -> Result<usize> {
+        self.opt.trained_elements()
     }
 
     /// The variables being trained.
