@@ -48,12 +48,16 @@
 //! | `laco-world-v3` only: 138..144 | its rank, one-hot (0 nearest; set on empty tokens too) |
 //! | `laco-world-v5` and `-v6` only: 137 | pedestrians and cyclists: distance from the nearest carriageway / 5 m, at most 1 (0 for vehicles and empty tokens) |
 //! | `laco-world-v5` and `-v6` only: 138 | pedestrians and cyclists: 1 when on a carriageway |
+//! | v7–v11: 137, 138 | the kerb fields of v5 |
+//! | `laco-world-v12`: 137, 138 | 0 |
+//! | `laco-world-v12`: 139..145 | slot 0–5 in a description, one-hot, set only where the model describes; 143 and 144 also hold the kerb fields of v5 (see v12 below) |
 //!
 //! # Layouts
 //! A model records the layout it was trained on (`features` in its config) and is fed that
 //! one ([`Layout::of`]):
 //! * `laco-world-v3`: 6 object tokens, each with its distance from the observer and its
-//!   rank; 144 floats per observation token (the shipped model's).
+//!   rank; 144 floats per observation token (the ego-only model's,
+//!   `crates/laco-model/weights/ego-only/`).
 //! * `laco-world-v4`: 12 object tokens, world frame only (no field measured from the
 //!   observer: a collaborator's object token means exactly what the receiver's own would);
 //!   137 floats. Twelve because after the late-fusion merge the receiver's list holds 9
@@ -127,6 +131,14 @@
 //!   validation describe loss 0.47–0.51 in every run, against 0.19 for the v3 model; the
 //!   v11 candidate names pedestrians at 66 % recall with 60 % of its class words right
 //!   (`laco model describe --suite quick --seed 7`). A v11 model is widened to v12.
+//!   **As built, v12's kerb fields are not where v11 had them:** they are written at the
+//!   token's last two floats, which are also description slots 5 and 6, and v11's two
+//!   kerb floats (137, 138) stay 0. A widened v11 model so lost its kerb input and its
+//!   v12 training relearnt it in the new floats; describing the fifth and sixth objects
+//!   sets their tokens' kerb fields to 1. Every v12 model, the shipped one included, is
+//!   trained on this, so it is v12's definition ([`Layout::obs_field_groups`] tells it;
+//!   [`Layout::describe_only_floats`] are the slots no driving frame writes); a layout
+//!   that keeps them apart would be a new one.
 //!
 //! Floats 0..74 mean the same in both kinds of token (what is at a point: its position,
 //! motion and class), so a patch whose nearest hit is a road user resembles that road
@@ -342,11 +354,34 @@ impl Layout {
             at += KERB_FIELDS;
         }
         if self.describe_slots {
-            v.push(("object: its slot in a description", at..at + DESCRIBE_SLOTS));
+            if self.kerb_fields {
+                // v12 as built (module docs): the kerb fields moved to the last two floats,
+                // which the fifth and sixth description slots share.
+                let kerb = v.iter().position(|g| g.0 == "object: kerb distance").expect("pushed above");
+                v.truncate(kerb);
+                v.push(("object: unused (0; v11's kerb fields)", at - KERB_FIELDS..at));
+                v.push(("object: its slot in a description, 1-4", at..at + DESCRIBE_SLOTS - KERB_FIELDS));
+                v.push(("object: kerb distance; description slot 5", at + DESCRIBE_SLOTS - KERB_FIELDS..at + DESCRIBE_SLOTS - 1));
+                v.push(("object: on the carriageway; description slot 6", at + DESCRIBE_SLOTS - 1..at + DESCRIBE_SLOTS));
+            } else {
+                v.push(("object: its slot in a description", at..at + DESCRIBE_SLOTS));
+            }
             at += DESCRIBE_SLOTS;
         }
         debug_assert_eq!(at, self.obs_dim());
         v
+    }
+
+    /// The floats of an observation token that only a frame the model describes from sets:
+    /// the description slots that no driving field shares (v12: slots 1-4, its kerb fields
+    /// sharing 5 and 6; see the module docs). Empty without description slots.
+    pub fn describe_only_floats(self) -> std::ops::Range<usize> {
+        if !self.describe_slots {
+            return 0..0;
+        }
+        let d = self.obs_dim();
+        let shared = if self.kerb_fields { KERB_FIELDS } else { 0 };
+        d - DESCRIBE_SLOTS..d - shared
     }
 
     /// The lead this layout's state token carries (`None` in a layout without one).
@@ -540,6 +575,8 @@ fn push_object(out: &mut Vec<f32>, layout: Layout, rank: usize, o: Option<&Objec
         out.extend((0..layout.object_tokens).map(|k| if k == rank { 1.0 } else { 0.0 }));
     }
     if layout.kerb_fields {
+        // The token's last two floats, in v12 too, where they share description slots 5
+        // and 6 (module docs).
         out.resize(before + layout.obs_dim() - KERB_FIELDS, 0.0);
         let kerb = o.and_then(|o| o.kerb_m);
         out.push(kerb.map_or(0.0, |d| (d / KERB_SCALE_M).min(1.0) as f32));
@@ -982,7 +1019,7 @@ mod tests {
 
     #[test]
     fn layouts_are_named_sized_and_read_back() {
-        assert_eq!((Layout::V3.obs_dim(), Layout::V4.obs_dim(), Layout::V5.obs_dim(), Layout::V6.obs_dim()), (144, 137, 139, 139), "v3 is the shipped model's width");
+        assert_eq!((Layout::V3.obs_dim(), Layout::V4.obs_dim(), Layout::V5.obs_dim(), Layout::V6.obs_dim()), (144, 137, 139, 139), "v3 is the ego-only model's width");
         assert_eq!((Layout::V5.state_dim(), Layout::V6.state_dim(), Layout::V7.state_dim()), (52, 55, 58));
         assert!(Layout::V7.extends(Layout::V6) && Layout::V7.extends(Layout::V4), "v7 appends the root distances");
         assert!(!Layout::V6.extends(Layout::V7) && !Layout::V7.extends(Layout::V7) && !Layout::V7.extends(Layout::V3));
@@ -1249,17 +1286,30 @@ mod tests {
         let pose = Pose2::new(0.0, 0.0, 0.0);
         let mut o = obs_with(pose, Vec::new());
         o.sensor.detections = (0..8).map(|k| detected(ActorClass::Pedestrian, Vec2::new(5.0 + 3.0 * k as f64, 4.0), Vec2::zeros(), k)).collect();
+        for (k, d) in o.sensor.detections.iter_mut().enumerate() {
+            d.kerb_m = Some(0.5 * k as f64);
+        }
         let mem = EgoMemory::default();
         let (v11, v12) = (frame(Layout::V11, &o, &rig(0), &mem), frame(Layout::V12, &o, &rig(0), &mem));
         assert!(Layout::V12.extends(Layout::V11) && !Layout::V11.extends(Layout::V12));
         let (d11, d12) = (Layout::V11.obs_dim(), Layout::V12.obs_dim());
         assert_eq!(d12, d11 + DESCRIBE_SLOTS);
-        // Driving: v11's frame with the slots at 0 (a widened v11 model reads it as before).
+        // Driving: v11's frame, except that v12 (as built) writes the kerb fields at its
+        // last two floats, description slots 5 and 6, and leaves v11's at 0.
         assert_eq!(v12.n_obs, v11.n_obs);
+        let kerb11 = d11 - KERB_FIELDS..d11;
         for t in 0..v12.n_obs {
-            assert_eq!(&v12.obs[t * d12..t * d12 + d11], &v11.obs[t * d11..(t + 1) * d11]);
-            assert!(v12.obs[t * d12 + d11..(t + 1) * d12].iter().all(|&x| x == 0.0));
+            let (a, b) = (&v12.obs[t * d12..(t + 1) * d12], &v11.obs[t * d11..(t + 1) * d11]);
+            assert_eq!(&a[..kerb11.start], &b[..kerb11.start]);
+            assert_eq!(&a[d12 - KERB_FIELDS..], &b[kerb11.clone()], "token {t}: the kerb fields");
+            assert!(a[kerb11.clone()].iter().chain(&a[d11..d12 - KERB_FIELDS]).all(|&x| x == 0.0));
         }
+        assert!(v11.obs.chunks(d11).any(|t| t[kerb11.start] != 0.0), "the scene has walkers with a kerb field to move");
+        assert_eq!(Layout::V12.describe_only_floats(), d11..d12 - KERB_FIELDS);
+        assert!(Layout::V11.describe_only_floats().is_empty());
+        let groups = Layout::V12.obs_field_groups();
+        assert_eq!(groups.iter().map(|g| g.1.len()).sum::<usize>(), d12);
+        assert!(groups.windows(2).all(|w| w[0].1.end == w[1].1.start), "{groups:?}");
         assert!(describe_marks(Layout::V11, &v11).is_empty());
         // Describing: slot k of the k-th object token, for the six a description mentions.
         let marks = describe_marks(Layout::V12, &v12);
