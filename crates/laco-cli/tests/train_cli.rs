@@ -105,11 +105,11 @@ fn bad_training_arguments_are_named() {
 
 #[test]
 fn fine_tuning_keeps_the_models_feature_layout() {
-    // The shipped model reads the v3 layout (6 object tokens); fine-tuning it collects its
+    // The ego-only model reads the v3 layout (6 object tokens); fine-tuning it collects its
     // samples in that layout, whatever a new model would get.
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("ft");
-    let weights = concat!(env!("CARGO_MANIFEST_DIR"), "/../laco-model/weights");
+    let weights = concat!(env!("CARGO_MANIFEST_DIR"), "/../laco-model/weights/ego-only");
     let args = ["train", "--out", out.to_str().unwrap(), "--init", weights, "--steps", "3", "--no-dagger", "--max-ticks", "40", "--traffic", "5", "--routes", "2", "--overtake-routes", "0", "--suite-routes", "false", "--seeds", "1", "--batch", "4"];
     let r = laco(&args);
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
@@ -142,12 +142,52 @@ fn fine_tuning_widens_a_model_only_to_a_layout_that_extends_its_own() {
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     assert!(String::from_utf8_lossy(&r.stderr).contains("widening its features from laco-world-v4 to laco-world-v6"));
     assert_eq!(features(&v5), (Some("laco-world-v6".into()), Some(139), Some(55)));
-    // The shipped v3 model cannot become v5: v5 is not v3 with fields appended.
-    let weights = concat!(env!("CARGO_MANIFEST_DIR"), "/../laco-model/weights");
+    // The ego-only v3 model cannot become v5: v5 is not v3 with fields appended.
+    let weights = concat!(env!("CARGO_MANIFEST_DIR"), "/../laco-model/weights/ego-only");
     let refused = tmp.path().join("no");
     let mut args = vec!["train", "--out", refused.to_str().unwrap(), "--init", weights, "--features", "laco-world-v5"];
     args.extend(short);
     let r = laco(&args);
     let err = String::from_utf8_lossy(&r.stderr);
     assert!(!r.status.success() && err.contains("laco-world-v3") && err.contains("does not extend"), "{err}");
+}
+
+#[test]
+fn training_only_what_descriptions_read_leaves_the_driving_weights_as_they_were() {
+    let tmp = tempfile::tempdir().unwrap();
+    let short = ["--steps", "3", "--no-dagger", "--max-ticks", "40", "--traffic", "5", "--routes", "2", "--overtake-routes", "0", "--suite-routes", "false", "--seeds", "1", "--batch", "4"];
+    let weights = concat!(env!("CARGO_MANIFEST_DIR"), "/../laco-model/weights/ego-only");
+    let out = tmp.path().join("desc");
+    let mut args = vec!["train", "--out", out.to_str().unwrap(), "--init", weights, "--train-only", "describe", "--mix", "0,1,0"];
+    args.extend(short);
+    let r = laco(&args);
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(r.status.success(), "{err}");
+    // The ego-only model's layout (v3) has no description slots: the LM head and the
+    // embeddings of words no instruction holds.
+    assert!(err.contains("parameters (lm_head, model.embed_tokens.weight[rows="), "{err}");
+    let (before, after) = (laco_model::vla::Vla::load(weights).unwrap(), laco_model::vla::Vla::load(out.join("model")).unwrap());
+    let vocab = before.vocab();
+    let driving: Vec<u32> = "follow the lane turn left at junction go straight right".split(' ').map(|w| vocab.id(w).unwrap()).collect();
+    for ((name, a), (_, b)) in before.named_parameters().iter().zip(after.named_parameters()) {
+        let moved: Vec<u8> = (a - &b).unwrap().abs().unwrap().ne(0f32).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        match name.as_str() {
+            "lm_head.weight" => assert!(moved.contains(&1), "the LM head did not train"),
+            "model.embed_tokens.weight" => {
+                let d = a.dims()[1];
+                for id in driving.iter().chain(&[laco_model::vla::special::BOS, laco_model::vla::special::ACT, laco_model::vla::special::OBS]) {
+                    assert!(moved[*id as usize * d..(*id as usize + 1) * d].iter().all(|m| *m == 0), "the embedding of {id}, which driving reads, moved");
+                }
+                assert!(moved.contains(&1), "no description word's embedding trained");
+            }
+            _ => assert!(!moved.contains(&1), "{name} moved"),
+        }
+    }
+    // Driving batches would train none of it: refused before any rollout.
+    let no = tmp.path().join("no");
+    let mut args = vec!["train", "--out", no.to_str().unwrap(), "--init", weights, "--train-only", "describe"];
+    args.extend(short);
+    let r = laco(&args);
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(!r.status.success() && err.contains("--train-only describe trains what descriptions alone read") && !err.contains("episodes recorded"), "{err}");
 }

@@ -152,6 +152,18 @@ pub struct TrainArgs {
     /// privileged expert (needs --collab-mix, whose rollouts record both).
     #[arg(long)]
     pub sensor_labels: bool,
+    /// Train only these parts and freeze the rest: a comma list of parameter names or dotted
+    /// groups (`lm_head`, `model.layers.5`, `vla.motion_head`), rows or columns of one matrix
+    /// (`NAME[rows=SPANS]`, `NAME[cols=SPANS]`, SPANS as `3+10..20`), or `describe`: what
+    /// descriptions read and no driving frame does (the LM head, the input weights of the
+    /// description slots no driving field shares, the embeddings of words no instruction
+    /// holds). With --init DIR
+    /// --train-only describe --mix 0,1,0 --collab-mix 0,0 a model learns to describe while
+    /// it drives as before: bit-identically in every mode but language, whose receivers
+    /// read description words. A task with a share above 0 that trains none of them is
+    /// refused.
+    #[arg(long, value_delimiter = ',', value_name = "NAMES")]
+    pub train_only: Vec<String>,
 }
 
 #[derive(Serialize)]
@@ -297,6 +309,9 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         bail!("--collab-depths: give one or more layer counts, each at least 1 (got {:?})", args.collab_depths);
     }
     let collab = args.collab_mix.iter().any(|m| *m > 0.0);
+    if args.train_only.iter().any(|p| p == "describe") && (args.mix[0] > 0.0 || args.mix[2] > 0.0 || collab) {
+        bail!("--train-only describe trains what descriptions alone read, so driving batches would train none of it: give --mix 0,SHARE,0 and --collab-mix 0,0 (got --mix {:?} --collab-mix {:?})", args.mix, args.collab_mix);
+    }
     if args.sensor_labels && !collab {
         bail!("--sensor-labels: the sensor expert's labels are recorded by collaboration rollouts; give --collab-mix too");
     }
@@ -356,7 +371,10 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         eprintln!("fine-tuning {} (fingerprint {})", dir.display(), vla.fingerprint()?);
         let own = features::Layout::of(&vla);
         match args.features.filter(|&l| l != own) {
-            None => Trainer::new(vla, varmap, tcfg)?,
+            None => {
+                let train_only = trained_parts(&args.train_only, &vla)?;
+                Trainer::new(vla, varmap, TrainConfig { train_only, ..tcfg }).context("--train-only, --mix, --collab-mix")?
+            }
             Some(wider) if wider.extends(own) => {
                 eprintln!(
                     "widening its features from {} to {} ({} to {} floats per observation token, {} to {} in the state token)",
@@ -368,7 +386,8 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
                     wider.state_dim()
                 );
                 let (vla, varmap) = vla.widen(wider.name, wider.obs_dim(), wider.state_dim()).with_context(|| format!("--init {} --features {}", dir.display(), wider.name))?;
-                Trainer::new(vla, varmap, tcfg)?
+                let train_only = trained_parts(&args.train_only, &vla)?;
+                Trainer::new(vla, varmap, TrainConfig { train_only, ..tcfg }).context("--train-only, --mix, --collab-mix")?
             }
             Some(other) => bail!("--features {}: the model in {} reads {}, and {} does not extend it (only appended fields can be learnt on top of a trained model)", other.name, dir.display(), own.name, other.name),
         }
@@ -385,7 +404,8 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
             vocab: vocab.words().to_vec(),
         };
         let (vla, varmap) = Vla::new_trainable(lm, vc, args.seed).context("model configuration")?;
-        Trainer::new(vla, varmap, tcfg)?
+        let train_only = trained_parts(&args.train_only, &vla)?;
+        Trainer::new(vla, varmap, TrainConfig { train_only, ..tcfg }).context("--train-only, --mix, --collab-mix")?
     };
     // The samples' frames are in the layout of the model they train.
     let layout = features::Layout::of(&trainer.vla);
@@ -436,7 +456,12 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         );
     }
     let parameters = trainer.vla.parameter_count();
-    eprintln!("training {parameters} parameters for {} steps of {} samples", trainer.config.steps, trainer.config.batch);
+    let trained = trainer.trained_elements()?;
+    if trained == parameters {
+        eprintln!("training {parameters} parameters for {} steps of {} samples", trainer.config.steps, trainer.config.batch);
+    } else {
+        eprintln!("training {trained} of {parameters} parameters ({}) for {} steps of {} samples", trainer.config.train_only.join(", "), trainer.config.steps, trainer.config.batch);
+    }
 
     let t1 = Instant::now();
     let mut dagger_done = 0usize;
@@ -535,6 +560,43 @@ fn write_plot(out: &std::path::Path, t: &Trainer, vals: &[Validation]) -> Result
         plot::Series { label: "describe (val)", rgb: (140, 20, 20), points: vals.iter().map(|v| (v.step as f64, v.describe as f64)).collect(), dots: true, spread: Vec::new() },
     ];
     plot::loss_png(&out.join("loss.png"), "laco train: loss", "step", &series).map_err(anyhow::Error::msg)
+}
+
+/// `--train-only` with the preset `describe` expanded for `vla` (see [`TrainArgs::train_only`]).
+fn trained_parts(names: &[String], vla: &Vla) -> Result<Vec<String>> {
+    let mut out = Vec::new();
+    for name in names {
+        if name != "describe" {
+            out.push(name.clone());
+            continue;
+        }
+        out.push("lm_head".into());
+        let layout = features::Layout::of(vla);
+        let slots = layout.describe_only_floats();
+        if !slots.is_empty() {
+            out.push(format!("vla.obs_proj.fc1.weight[cols={}..{}]", slots.start, slots.end));
+        }
+        use laco_sim::observation::Command;
+        let driving: Vec<&str> = [Command::Follow, Command::Left, Command::Straight, Command::Right].into_iter().flat_map(|c| text::instruction(c).split_whitespace()).collect();
+        let mut rows: Vec<u32> = vla.vocab().words().iter().filter(|w| !driving.contains(&w.as_str())).filter_map(|w| vla.vocab().id(w)).collect();
+        rows.push(laco_model::vla::special::DESC);
+        rows.sort_unstable();
+        rows.dedup();
+        if rows.is_empty() {
+            bail!("--train-only describe: every word of {} is read by driving", vla.config().features);
+        }
+        // Consecutive ids as half-open ranges.
+        let mut spans: Vec<String> = Vec::new();
+        let mut start = 0;
+        for i in 1..=rows.len() {
+            if i == rows.len() || rows[i] != rows[i - 1] + 1 {
+                spans.push(if i - start == 1 { rows[start].to_string() } else { format!("{}..{}", rows[start], rows[i - 1] + 1) });
+                start = i;
+            }
+        }
+        out.push(format!("model.embed_tokens.weight[rows={}]", spans.join("+")));
+    }
+    Ok(out)
 }
 
 fn parse_dagger_comm(name: &str) -> Result<laco_bus::payload::CommMode, String> {
