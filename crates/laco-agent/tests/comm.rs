@@ -235,7 +235,7 @@ fn laco_payloads_follow_their_options_and_undercut_the_visual_payload() {
     };
     let d = CommOptions::default();
     let (h, laco, t, n_obs) = size(CommMode::Laco, d.clone());
-    assert_eq!(n_obs, 38, "32 patches, 6 object tokens");
+    assert_eq!(n_obs, 44, "32 patches, 12 object tokens");
     let keep = (0.3 * n_obs as f64).ceil() as u32;
     assert_eq!((h.layers, h.tokens), (1, keep + 10), "1 layer (10 % of 6), ⌈ρ·N_obs⌉ observation tokens + m latent steps");
     let (hv, visual, _, _) = size(CommMode::Visual, d.clone());

@@ -61,8 +61,8 @@ fn language_runs_with_two_and_four_vehicles() {
 
 #[test]
 fn visual_runs_with_two_and_four_vehicles() {
-    // 38 projected tokens (32 patches, 6 object tokens) × 128 floats × 4 bytes.
-    mode_runs("visual", &[], 19_455.0..19_457.0);
+    // 44 projected tokens (32 patches, 12 object tokens) × 128 floats × 4 bytes.
+    mode_runs("visual", &[], 22_527.0..22_529.0);
 }
 
 #[test]
@@ -73,7 +73,7 @@ fn naive_kv_runs_with_two_and_four_vehicles() {
 #[test]
 fn laco_runs_with_two_and_four_vehicles() {
     // Smaller than the visual payload.
-    mode_runs("laco", &[], 10_000.0..19_456.0);
+    mode_runs("laco", &[], 10_000.0..22_528.0);
 }
 
 #[test]
@@ -82,10 +82,10 @@ fn laco_in_f16_with_ablation_switches_runs() {
     let o = &v["comm_options"];
     assert_eq!((o["kv_dtype"].as_str(), o["ild"].as_bool(), o["chsa_ratio"].as_f64()), (Some("f16"), Some(false), Some(0.5)));
     for p in v["per_vehicle"].as_array().unwrap() {
-        // ⌈0.5 · 38⌉ = 19 of the 38 observation tokens, no latent tokens, 2 layers × K and
-        // V × 2 heads × 32 dims × 2 bytes, plus 4 bytes of position per token: 9.8 KB.
+        // ⌈0.5 · 44⌉ = 22 of the 44 observation tokens, no latent tokens, 2 layers × K and
+        // V × 2 heads × 32 dims × 2 bytes, plus 4 bytes of position per token: 11.4 KB.
         let b = p["mean_payload_bytes"].as_f64().unwrap();
-        assert!((9_000.0..11_000.0).contains(&b), "{b}");
+        assert!((10_500.0..12_500.0).contains(&b), "{b}");
     }
 }
 

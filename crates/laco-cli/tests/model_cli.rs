@@ -75,7 +75,7 @@ fn bad_inputs_are_named() {
 
 #[test]
 fn info_names_every_state_field_with_its_input_weight() {
-    // The built-in model reads laco-world-v3: 34 position floats and 18 named ones.
+    // The built-in model reads laco-world-v12: 34 position floats and 26 named ones.
     let out = laco(&["model", "info", "--inputs"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let text = String::from_utf8_lossy(&out.stdout);
@@ -89,12 +89,17 @@ fn info_names_every_state_field_with_its_input_weight() {
             (name.trim(), norm.parse().expect("a norm"))
         })
         .collect();
-    assert_eq!(rows.len(), 19, "{text}");
+    assert_eq!(rows.len(), 27, "{text}");
     assert_eq!(rows[0].0, "position");
     assert!(rows.iter().any(|(n, _)| *n == "stop sign: served"));
+    assert_eq!(rows.last().map(|r| r.0), Some("kerb walker: speed to pass it"));
     // A trained model reads every field of its own layout.
     assert!(rows.iter().all(|(_, w)| *w > 0.1), "{rows:?}");
     let groups: Vec<&str> = text.lines().skip_while(|l| !l.starts_with("observation token:")).skip(1).collect();
-    assert_eq!(groups.len(), 4, "v3: point, rays, object, observer fields: {text}");
-    assert!(groups[3].contains("distance and rank") && groups[3].ends_with("(7 floats)"), "{groups:?}");
+    // v12 as built writes the kerb fields into the last two description slots and leaves
+    // v11's kerb floats at 0 (features.rs, module docs).
+    assert_eq!(groups.len(), 7, "v12: point, rays, object, unused, description slots 1-4, kerb distance / slot 5, carriageway / slot 6: {text}");
+    assert!(groups[3].contains("unused") && groups[3].ends_with("(2 floats)"), "{groups:?}");
+    assert!(groups[4].contains("its slot in a description, 1-4") && groups[4].ends_with("(4 floats)"), "{groups:?}");
+    assert!(groups[6].contains("on the carriageway; description slot 6") && groups[6].ends_with("(1 float)"), "{groups:?}");
 }
