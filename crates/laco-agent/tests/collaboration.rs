@@ -9,12 +9,13 @@
 //! through to the range limit), all from the same observations. Caution is measured by
 //! the controller's throttle − brake for the decided motion, averaged over the moments.
 //!
-//! The first test is the target of issue 23 and is **not met** by the shipped model
-//! (trained ego-only, it never saw a payload): since a payload is fused in its own band of
-//! positions (`laco::fusion`) instead of sharing the receiver's positions, the hazard moves
-//! V0's decision by about 0.06 (4 layers), below the test's 0.1. It is ignored until a
-//! model trained to read payloads ships; `cargo test --release -p laco-agent --test
-//! collaboration -- --ignored --nocapture` prints the numbers. The second test checks
+//! The first test is the target of issue 23 and is **not met**. The ego-only model (now
+//! `weights/ego-only/`), with payloads fused in a band of their own (`laco::fusion`): the
+//! hazard moved V0's decision by about 0.06 (4 layers). The shipped collaboration-aware
+//! model (`f82baad092157f4a`): alone 0.378, LACO at 4 layers 0.239, with the hazard erased
+//! 0.291 (a payload makes it more cautious, the hazard by 0.05 of that); at the default
+//! depth 0.280 against 0.282. It is ignored until it holds; `cargo test --release -p
+//! laco-agent --test collaboration -- --ignored --nocapture` prints the numbers. The second test checks
 //! what late fusion puts into the model's input.
 
 use std::sync::Arc;
@@ -99,7 +100,7 @@ fn decide(vla: &Arc<Vla>, mode: Option<(CommMode, CommOptions)>, ego: &Observati
 }
 
 #[test]
-#[ignore = "issue 23's target, not met by the shipped ego-only model since payloads are fused in a band of their own: alone -0.052, LACO (4 layers) -0.111, hazard erased -0.047"]
+#[ignore = "issue 23's target, not met: the shipped model gives alone 0.378, LACO (4 layers) 0.239, hazard erased 0.291; default depth 0.280 against 0.282 erased"]
 fn a_hazard_seen_only_by_the_collaborator_makes_laco_cautious() {
     let vla = Arc::new(laco_model::vla::builtin().unwrap());
     let rig = RigSpec::front();
