@@ -348,17 +348,17 @@ impl Layout {
             v.push(("object: distance and rank from the observer", at..at + 1 + self.object_tokens));
             at += 1 + self.object_tokens;
         }
-        if self.kerb_fields {
+        if self.kerb_fields && !self.describe_slots {
             v.push(("object: kerb distance", at..at + 1));
             v.push(("object: on the carriageway", at + 1..at + KERB_FIELDS));
+        }
+        if self.kerb_fields {
             at += KERB_FIELDS;
         }
         if self.describe_slots {
             if self.kerb_fields {
                 // v12 as built (module docs): the kerb fields moved to the last two floats,
                 // which the fifth and sixth description slots share.
-                let kerb = v.iter().position(|g| g.0 == "object: kerb distance").expect("pushed above");
-                v.truncate(kerb);
                 v.push(("object: unused (0; v11's kerb fields)", at - KERB_FIELDS..at));
                 v.push(("object: its slot in a description, 1-4", at..at + DESCRIBE_SLOTS - KERB_FIELDS));
                 v.push(("object: kerb distance; description slot 5", at + DESCRIBE_SLOTS - KERB_FIELDS..at + DESCRIBE_SLOTS - 1));

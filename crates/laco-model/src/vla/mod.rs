@@ -415,51 +415,49 @@ impl Vla {
                 }
             }
         }
-        let varmap = VarMap::new();
-        let mut tensors = HashMap::new();
         let mut masks = Vec::new();
-        {
-            let mut data = varmap.data().lock().map_err(|_| ModelError::Input("VarMap lock poisoned".into()))?;
-            for (name, t) in params {
-                let touching: Vec<&TrainedPart> = parts.iter().filter(|p| p.selects(&name)).collect();
-                if touching.is_empty() {
-                    tensors.insert(name, t.detach());
-                    continue;
-                }
-                if touching.iter().all(|p| p.slice.is_some()) {
-                    let dims = t.dims().to_vec();
-                    let mut mask = vec![0u8; dims.iter().product()];
-                    for (axis, idx) in touching.iter().filter_map(|p| p.slice.as_ref()) {
-                        for &i in idx {
-                            if *axis == 0 {
-                                mask[i * dims[1]..(i + 1) * dims[1]].fill(1);
-                            } else {
-                                (0..dims[0]).for_each(|r| mask[r * dims[1] + i] = 1);
-                            }
+        for (name, t) in &params {
+            let touching: Vec<&TrainedPart> = parts.iter().filter(|p| p.selects(name)).collect();
+            if !touching.is_empty() && touching.iter().all(|p| p.slice.is_some()) {
+                let dims = t.dims().to_vec();
+                let mut mask = vec![0u8; dims.iter().product()];
+                for (axis, idx) in touching.iter().filter_map(|p| p.slice.as_ref()) {
+                    for &i in idx {
+                        if *axis == 0 {
+                            mask[i * dims[1]..(i + 1) * dims[1]].fill(1);
+                        } else {
+                            (0..dims[0]).for_each(|r| mask[r * dims[1] + i] = 1);
                         }
                     }
-                    masks.push((name.clone(), Tensor::from_vec(mask, dims.as_slice(), &Device::Cpu)?));
                 }
-                // (A variable given to `Var::from_tensor` would be shared, not copied.)
-                let var = candle_core::Var::from_tensor(&t.detach())?;
-                tensors.insert(name.clone(), var.as_tensor().clone());
-                data.insert(name, var);
+                masks.push((name.clone(), Tensor::from_vec(mask, dims.as_slice(), &Device::Cpu)?));
             }
         }
-        let vla = Self::from_parts(self.lm.config().clone(), self.cfg.clone(), tensors)?;
+        let (vla, varmap) = Self::with_variables(self.lm.config().clone(), self.cfg.clone(), params, |name| parts.iter().any(|p| p.selects(name)))?;
         Ok((vla, varmap, masks))
     }
 
     /// A VLA whose parameters are fresh variables holding `params`' values.
     fn trainable(lm_cfg: ModelConfig, cfg: VlaConfig, params: Vec<(String, Tensor)>) -> Result<(Vla, VarMap)> {
+        Self::with_variables(lm_cfg, cfg, params, |_| true)
+    }
+
+    /// A VLA holding `params`' values: those `trains` names as fresh variables (copies; the
+    /// returned map holds them), the others as constants.
+    fn with_variables(lm_cfg: ModelConfig, cfg: VlaConfig, params: Vec<(String, Tensor)>, trains: impl Fn(&str) -> bool) -> Result<(Vla, VarMap)> {
         let varmap = VarMap::new();
         let mut tensors = HashMap::new();
         {
             let mut data = varmap.data().lock().map_err(|_| ModelError::Input("VarMap lock poisoned".into()))?;
             for (name, t) in params {
-                let var = candle_core::Var::from_tensor(&t)?;
-                tensors.insert(name.clone(), var.as_tensor().clone());
-                data.insert(name, var);
+                if trains(&name) {
+                    // (A variable given to `Var::from_tensor` would be shared, not copied.)
+                    let var = candle_core::Var::from_tensor(&t.detach())?;
+                    tensors.insert(name.clone(), var.as_tensor().clone());
+                    data.insert(name, var);
+                } else {
+                    tensors.insert(name, t.detach());
+                }
             }
         }
         let vla = Self::from_parts(lm_cfg, cfg, tensors)?;
