@@ -11,7 +11,7 @@
 
 use std::sync::Arc;
 
-use laco_bus::payload::CommMode;
+use laco_proto::CommMode;
 use laco_model::candle_core::{DType, Tensor};
 use laco_model::vla::{Prompt, Vla, special};
 use laco_model::{Exec, ForwardOptions, ModelError};
@@ -19,7 +19,8 @@ use laco_sim::observation::Observation;
 use laco_sim::sensors::RigSpec;
 use serde::Serialize;
 
-use crate::comm::{CommAgent, CommOptions, Outgoing};
+use crate::comm::{CommAgent, Outgoing};
+use laco_proto::CommOptions;
 use crate::features::{self, EgoMemory};
 use crate::laco::fusion;
 use crate::text;

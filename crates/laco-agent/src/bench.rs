@@ -5,14 +5,15 @@ use std::time::Instant;
 
 use std::sync::Arc;
 
-use laco_bus::payload::CommMode;
+use laco_proto::CommMode;
 use laco_model::vla::{Prompt, Vla, special};
 use laco_model::{Exec, ForwardOptions};
 use laco_sim::observation::Observation;
 use laco_sim::sensors::RigSpec;
 use serde::Serialize;
 
-use crate::comm::{CommAgent, CommOptions, Outgoing, codec};
+use crate::comm::{CommAgent, Outgoing, codec};
+use laco_proto::CommOptions;
 use crate::drive::control_for;
 use crate::eval::Scene;
 use crate::features;

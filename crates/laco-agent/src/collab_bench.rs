@@ -33,7 +33,7 @@
 
 use std::sync::Arc;
 
-use laco_bus::payload::CommMode;
+use laco_proto::CommMode;
 use laco_model::ModelError;
 use laco_model::vla::{Motion, Vla};
 use laco_sim::actors::{ActorRef, ObjectState};
@@ -44,7 +44,8 @@ use laco_sim::sensors::RigSpec;
 use laco_sim::suite::RouteEntry;
 use serde::Serialize;
 
-use crate::comm::{CommAgent, CommOptions, Outgoing, Received};
+use crate::comm::{CommAgent, Outgoing, Received};
+use laco_proto::CommOptions;
 use crate::dataset::{self, CollectConfig, motion_label};
 use crate::drive::control_for;
 use crate::features::{self, EgoMemory};

@@ -15,7 +15,7 @@
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use laco_bus::payload::CommMode;
+use laco_proto::CommMode;
 use laco_model::vla::{CollabView, Motion, Sample, Vla, Vocab, special};
 use laco_sim::actors::Control;
 use laco_sim::driver::DriverInput;
@@ -29,7 +29,8 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::comm::{CommAgent, CommOptions, Outgoing, Received};
+use crate::comm::{CommAgent, Outgoing, Received};
+use laco_proto::CommOptions;
 use crate::drive::{ModelDriver, control_for};
 use crate::features::{self, EgoMemory, Layout};
 use crate::text;

@@ -78,7 +78,7 @@ pub fn generate(vla: &Vla, scene: &Scene, rig: &laco_sim::sensors::RigSpec) -> R
     let frame = features::frame(layout, &scene.obs, rig, &scene.memory);
     let frame = features::describing(&frame, &features::describe_marks(layout, &frame));
     let inst = vla.vocab().encode(text::instruction(scene.obs.command));
-    vla.describe(&Prompt { frame: &frame, instruction: &inst, context: &[], visual: &[] }, crate::comm::options::CommOptions::default().max_words)
+    vla.describe(&Prompt { frame: &frame, instruction: &inst, context: &[], visual: &[] }, laco_proto::CommOptions::default().max_words)
 }
 
 /// Counts one scene into `acc` (one entry per class of [`text::CLASS_WORDS`]), with the

@@ -28,7 +28,8 @@
 //! (`laco run --comm perception --driver model`) reads it as its own object tokens, so
 //! every field a token measures from the ego (distance, rank) is computed by the receiver.
 
-use laco_bus::payload::{CommMode, DType, PayloadHeader};
+use laco_proto::CommMode;
+use laco_proto::payload::{DType, PayloadHeader};
 use laco_sim::actors::{ActorClass, ActorRef, ObjectState};
 use laco_sim::geom::Pose2;
 

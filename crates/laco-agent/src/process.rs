@@ -10,17 +10,18 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use laco_bus::payload::{CommMode, PayloadHeader};
-use laco_bus::wire::{ControlMsg, MAX_FLIPS, MAX_PERMITS, ObsHeader, PermitHeader, PermitKind, READY_TICK, service};
+use laco_proto::CommMode;
+use laco_proto::payload::PayloadHeader;
+use laco_proto::wire::{ControlMsg, MAX_FLIPS, MAX_PERMITS, ObsHeader, PermitHeader, PermitKind, READY_TICK, service};
 use laco_bus::{Run, RunId, SliceChannel, SliceSample, WaitOutcome, Waiter, monotonic_ns};
 use laco_sim::actors::ObjectState;
 use laco_sim::actors::Control;
 use laco_sim::driver::{Driver, DriverInput};
 use laco_sim::expert::{DriverKind, Expert};
 use laco_sim::observation::Observation;
-use laco_sim::session::Session;
+use laco_proto::Session;
 
-use crate::comm::{CommAgent, CommOptions, Received, codec};
+use crate::comm::{CommAgent, Received, codec};
 use crate::late_fusion;
 
 /// A checked payload, ready to fuse.
@@ -36,6 +37,9 @@ pub enum AgentError {
     Setup(String),
     #[error(transparent)]
     Bus(#[from] laco_bus::BusError),
+    /// The session, or a value of the protocol, cannot be used.
+    #[error(transparent)]
+    Protocol(#[from] laco_proto::ProtoError),
     #[error("interrupted")]
     Interrupted,
 }
@@ -71,12 +75,12 @@ fn load_vla(session: &Session) -> Result<std::sync::Arc<laco_model::vla::Vla>, A
 
 /// The brain the session asks for.
 fn make_brain(session: &Session, mode: CommMode) -> Result<Brain, AgentError> {
-    let model_mode = matches!(mode, CommMode::Language | CommMode::Visual | CommMode::NaiveKv | CommMode::Laco);
+    let model_mode = mode.uses_model();
     match session.episode.driver {
         DriverKind::Sensor if model_mode => Err(AgentError::Setup(format!("--comm {mode} exchanges the driving model's payloads; the sensor expert cannot use them"))),
         DriverKind::Sensor => Ok(Brain::Driver(Box::new(Expert::new(DriverKind::Sensor)))),
         DriverKind::Model if model_mode => {
-            let opts = CommOptions::from_json(&session.comm_options).map_err(AgentError::Setup)?;
+            let opts = session.options()?;
             let agent = CommAgent::new(load_vla(session)?, session.episode.rig.clone(), mode, opts).map_err(|e| AgentError::Setup(e.to_string()))?;
             Ok(Brain::Model(Box::new(agent)))
         }
@@ -87,10 +91,10 @@ fn make_brain(session: &Session, mode: CommMode) -> Result<Brain, AgentError> {
 
 /// Runs vehicle `vehicle` of session `session_path` in run `run_id` until its route ends.
 pub fn run_agent(session_path: &Path, run_id: &str, vehicle: u32) -> Result<ReceiveCounts, AgentError> {
-    let session = Session::load(session_path).map_err(AgentError::Setup)?;
-    let mode: CommMode = session.comm.parse().map_err(AgentError::Setup)?;
-    let map = session.driving_map().map_err(AgentError::Setup)?;
-    let routes = session.routes(&map).map_err(AgentError::Setup)?;
+    let session = Session::load(session_path)?;
+    let mode = session.comm;
+    let map = session.driving_map()?;
+    let routes = session.routes(&map)?;
     let n = routes.len() as u32;
     let route = routes.get(vehicle as usize).cloned().ok_or_else(|| AgentError::Setup(format!("vehicle {vehicle}: the session has {n} vehicles")))?;
     let run = Run::new(RunId::parse(run_id)?)?;

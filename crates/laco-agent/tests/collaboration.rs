@@ -20,12 +20,13 @@
 
 use std::sync::Arc;
 
-use laco_agent::comm::{CommAgent, CommOptions, Outgoing, Received};
+use laco_agent::comm::{CommAgent, Outgoing, Received};
+use laco_proto::CommOptions;
 use laco_agent::dataset::{CollectConfig, rollout};
 use laco_agent::drive::control_for;
 use laco_agent::features;
-use laco_agent::laco::sskd::Depth;
-use laco_bus::payload::CommMode;
+use laco_proto::Depth;
+use laco_proto::CommMode;
 use laco_model::vla::{Motion, Vla};
 use laco_sim::actors::ActorRef;
 use laco_sim::geom::Vec2;

@@ -5,11 +5,13 @@
 use std::sync::Arc;
 
 use laco_agent::comm::codec::{self, ModelShape, Outgoing, Received};
-use laco_agent::comm::{CommAgent, CommOptions, WireDType};
+use laco_agent::comm::CommAgent;
+use laco_proto::{CommOptions, WireDType};
 use laco_agent::dataset::{CollectConfig, rollout};
 use laco_agent::laco::ild::ridge_map;
 use laco_agent::laco::{fusion, sskd};
-use laco_bus::payload::{CommMode, PayloadHeader};
+use laco_proto::CommMode;
+use laco_proto::payload::PayloadHeader;
 use laco_model::candle_core::{DType, Device, Tensor};
 use laco_model::vla::Vla;
 use laco_model::{Exec, ForwardOptions, KvCache, LayerKv};
@@ -71,7 +73,7 @@ fn sskd_keeps_exactly_the_first_l_comm_layers() {
     }
     assert!(sskd::distill(&c, 0).is_err() && sskd::distill(&c, 6).is_err());
     // The depth option: 10 % of 6 layers is one layer; of 32, four.
-    assert_eq!((sskd::Depth::DEFAULT.layers_of(6), sskd::Depth::DEFAULT.layers_of(32)), (1, 4));
+    assert_eq!((laco_proto::Depth::DEFAULT.layers_of(6), laco_proto::Depth::DEFAULT.layers_of(32)), (1, 4));
 }
 
 #[test]
@@ -92,7 +94,7 @@ fn w_a_equals_a_direct_solve_of_the_ridge_problem() {
 #[test]
 fn fusion_reaches_only_the_layers_below_l_comm_and_leaves_the_ego_cache_alone() {
     let (a, b) = two_views();
-    let mut ego = agent(CommMode::Laco, CommOptions { sskd_depth: sskd::Depth::Layers(2), ..CommOptions::default() });
+    let mut ego = agent(CommMode::Laco, CommOptions { sskd_depth: laco_proto::Depth::Layers(2), ..CommOptions::default() });
     let mut other = agent(CommMode::Laco, CommOptions { sskd: false, ..CommOptions::default() });
     let mut tb = other.prefill(&b).unwrap();
     let Some(Outgoing::Kv(p)) = other.outgoing(&mut tb).unwrap() else { panic!("laco sends KV") };
@@ -249,7 +251,7 @@ fn laco_payloads_follow_their_options_and_undercut_the_visual_payload() {
     assert_eq!(h.layers, 6, "--no-sskd: every layer");
     let (h, _, _, _) = size(CommMode::Laco, CommOptions { ild: false, ..d.clone() });
     assert_eq!(h.tokens, keep, "--no-ild: no latent tokens");
-    let (h, _, _, _) = size(CommMode::Laco, CommOptions { chsa_ratio: 1.0, latent_steps: 3, sskd_depth: sskd::Depth::Fraction(0.5), ..d.clone() });
+    let (h, _, _, _) = size(CommMode::Laco, CommOptions { chsa_ratio: 1.0, latent_steps: 3, sskd_depth: laco_proto::Depth::Fraction(0.5), ..d.clone() });
     assert_eq!((h.layers, h.tokens as usize), (3, n_obs + 3), "ρ = 1: every observation token");
     let (h, naive, _, _) = size(CommMode::NaiveKv, d);
     assert_eq!((h.layers, h.tokens as usize), (6, t + 1 + 10), "naive: the whole cache (prefix, <act>, latent steps)");
@@ -429,7 +431,7 @@ fn training_fuses_a_payload_as_run_time_does() {
         Sample { frame: fb, instruction: ib, shared_motion: Some(Motion::default()), collab: Some(CollabView { sender: 0, frame: fa, instruction: ia }), ..Sample::default() },
     ];
     for depth in [1, 2, 6] {
-        let opts = CommOptions { sskd_depth: sskd::Depth::Layers(depth), ..CommOptions::default() };
+        let opts = CommOptions { sskd_depth: laco_proto::Depth::Layers(depth), ..CommOptions::default() };
         let run_time = |rx_obs: &Observation, tx_obs: &Observation| {
             let mut tx = agent(CommMode::Laco, opts.clone());
             let mut tt = tx.prefill(tx_obs).unwrap();

@@ -26,9 +26,7 @@
 pub mod bench;
 pub mod channel;
 pub mod error;
-pub mod payload;
 pub mod run;
-pub mod wire;
 
 pub use channel::{
     Attachment, SliceChannel, SliceChannelConfig, SliceHeader, SliceLoan, SlicePublisher, SliceSample, SliceSubscriber, WaitOutcome,

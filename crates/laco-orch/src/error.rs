@@ -7,6 +7,9 @@ pub enum RunError {
     Setup(String),
     #[error(transparent)]
     Bus(#[from] laco_bus::BusError),
+    /// A session, or a value of the protocol, that cannot be used.
+    #[error(transparent)]
+    Protocol(#[from] laco_proto::ProtoError),
     #[error("{what}: {source}")]
     Io { what: String, source: std::io::Error },
     #[error("interrupted")]

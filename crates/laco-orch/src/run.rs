@@ -11,15 +11,16 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use laco_bus::payload::{CommMode, PayloadHeader};
-use laco_bus::wire::{
+use laco_proto::CommMode;
+use laco_proto::payload::PayloadHeader;
+use laco_proto::wire::{
     ControlMsg, MAX_FLIPS, MAX_PERMITS, MAX_VEHICLES, ObsHeader, PermitEntry, PermitHeader, PermitKind, READY_TICK, TruthEntry, TruthHeader,
     VehicleEnd, VehicleEndHeader, service,
 };
 use laco_bus::{Run, RunGuard, RunNode, SliceChannel, SliceChannelConfig, WaitOutcome, Waiter};
 use laco_sim::episode::{EpisodeConfig, RouteResult, VehicleMean};
 use laco_sim::scoring::{MeanScore, RouteScore, Termination, mean_scores};
-use laco_sim::session::Session;
+use laco_proto::Session;
 use laco_sim::suite::RouteEntry;
 
 use crate::channel::{Channel, ChannelConfig, ChannelStats, Damage, Fate, MessageInfo, StatsBuilder};
@@ -31,8 +32,8 @@ use crate::profile::{Faults, ProcessFaultKind};
 pub struct RunOptions {
     pub episode: EpisodeConfig,
     pub comm: CommMode,
-    /// The mode's options as the agents read them (null: their defaults).
-    pub comm_options: serde_json::Value,
+    /// The mode's options (`None`, written as null: not a model mode).
+    pub comm_options: Option<laco_proto::CommOptions>,
     pub channel: ChannelConfig,
     pub faults: Faults,
     pub map: Option<PathBuf>,
@@ -85,7 +86,7 @@ pub struct RunReport {
     pub seed: u64,
     pub comm: CommMode,
     /// The mode's options (null: not a model mode).
-    pub comm_options: serde_json::Value,
+    pub comm_options: Option<laco_proto::CommOptions>,
     /// The driving model's fingerprint (null when the rule-based expert drives).
     pub model: Option<String>,
     /// Same seed and configuration give byte-identical results (false with a measured latency).
@@ -295,7 +296,7 @@ fn drive_route(opts: &RunOptions, entry: &RouteEntry, started: Instant, guard: R
         map: opts.map.clone(),
         route: entry.clone(),
         episode: opts.episode.clone(),
-        comm: opts.comm.name().to_string(),
+        comm: opts.comm,
         comm_options: opts.comm_options.clone(),
         comm_timeout_s: opts.comm_timeout_s,
         max_payload_bytes: opts.max_payload_bytes,
@@ -305,11 +306,11 @@ fn drive_route(opts: &RunOptions, entry: &RouteEntry, started: Instant, guard: R
         record: opts.record.as_ref().map(|d| d.join(&entry.name)),
     };
     let session_path = dir.join("session.json");
-    session.save(&session_path).map_err(RunError::Setup)?;
+    session.save(&session_path)?;
     let mut v2v_log = match &session.record {
         Some(rd) => {
             std::fs::create_dir_all(rd).map_err(|e| RunError::Setup(format!("--record: cannot create {}: {e}", rd.display())))?;
-            session.save(&rd.join(laco_sim::record::SESSION)).map_err(RunError::Setup)?;
+            session.save(&rd.join(laco_sim::record::SESSION))?;
             Some(laco_sim::record::LineWriter::create(&rd.join(laco_sim::record::V2V)).map_err(RunError::Setup)?)
         }
         None => None,

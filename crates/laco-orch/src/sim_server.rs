@@ -10,19 +10,19 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use laco_bus::wire::{ControlMsg, MAX_VEHICLES, ObsHeader, READY_TICK, TruthEntry, TruthHeader, VehicleEnd, VehicleEndHeader, service};
+use laco_proto::wire::{ControlMsg, MAX_VEHICLES, ObsHeader, READY_TICK, TruthEntry, TruthHeader, VehicleEnd, VehicleEndHeader, service};
 use laco_bus::{Run, RunId, SliceChannel, Waiter, WaitOutcome};
 use laco_sim::actors::Control;
 use laco_sim::episode::{build_world, result_of};
 use laco_sim::scoring::Termination;
-use laco_sim::session::Session;
+use laco_proto::Session;
 
 use crate::error::RunError;
 
 /// Runs the simulator side of session `session_path` in run `run_id`.
 pub fn serve(session_path: &Path, run_id: &str) -> Result<(), RunError> {
-    let session = Session::load(session_path).map_err(RunError::Setup)?;
-    let map = session.load_map().map_err(RunError::Setup)?;
+    let session = Session::load(session_path)?;
+    let map = session.load_map()?;
     let mut world = build_world(map, &session.route, &session.episode).map_err(|e| RunError::Setup(e.to_string()))?;
     let n = world.cavs.len();
     if n > MAX_VEHICLES {

@@ -23,6 +23,5 @@ pub mod rules;
 pub mod scenario;
 pub mod scoring;
 pub mod sensors;
-pub mod session;
 pub mod suite;
 pub mod world;

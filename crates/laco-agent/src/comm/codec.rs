@@ -16,12 +16,13 @@
 //! finite. Anything else is a [`PayloadError`]: counted by the agent, never a panic, never
 //! a tensor.
 
-use laco_bus::payload::{CommMode, DType as WireType, PayloadError, PayloadHeader};
+use laco_proto::CommMode;
+use laco_proto::payload::{DType as WireType, PayloadError, PayloadHeader};
 use laco_model::candle_core::{DType, Device, Tensor};
 use laco_model::vla::{SPECIALS, Vla};
 use laco_model::{KvCache, LayerKv};
 
-use super::options::WireDType;
+use laco_proto::WireDType;
 
 /// Most tokens a KV or visual payload may carry.
 pub const MAX_TOKENS: usize = 8192;

@@ -29,11 +29,10 @@
 //! [`codec`] puts these on the wire and checks what comes off it.
 
 pub mod codec;
-pub mod options;
 
 use std::sync::Arc;
 
-use laco_bus::payload::CommMode;
+use laco_proto::{CommMode, CommOptions};
 use laco_model::candle_core::Tensor;
 use laco_model::vla::{Frame, Motion, Prompt, PromptLayout, VisualTokens, Vla, special};
 use laco_model::{Exec, ForwardOptions, KvCache, ModelError};
@@ -44,7 +43,6 @@ use crate::features::{self, EgoMemory};
 use crate::laco::{chsa, fusion, ild, sskd};
 use crate::text;
 pub use codec::{ModelShape, Outgoing, Received};
-pub use options::{CommOptions, WireDType};
 
 type Result<T> = std::result::Result<T, ModelError>;
 
@@ -103,7 +101,7 @@ pub struct CommAgent {
 impl CommAgent {
     /// An agent of `mode` (noncollab or a model mode). W_a is solved here, once.
     pub fn new(vla: Arc<Vla>, rig: RigSpec, mode: CommMode, opts: CommOptions) -> Result<CommAgent> {
-        opts.check().map_err(ModelError::Input)?;
+        opts.check().map_err(|e| ModelError::Input(e.to_string()))?;
         if mode == CommMode::Perception {
             return Err(ModelError::Input("perception sharing feeds the rule-based expert, not the model".into()));
         }
@@ -286,7 +284,7 @@ impl CommAgent {
     }
 
     /// Checks and decodes a received body against this agent's model (see [`codec`]).
-    pub fn decode(&self, header: &laco_bus::payload::PayloadHeader, body: &[u8]) -> std::result::Result<Received, laco_bus::payload::PayloadError> {
+    pub fn decode(&self, header: &laco_proto::payload::PayloadHeader, body: &[u8]) -> std::result::Result<Received, laco_proto::payload::PayloadError> {
         codec::decode(header, body, self.mode, &self.shape, self.vla.lm.device())
     }
 }

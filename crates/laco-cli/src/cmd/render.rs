@@ -12,7 +12,7 @@ use laco_sim::actors::Control;
 use laco_sim::geom::Vec2;
 use laco_sim::record::{self, TickRecord, V2vRecord};
 use laco_sim::render::{self, View};
-use laco_sim::session::Session;
+use laco_proto::Session;
 
 #[derive(clap::Args, Debug)]
 pub struct RenderArgs {

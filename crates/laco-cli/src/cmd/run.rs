@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::{Context, Result, bail};
-use laco_bus::payload::CommMode;
+use laco_proto::CommMode;
 use laco_orch::channel::Latency;
 use laco_orch::profile::{ChannelOverrides, Faults, assemble, load_channel, load_faults};
 use laco_orch::run::{RunOptions, RunReport, run_route};
@@ -106,7 +106,7 @@ pub struct LacoArgs {
     pub chsa_ratio: f64,
     /// SSKD depth L_comm: a share of the layers (0.1 or 10%) or a layer count (2).
     #[arg(long, value_name = "FRACTION|LAYERS", default_value = "10%")]
-    pub sskd_depth: laco_agent::laco::sskd::Depth,
+    pub sskd_depth: laco_proto::Depth,
     /// No latent steps (CHSA then scores the decision query's attention).
     #[arg(long)]
     pub no_ild: bool,
@@ -118,12 +118,12 @@ pub struct LacoArgs {
     pub no_sskd: bool,
     /// Element type of KV and visual payloads: f32 or f16.
     #[arg(long, value_name = "DTYPE", default_value = "f32")]
-    pub kv_dtype: laco_agent::comm::WireDType,
+    pub kv_dtype: laco_proto::WireDType,
 }
 
 impl LacoArgs {
-    pub fn options(&self) -> Result<laco_agent::comm::CommOptions> {
-        let o = laco_agent::comm::CommOptions {
+    pub fn options(&self) -> Result<laco_proto::CommOptions> {
+        let o = laco_proto::CommOptions {
             latent_steps: self.latent_steps,
             chsa_ratio: self.chsa_ratio,
             sskd_depth: self.sskd_depth,
@@ -131,28 +131,23 @@ impl LacoArgs {
             chsa: !self.no_chsa,
             sskd: !self.no_sskd,
             kv_dtype: self.kv_dtype,
-            ..laco_agent::comm::CommOptions::default()
+            ..laco_proto::CommOptions::default()
         };
-        o.check().map_err(anyhow::Error::msg)?;
+        o.check()?;
         Ok(o)
     }
 }
 
-/// Whether `mode` is one of the driving model's communication modes.
-pub fn is_model_mode(mode: CommMode) -> bool {
-    matches!(mode, CommMode::Language | CommMode::Visual | CommMode::NaiveKv | CommMode::Laco)
-}
-
 pub(crate) fn options(args: &RunArgs) -> Result<(RunOptions, Suite)> {
-    if args.vehicles == 0 || args.vehicles > laco_bus::wire::MAX_VEHICLES {
-        bail!("--vehicles must be 1 to {}, got {}", laco_bus::wire::MAX_VEHICLES, args.vehicles);
+    if args.vehicles == 0 || args.vehicles > laco_proto::wire::MAX_VEHICLES {
+        bail!("--vehicles must be 1 to {}, got {}", laco_proto::wire::MAX_VEHICLES, args.vehicles);
     }
     let comm_options = args.laco.options()?;
     let driver = match (args.driver, args.comm) {
         (None, CommMode::Perception) => DriverKind::Sensor,
         (None, _) => DriverKind::Model,
         (Some(DriverKind::Privileged), _) => bail!("--driver privileged: agents see only their own sensor (use sensor or model)"),
-        (Some(DriverKind::Sensor), m) if is_model_mode(m) => {
+        (Some(DriverKind::Sensor), m) if m.uses_model() => {
             bail!("--driver sensor with --comm {m}: this mode exchanges the driving model's payloads; use --driver model")
         }
         (Some(d), _) => d,
@@ -211,7 +206,7 @@ pub(crate) fn options(args: &RunArgs) -> Result<(RunOptions, Suite)> {
             ..EpisodeConfig::default()
         },
         comm: args.comm,
-        comm_options: if is_model_mode(args.comm) { serde_json::to_value(&comm_options)? } else { serde_json::Value::Null },
+        comm_options: args.comm.uses_model().then_some(comm_options),
         channel,
         faults,
         map: args.map.clone(),

@@ -501,14 +501,14 @@ fn scene_pairs(suite: &str, seed: u64, per_route: usize) -> Result<Vec<(laco_sim
 fn speed(a: &SuiteArgs) -> Result<(serde_json::Value, String)> {
     use std::fmt::Write;
     let vla = std::sync::Arc::new(super::sim::load_vla(a.model.as_deref())?);
-    let opts = laco_agent::comm::CommOptions::default();
+    let opts = laco_proto::CommOptions::default();
     let mut per_seed = Vec::new();
     for seed in 0..a.seeds {
         let pairs = scene_pairs(&a.suite, seed, 4)?;
         per_seed.push(laco_agent::bench::bench_comm(&vla, &pairs, &laco_sim::sensors::RigSpec::front(), 40, &opts)?);
     }
-    let modes: Vec<laco_bus::payload::CommMode> = per_seed[0].modes.iter().map(|m| m.mode).collect();
-    let tick = |seed: usize, m: laco_bus::payload::CommMode| per_seed[seed].modes.iter().find(|x| x.mode == m).map_or(0.0, |x| x.tick_ms.p50);
+    let modes: Vec<laco_proto::CommMode> = per_seed[0].modes.iter().map(|m| m.mode).collect();
+    let tick = |seed: usize, m: laco_proto::CommMode| per_seed[seed].modes.iter().find(|x| x.mode == m).map_or(0.0, |x| x.tick_ms.p50);
     let mut rows = Vec::new();
     let mut md = format!("### `speed` on the {} suite, {} seed(s): per-tick cost of one vehicle (its decision with the payload fused plus generating its own), p50 ms; speed-up = language (or visual) / mode\n\n| mode | tick ms | comm latency ms | payload KB | speed-up vs language | speed-up vs visual |\n|---|---|---|---|---|---|\n", a.suite, a.seeds);
     for &m in &modes {
@@ -516,8 +516,8 @@ fn speed(a: &SuiteArgs) -> Result<(serde_json::Value, String)> {
         let t: Vec<f64> = (0..ns).map(|s| tick(s, m)).collect();
         let c: Vec<f64> = (0..ns).map(|s| per_seed[s].modes.iter().find(|x| x.mode == m).map_or(0.0, |x| x.comm_ms.p50)).collect();
         let kb: Vec<f64> = (0..ns).map(|s| per_seed[s].modes.iter().find(|x| x.mode == m).map_or(0.0, |x| x.payload_bytes.p50 / 1e3)).collect();
-        let vs_l: Vec<f64> = (0..ns).map(|s| tick(s, laco_bus::payload::CommMode::Language) / tick(s, m).max(1e-9)).collect();
-        let vs_v: Vec<f64> = (0..ns).map(|s| tick(s, laco_bus::payload::CommMode::Visual) / tick(s, m).max(1e-9)).collect();
+        let vs_l: Vec<f64> = (0..ns).map(|s| tick(s, laco_proto::CommMode::Language) / tick(s, m).max(1e-9)).collect();
+        let vs_v: Vec<f64> = (0..ns).map(|s| tick(s, laco_proto::CommMode::Visual) / tick(s, m).max(1e-9)).collect();
         let (t, c, kb, vs_l, vs_v) = (stat(&t), stat(&c), stat(&kb), stat(&vs_l), stat(&vs_v));
         let _ = writeln!(md, "| {} | {} | {} | {} | {} | {} |", m.name(), pm(&t, 2), pm(&c, 2), pm(&kb, 2), pm(&vs_l, 2), pm(&vs_v, 2));
         rows.push(serde_json::json!({"mode": m, "tick_ms": t, "comm_ms": c, "payload_kb": kb, "speedup_vs_language": vs_l, "speedup_vs_visual": vs_v}));
@@ -536,7 +536,7 @@ fn speed(a: &SuiteArgs) -> Result<(serde_json::Value, String)> {
 fn attention(a: &SuiteArgs) -> Result<(serde_json::Value, String)> {
     use std::fmt::Write;
     let vla = std::sync::Arc::new(super::sim::load_vla(a.model.as_deref())?);
-    let opts = laco_agent::comm::CommOptions::default();
+    let opts = laco_proto::CommOptions::default();
     let mut studies = Vec::new();
     for seed in 0..a.seeds {
         let pairs = scene_pairs(&a.suite, seed, 4)?;

@@ -96,8 +96,8 @@ pub struct TrainArgs {
     /// vehicle sends and fuses LACO payloads, as `laco run --comm laco`), or both
     /// (`noncollab,laco`: each route and seed takes one by a hash), so the rounds also show
     /// the expert's labels in the states a payload-fed model reaches.
-    #[arg(long, value_delimiter = ',', value_name = "MODES", default_values_t = [laco_bus::payload::CommMode::Noncollab], value_parser = parse_dagger_comm)]
-    pub dagger_comm: Vec<laco_bus::payload::CommMode>,
+    #[arg(long, value_delimiter = ',', value_name = "MODES", default_values_t = [laco_proto::CommMode::Noncollab], value_parser = parse_dagger_comm)]
+    pub dagger_comm: Vec<laco_proto::CommMode>,
     /// No DAgger rounds (only the noise-injected expert rollouts).
     #[arg(long, conflicts_with = "dagger_at")]
     pub no_dagger: bool,
@@ -248,7 +248,7 @@ fn payload_maker(depths: Vec<usize>) -> impl Fn(&Vla, &Sample, usize) -> laco_mo
         let Some(view) = &s.collab else { return Ok(None) };
         let h = s.frame.state.iter().chain(&view.frame.state).fold(0xcbf2_9ce4_8422_2325u64, |h, x| (h ^ u64::from(x.to_bits())).wrapping_mul(0x100_0000_01b3));
         let depth = depths[(h % depths.len() as u64) as usize].min(vla.lm.num_layers());
-        let opts = laco_agent::comm::CommOptions { sskd_depth: laco_agent::laco::sskd::Depth::Layers(depth), ..Default::default() };
+        let opts = laco_proto::CommOptions { sskd_depth: laco_proto::Depth::Layers(depth), ..Default::default() };
         laco_agent::comm::training_payload(vla, view, &opts, prefix)
     }
 }
@@ -599,8 +599,8 @@ fn trained_parts(names: &[String], vla: &Vla) -> Result<Vec<String>> {
     Ok(out)
 }
 
-fn parse_dagger_comm(name: &str) -> Result<laco_bus::payload::CommMode, String> {
-    let mode: laco_bus::payload::CommMode = name.parse()?;
+fn parse_dagger_comm(name: &str) -> Result<laco_proto::CommMode, String> {
+    let mode: laco_proto::CommMode = name.parse().map_err(|e: laco_proto::ProtoError| e.to_string())?;
     if !dataset::DAGGER_COMM.contains(&mode) {
         let known: Vec<String> = dataset::DAGGER_COMM.iter().map(|m| m.to_string()).collect();
         return Err(format!("the model drives DAgger rounds in {} only, not {mode}", known.join(" or ")));

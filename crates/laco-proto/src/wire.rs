@@ -12,7 +12,7 @@
 //! Every header is `#[repr(C)]` with a fixed type name; every field that came from another
 //! process is checked by its reader before use.
 
-use crate::ZeroCopySend;
+use iceoryx2::prelude::ZeroCopySend;
 
 /// The tick value of the start-up handshake: the simulator (on `sim/truth`) and every agent
 /// (on `agent/ctrl/<v>`) announce with it that all their ports exist; the orchestrator then

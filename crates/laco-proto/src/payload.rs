@@ -7,66 +7,13 @@
 //! from it (mode, dtype, layer / head / head-dim / token counts, position base, length,
 //! checksum). A payload that fails any check is rejected and counted, never trusted.
 
-use crate::ZeroCopySend;
+use iceoryx2::prelude::ZeroCopySend;
+
+use crate::mode::CommMode;
 
 /// `LACO` in little-endian byte order.
 pub const MAGIC: u32 = u32::from_le_bytes(*b"LACO");
 pub const VERSION: u16 = 1;
-
-/// How vehicles collaborate (`laco run --comm`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "kebab-case")]
-#[repr(u16)]
-pub enum CommMode {
-    /// Ego only: nothing is sent.
-    Noncollab = 0,
-    /// Late fusion: the objects the sender's sensor detects.
-    Perception = 1,
-    /// Token ids of a generated reasoning text.
-    Language = 2,
-    /// The sender's projected visual tokens.
-    Visual = 3,
-    /// Full prefill and latent KV, all layers.
-    NaiveKv = 4,
-    /// ILD latent trace + CHSA-selected prefill KV of the first L_comm layers.
-    Laco = 5,
-}
-
-impl CommMode {
-    pub const ALL: [CommMode; 6] =
-        [CommMode::Noncollab, CommMode::Perception, CommMode::Language, CommMode::Visual, CommMode::NaiveKv, CommMode::Laco];
-
-    pub fn from_u16(v: u16) -> Option<CommMode> {
-        Self::ALL.into_iter().find(|m| *m as u16 == v)
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            CommMode::Noncollab => "noncollab",
-            CommMode::Perception => "perception",
-            CommMode::Language => "language",
-            CommMode::Visual => "visual",
-            CommMode::NaiveKv => "naive-kv",
-            CommMode::Laco => "laco",
-        }
-    }
-}
-
-impl std::str::FromStr for CommMode {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        Self::ALL.into_iter().find(|m| m.name() == s).ok_or_else(|| {
-            let names: Vec<&str> = Self::ALL.iter().map(|m| m.name()).collect();
-            format!("unknown communication mode `{s}` (one of {})", names.join(", "))
-        })
-    }
-}
-
-impl std::fmt::Display for CommMode {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
 
 /// Element type of the body.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -235,14 +182,5 @@ mod tests {
         let mut h5 = h;
         h5.sent_ns = 123;
         assert!(h5.verify(&body).is_ok());
-    }
-
-    #[test]
-    fn modes_round_trip_through_names() {
-        for m in CommMode::ALL {
-            assert_eq!(m.name().parse::<CommMode>(), Ok(m));
-            assert_eq!(CommMode::from_u16(m as u16), Some(m));
-        }
-        assert!("telepathy".parse::<CommMode>().unwrap_err().contains("naive-kv"));
     }
 }
