@@ -249,7 +249,7 @@ fn run(a: Args) -> Result<(), String> {
         Some(dir) => laco_model::vla::Vla::load(dir).map_err(|e| format!("model {dir}: {e}"))?,
         None => laco_model::vla::builtin().map_err(|e| format!("built-in model: {e}"))?,
     };
-    laco_agent::drive::check_model(&vla)?;
+    laco_agent::drive::check_model(&vla).map_err(|e| e.to_string())?;
     let vla = Arc::new(vla);
     let mut tally: BTreeMap<String, Tally> = BTreeMap::new();
     let mut infractions: BTreeMap<String, usize> = BTreeMap::new();

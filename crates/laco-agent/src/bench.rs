@@ -26,17 +26,8 @@ pub struct Timing {
     pub p90_ms: f64,
 }
 
-/// The values of `v` at quantiles `qs` (nearest rank on the sorted values; 0 when empty).
-fn quantiles<const N: usize>(mut v: Vec<f64>, qs: [f64; N]) -> [f64; N] {
-    if v.is_empty() {
-        return [0.0; N];
-    }
-    v.sort_by(f64::total_cmp);
-    qs.map(|q| v[((v.len() - 1) as f64 * q).round() as usize])
-}
-
 fn timing(v: Vec<f64>) -> Timing {
-    let [p50_ms, p90_ms] = quantiles(v, [0.5, 0.9]);
+    let [p50_ms, p90_ms] = laco_common::stats::quantiles(&v, [0.5, 0.9]);
     Timing { p50_ms, p90_ms }
 }
 
@@ -110,7 +101,7 @@ pub struct P50P95 {
 }
 
 fn p50_p95(v: Vec<f64>) -> P50P95 {
-    let [p50, p95] = quantiles(v, [0.5, 0.95]);
+    let [p50, p95] = laco_common::stats::quantiles(&v, [0.5, 0.95]);
     P50P95 { p50, p95 }
 }
 

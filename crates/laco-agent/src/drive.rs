@@ -21,7 +21,11 @@ use crate::comm::CommAgent;
 use crate::features;
 
 /// Checks that `vla` was trained on one of this crate's feature layouts, with its widths.
-pub fn check_model(vla: &Vla) -> Result<(), String> {
+pub fn check_model(vla: &Vla) -> Result<(), laco_model::ModelError> {
+    layout_fits(vla).map_err(laco_model::ModelError::Input)
+}
+
+fn layout_fits(vla: &Vla) -> Result<(), String> {
     let c = vla.config();
     let Some(layout) = features::Layout::named(&c.features) else {
         let known: Vec<&str> = features::Layout::ALL.iter().map(|l| l.name).collect();
@@ -148,7 +152,7 @@ impl Driver for ModelDriver {
 }
 
 /// A driver factory for `laco_sim`'s episodes: the VLA for every vehicle.
-pub fn model_drivers(vla: Arc<Vla>, rig: RigSpec) -> impl Fn(usize) -> Result<Box<dyn Driver>, String> + Sync {
+pub fn model_drivers(vla: Arc<Vla>, rig: RigSpec) -> impl Fn(usize) -> Result<Box<dyn Driver>, laco_sim::error::DriverError> + Sync {
     move |_| Ok(Box::new(ModelDriver::new(vla.clone(), rig.clone())) as Box<dyn Driver>)
 }
 

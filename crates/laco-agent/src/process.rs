@@ -69,7 +69,7 @@ fn load_vla(session: &Session) -> Result<std::sync::Arc<laco_model::vla::Vla>, A
         Some(dir) => laco_model::vla::Vla::load(dir).map_err(|e| AgentError::Setup(format!("model {}: {e}", dir.display())))?,
         None => laco_model::vla::builtin().map_err(|e| AgentError::Setup(e.to_string()))?,
     };
-    crate::drive::check_model(&vla).map_err(AgentError::Setup)?;
+    crate::drive::check_model(&vla).map_err(|e| AgentError::Setup(e.to_string()))?;
     Ok(std::sync::Arc::new(vla))
 }
 

@@ -258,21 +258,6 @@ fn laco_payloads_follow_their_options_and_undercut_the_visual_payload() {
     assert!(naive > visual);
 }
 
-/// splitmix64, for the fuzz test.
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-    fn below(&mut self, n: u64) -> u64 {
-        self.next() % n.max(1)
-    }
-}
-
 #[test]
 fn the_decoder_survives_100k_random_and_mutated_payloads() {
     let shape = ModelShape { layers: 4, kv_heads: 2, head_dim: 4, hidden: 8, vocab: 40, max_positions: 512 };
@@ -301,13 +286,13 @@ fn the_decoder_survives_100k_random_and_mutated_payloads() {
     for (m, h, body) in &sealed {
         assert!(codec::decode(h, body, *m, &shape, &dev).is_ok(), "{m} seed decodes");
     }
-    let mut rng = Rng(0x1AC0);
+    let mut rng = laco_common::rng::SplitMix64(0x1AC0);
     let (mut accepted, mut rejected) = (0usize, 0usize);
     for i in 0..100_000u64 {
         let (mode, mut h, mut body) = sealed[(i % sealed.len() as u64) as usize].clone();
         match rng.below(6) {
             // Random bytes of a random length.
-            0 => body = (0..rng.below(400)).map(|_| rng.next() as u8).collect(),
+            0 => body = (0..rng.below(400)).map(|_| rng.next_u64() as u8).collect(),
             // Flipped bytes.
             1 => {
                 for _ in 0..1 + rng.below(4) {
@@ -320,15 +305,15 @@ fn the_decoder_survives_100k_random_and_mutated_payloads() {
             // Truncated or extended.
             2 => {
                 let n = rng.below(body.len() as u64 + 16) as usize;
-                body.resize(n, rng.next() as u8);
+                body.resize(n, rng.next_u64() as u8);
             }
             // A header field set to a random value.
             3 => match rng.below(8) {
                 0 => h.layers = rng.below(8) as u16,
                 1 => h.kv_heads = rng.below(5) as u16,
                 2 => h.head_dim = rng.below(16) as u16,
-                3 => h.tokens = rng.next() as u32 % 64,
-                4 => h.pos_base = rng.next() as u32,
+                3 => h.tokens = rng.next_u64() as u32 % 64,
+                4 => h.pos_base = rng.next_u64() as u32,
                 5 => h.dtype = rng.below(6) as u16,
                 6 => h.first_layer = rng.below(4) as u16,
                 _ => h.mode = rng.below(7) as u16,
@@ -345,7 +330,7 @@ fn the_decoder_survives_100k_random_and_mutated_payloads() {
             _ => {
                 if body.len() >= 4 {
                     let at = (rng.below(body.len() as u64 / 4) * 4) as usize;
-                    body[at..at + 4].copy_from_slice(&(rng.next() as u32 % 80).to_le_bytes());
+                    body[at..at + 4].copy_from_slice(&(rng.next_u64() as u32 % 80).to_le_bytes());
                 }
             }
         }

@@ -57,6 +57,9 @@ const ACK_CHANNEL: &str = "bench/ack";
 pub enum BenchError {
     #[error(transparent)]
     Bus(#[from] BusError),
+    /// A benchmark argument (transport, size) that cannot be used.
+    #[error("{0}")]
+    Argument(String),
     #[error("{transport}: {what}")]
     Io {
         transport: Transport,
@@ -104,19 +107,23 @@ impl std::fmt::Display for Transport {
 }
 
 impl std::str::FromStr for Transport {
-    type Err = String;
+    type Err = BenchError;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         match s {
             "iceoryx2" => Ok(Transport::Iceoryx2),
             "uds" => Ok(Transport::Uds),
             "tcp" => Ok(Transport::Tcp),
-            other => Err(format!("unknown transport {other:?} (expected iceoryx2, uds or tcp)")),
+            other => Err(BenchError::Argument(format!("unknown transport {other:?} (expected iceoryx2, uds or tcp)"))),
         }
     }
 }
 
 /// Parses a size such as `1KiB`, `64KiB`, `16MiB`, `512B` or `4096` (bytes).
-pub fn parse_size(s: &str) -> Result<usize, String> {
+pub fn parse_size(s: &str) -> Result<usize, BenchError> {
+    size_of(s).map_err(BenchError::Argument)
+}
+
+fn size_of(s: &str) -> Result<usize, String> {
     let t = s.trim();
     let split = t.find(|c: char| !c.is_ascii_digit()).unwrap_or(t.len());
     let (num, unit) = t.split_at(split);
@@ -138,10 +145,10 @@ pub fn parse_size(s: &str) -> Result<usize, String> {
 }
 
 /// Parses a comma-separated list of sizes (see [`parse_size`]).
-pub fn parse_sizes(s: &str) -> Result<Vec<usize>, String> {
+pub fn parse_sizes(s: &str) -> Result<Vec<usize>, BenchError> {
     let sizes = s.split(',').filter(|p| !p.trim().is_empty()).map(parse_size).collect::<Result<Vec<_>, _>>()?;
     if sizes.is_empty() {
-        return Err(format!("invalid sizes {s:?}: no size given"));
+        return Err(BenchError::Argument(format!("invalid sizes {s:?}: no size given")));
     }
     Ok(sizes)
 }
@@ -418,11 +425,7 @@ impl Drop for PeerProcess {
 }
 
 fn percentile(sorted: &[u64], p: f64) -> u64 {
-    if sorted.is_empty() {
-        return 0;
-    }
-    let rank = ((p / 100.0) * sorted.len() as f64).ceil() as usize;
-    sorted[rank.clamp(1, sorted.len()) - 1]
+    laco_common::stats::nearest_rank(sorted, p / 100.0).unwrap_or(0)
 }
 
 fn summarise(t: Transport, bytes: usize, warmup: usize, mut one_way: Vec<u64>, mut rtt: Vec<u64>) -> BenchResult {
@@ -920,16 +923,16 @@ mod tests {
 
     #[test]
     fn sizes_parse_with_units() {
-        assert_eq!(parse_size("1KiB"), Ok(1024));
-        assert_eq!(parse_size("16MiB"), Ok(16 << 20));
-        assert_eq!(parse_size("512B"), Ok(512));
-        assert_eq!(parse_size("4096"), Ok(4096));
+        assert_eq!(parse_size("1KiB").ok(), Some(1024));
+        assert_eq!(parse_size("16MiB").ok(), Some(16 << 20));
+        assert_eq!(parse_size("512B").ok(), Some(512));
+        assert_eq!(parse_size("4096").ok(), Some(4096));
         assert_eq!(parse_sizes("1KiB,64KiB").unwrap(), vec![1024, 65536]);
         for bad in ["", "KiB", "1kb", "1 GiB", "0", "-5", "1.5MiB"] {
-            let e = parse_size(bad).unwrap_err();
+            let e = parse_size(bad).unwrap_err().to_string();
             assert!(e.contains(&format!("{bad:?}")), "{e}");
         }
-        assert!(parse_sizes("1KiB,abc").unwrap_err().contains("\"abc\""));
+        assert!(parse_sizes("1KiB,abc").unwrap_err().to_string().contains("\"abc\""));
     }
 
     #[test]

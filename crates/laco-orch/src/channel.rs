@@ -50,10 +50,21 @@ impl Latency {
     }
 }
 
+/// A channel setting (a latency model, an override) that cannot be used; the message says why.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct ChannelSpecError(pub String);
+
 impl FromStr for Latency {
-    type Err = String;
+    type Err = ChannelSpecError;
     /// `none`, `100` or `100ms` or `fixed:100`, `uniform:50-150`, `normal:100,20`, `measured`, `measured:0.5`.
-    fn from_str(s: &str) -> Result<Self, String> {
+    fn from_str(s: &str) -> Result<Self, ChannelSpecError> {
+        Latency::parse(s).map_err(ChannelSpecError)
+    }
+}
+
+impl Latency {
+    fn parse(s: &str) -> Result<Self, String> {
         let s = s.trim();
         let num = |x: &str| -> Result<f64, String> {
             let v: f64 = x.trim().trim_end_matches("ms").parse().map_err(|_| format!("`{x}` is not a number of milliseconds"))?;
@@ -419,13 +430,6 @@ pub struct ChannelStats {
     pub payload_sizes: Vec<u64>,
 }
 
-/// The 95th percentile (nearest rank) of `v`; 0 when empty.
-pub fn p95(v: &[f64]) -> f64 {
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    if s.is_empty() { 0.0 } else { s[((s.len() as f64 * 0.95).ceil() as usize).clamp(1, s.len()) - 1] }
-}
-
 /// Accumulates [`ChannelStats`].
 #[derive(Clone, Debug, Default)]
 pub struct StatsBuilder {
@@ -463,7 +467,7 @@ impl StatsBuilder {
 
     pub fn finish(&self) -> ChannelStats {
         let mean = |v: &[f64]| if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 };
-        let p95 = p95(&self.latencies_ms);
+        let p95 = laco_common::stats::quantile(&self.latencies_ms, 0.95);
         ChannelStats {
             sent: self.sent,
             delivered: self.delivered,
@@ -599,8 +603,8 @@ mod tests {
         assert_eq!("uniform:50-150".parse::<Latency>(), Ok(Latency::Uniform { min_ms: 50.0, max_ms: 150.0 }));
         assert_eq!("normal:100,20".parse::<Latency>(), Ok(Latency::Normal { mean_ms: 100.0, std_ms: 20.0 }));
         assert_eq!("measured".parse::<Latency>(), Ok(Latency::Measured { scale: 1.0 }));
-        assert!("uniform:150-50".parse::<Latency>().unwrap_err().contains("MIN <= MAX"));
-        assert!("bogus:3".parse::<Latency>().unwrap_err().contains("unknown latency model"));
+        assert!("uniform:150-50".parse::<Latency>().unwrap_err().0.contains("MIN <= MAX"));
+        assert!("bogus:3".parse::<Latency>().unwrap_err().0.contains("unknown latency model"));
         assert!("-5".parse::<Latency>().is_err());
     }
 

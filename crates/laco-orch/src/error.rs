@@ -12,6 +12,9 @@ pub enum RunError {
     Protocol(#[from] laco_proto::ProtoError),
     #[error("{what}: {source}")]
     Io { what: String, source: std::io::Error },
+    /// The route's recording (`--record`) cannot be written.
+    #[error("--record: {0}")]
+    Recording(#[from] laco_sim::error::FileError),
     #[error("interrupted")]
     Interrupted,
     #[error("the simulator process failed: {0}")]

@@ -97,7 +97,11 @@ pub fn load_faults(path: &Path, vehicles: usize) -> Result<Faults, ConfigError> 
 }
 
 /// The channel of a run: the profile, then the fault file's outages and corruption, then the overrides.
-pub fn assemble(mut cfg: ChannelConfig, faults: &Faults, o: &ChannelOverrides) -> Result<ChannelConfig, String> {
+pub fn assemble(cfg: ChannelConfig, faults: &Faults, o: &ChannelOverrides) -> Result<ChannelConfig, crate::channel::ChannelSpecError> {
+    assembled(cfg, faults, o).map_err(crate::channel::ChannelSpecError)
+}
+
+fn assembled(mut cfg: ChannelConfig, faults: &Faults, o: &ChannelOverrides) -> Result<ChannelConfig, String> {
     cfg.outages.extend(faults.outages.iter().cloned());
     if let Some(c) = faults.corruption {
         cfg.corruption = c;
@@ -175,6 +179,6 @@ mod tests {
         assert_eq!(c.range_m, 50.0);
         assert_eq!(c.loss, Loss::Independent { p: 0.0 });
         let o = ChannelOverrides { drop: Some(2.0), ..ChannelOverrides::default() };
-        assert!(assemble(base, &Faults::default(), &o).unwrap_err().starts_with("--drop"));
+        assert!(assemble(base, &Faults::default(), &o).unwrap_err().0.starts_with("--drop"));
     }
 }

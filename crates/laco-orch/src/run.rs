@@ -138,7 +138,7 @@ impl RunReport {
                     mean_payload_bytes: mean(sizes.iter().sum::<u64>() as f64, sizes.len()),
                     delivered: lat.len() as u64,
                     mean_latency_ms: mean(lat.iter().sum(), lat.len()),
-                    p95_latency_ms: crate::channel::p95(&lat),
+                    p95_latency_ms: laco_common::stats::quantile(&lat, 0.95),
                 }
             })
             .collect();
@@ -159,7 +159,7 @@ impl RunReport {
 /// A run id that depends only on the configuration (for deterministic output).
 fn deterministic_id(opts: &RunOptions) -> String {
     let text = serde_json::to_string(opts).unwrap_or_default();
-    let h = text.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
+    let h = laco_common::hash::fnv1a_bytes(text.as_bytes());
     format!("laco_det_{h:016x}")
 }
 
@@ -311,7 +311,7 @@ fn drive_route(opts: &RunOptions, entry: &RouteEntry, started: Instant, guard: R
         Some(rd) => {
             std::fs::create_dir_all(rd).map_err(|e| RunError::Setup(format!("--record: cannot create {}: {e}", rd.display())))?;
             session.save(&rd.join(laco_sim::record::SESSION))?;
-            Some(laco_sim::record::LineWriter::create(&rd.join(laco_sim::record::V2V)).map_err(RunError::Setup)?)
+            Some(laco_sim::record::LineWriter::create(&rd.join(laco_sim::record::V2V))?)
         }
         None => None,
     };
@@ -476,7 +476,7 @@ fn drive_route(opts: &RunOptions, entry: &RouteEntry, started: Instant, guard: R
                             Fate::Expired => ("expired", None),
                         };
                         let rec = laco_sim::record::V2vRecord { tick: m.tick, sender: m.sender, receiver: r as u32, seq: m.seq, bytes: m.bytes as u64, fate: name.into(), at_tick, latency_ms };
-                        log.write(&rec).map_err(RunError::Setup)?;
+                        log.write(&rec)?;
                     }
                     let mut e = PermitEntry { sender: m.sender, seq: m.seq, kind: PermitKind::Discard as u32, ..PermitEntry::default() };
                     let at = match &fate {
@@ -559,7 +559,7 @@ fn drive_route(opts: &RunOptions, entry: &RouteEntry, started: Instant, guard: R
     }
     children.kill_all();
     if let Some(log) = v2v_log {
-        log.finish().map_err(RunError::Setup)?;
+        log.finish()?;
     }
     let text = std::fs::read_to_string(&session.results).map_err(|e| RunError::Io { what: format!("{}", session.results.display()), source: e })?;
     let result: RouteResult = serde_json::from_str(&text).map_err(|e| RunError::Simulator(format!("unreadable results: {e}")))?;

@@ -62,7 +62,7 @@ pub fn serve(session_path: &Path, run_id: &str) -> Result<(), RunError> {
     let mut controls = vec![Control::STOP; n];
     let mut buf = Vec::new();
     let mut recorder = match &session.record {
-        Some(dir) => Some(laco_sim::record::LineWriter::create(&dir.join(laco_sim::record::TICKS)).map_err(RunError::Setup)?),
+        Some(dir) => Some(laco_sim::record::LineWriter::create(&dir.join(laco_sim::record::TICKS))?),
         None => None,
     };
     let mut detections: Vec<Vec<laco_sim::actors::ObjectState>> = vec![Vec::new(); n];
@@ -135,12 +135,12 @@ pub fn serve(session_path: &Path, run_id: &str) -> Result<(), RunError> {
             }
         }
         if let Some(r) = recorder.as_mut() {
-            r.write(&laco_sim::record::tick_record(&world, &detections, &controls)).map_err(RunError::Setup)?;
+            r.write(&laco_sim::record::tick_record(&world, &detections, &controls))?;
         }
         world.step(&controls);
     }
     if let Some(r) = recorder {
-        r.finish().map_err(RunError::Setup)?;
+        r.finish()?;
     }
     let result = result_of(&world, &session.route, &session.episode.protocol);
     let text = serde_json::to_string_pretty(&result).map_err(|e| RunError::Setup(e.to_string()))?;

@@ -30,8 +30,8 @@ pub struct SimBench {
 }
 
 /// Steps the quick suite's routes (restarting when a route ends) for `ticks` ticks.
-pub fn bench_sim(map: Arc<Map>, ticks: u64, seed: u64) -> Result<SimBench, String> {
-    let suite = Suite::load("quick", &map).map_err(|e| e.to_string())?;
+pub fn bench_sim(map: Arc<Map>, ticks: u64, seed: u64) -> Result<SimBench, crate::episode::EpisodeError> {
+    let suite = Suite::load("quick", &map)?;
     let cfg = EpisodeConfig { driver: DriverKind::Sensor, rig: RigSpec::front(), vehicles: 2, seed, ..EpisodeConfig::default() };
     let mut timed = 0.0;
     let mut done = 0u64;
@@ -40,7 +40,7 @@ pub fn bench_sim(map: Arc<Map>, ticks: u64, seed: u64) -> Result<SimBench, Strin
     let mut vehicles = 0;
     while done < ticks {
         let entry = &suite.routes[route % suite.routes.len()];
-        let mut world = build_world(map.clone(), entry, &cfg).map_err(|e| e.to_string())?;
+        let mut world = build_world(map.clone(), entry, &cfg)?;
         let map = world.map.clone();
         walkers = world.walkers.len();
         vehicles = world.vehicles.len();

@@ -30,13 +30,13 @@ pub trait Driver: Send {
 }
 
 /// Makes the driver of connected vehicle `i` of an episode.
-pub type DriverFactory<'a> = dyn Fn(usize) -> Result<Box<dyn Driver>, String> + Sync + 'a;
+pub type DriverFactory<'a> = dyn Fn(usize) -> Result<Box<dyn Driver>, crate::error::DriverError> + Sync + 'a;
 
 /// The expert of `kind` for every vehicle. `DriverKind::Model` is not an expert: its
 /// factory comes from the crate that holds the model.
-pub fn experts(kind: DriverKind) -> impl Fn(usize) -> Result<Box<dyn Driver>, String> + Sync {
+pub fn experts(kind: DriverKind) -> impl Fn(usize) -> Result<Box<dyn Driver>, crate::error::DriverError> + Sync {
     move |_| match kind {
         DriverKind::Privileged | DriverKind::Sensor => Ok(Box::new(Expert::new(kind)) as Box<dyn Driver>),
-        DriverKind::Model => Err("the model driver needs a model: build it with laco-agent's driver factory".into()),
+        DriverKind::Model => Err(crate::error::DriverError("the model driver needs a model: build it with laco-agent's driver factory".into())),
     }
 }

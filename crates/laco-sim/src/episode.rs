@@ -135,20 +135,21 @@ fn score_of(v: &VehicleResult) -> RouteScore {
 pub enum EpisodeError {
     #[error("route `{route}`: {message}")]
     Setup { route: String, message: String },
+    #[error(transparent)]
+    Suite(#[from] crate::suite::SuiteError),
 }
 
 /// The world seed of a route: the run seed mixed with the route's name, so a route gets the
 /// same world whether it runs alone or in any suite.
 pub fn route_seed(seed: u64, route: &str) -> u64 {
-    // FNV-1a of the name.
-    let name = route.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
+    let name = laco_common::hash::fnv1a_bytes(route.as_bytes());
     seed.wrapping_mul(1_000_003) ^ name
 }
 
 /// Builds the world of a route for `cfg.vehicles` connected vehicles.
 pub fn build_world(map: Arc<Map>, entry: &RouteEntry, cfg: &EpisodeConfig) -> Result<World, EpisodeError> {
     let err = |message: String| EpisodeError::Setup { route: entry.name.clone(), message };
-    let routes = Suite::plan_vehicles(&map, entry, cfg.vehicles).map_err(err)?;
+    let routes = Suite::plan_vehicles(&map, entry, cfg.vehicles).map_err(|e| err(e.to_string()))?;
     let setup = WorldSetup {
         routes,
         scenarios: entry.scenarios.clone(),
@@ -184,7 +185,7 @@ pub fn run_route(
     let mut experts: Vec<Box<dyn Driver>> = (0..world.cavs.len())
         .map(drivers)
         .collect::<Result<_, _>>()
-        .map_err(|message| EpisodeError::Setup { route: entry.name.clone(), message })?;
+        .map_err(|e| EpisodeError::Setup { route: entry.name.clone(), message: e.to_string() })?;
     let max_ticks = world.cavs.iter().map(|c| c.criteria.route_timeout_s()).fold(0.0, f64::max) / cfg.timing.tick_s() + 10.0;
     let mut controls = vec![Control::STOP; world.cavs.len()];
     while !world.done() && (world.tick as f64) < max_ticks {

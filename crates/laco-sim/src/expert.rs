@@ -43,13 +43,13 @@ impl DriverKind {
 }
 
 impl std::str::FromStr for DriverKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = crate::error::DriverError;
+    fn from_str(s: &str) -> Result<Self, crate::error::DriverError> {
         match s {
             "privileged" => Ok(DriverKind::Privileged),
             "sensor" => Ok(DriverKind::Sensor),
             "model" => Ok(DriverKind::Model),
-            other => Err(format!("unknown driver `{other}` (expected privileged, sensor or model)")),
+            other => Err(crate::error::DriverError(format!("unknown driver `{other}` (expected privileged, sensor or model)"))),
         }
     }
 }

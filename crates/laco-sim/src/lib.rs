@@ -11,6 +11,7 @@ pub mod config;
 pub mod criteria;
 pub mod driver;
 pub mod episode;
+pub mod error;
 pub mod expert;
 pub mod geom;
 pub mod map;

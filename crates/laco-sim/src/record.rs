@@ -18,6 +18,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use crate::actors::{ActorClass, Control};
+use crate::error::FileError;
 use crate::world::World;
 
 pub const SESSION: &str = "session.json";
@@ -100,31 +101,32 @@ pub struct LineWriter {
 }
 
 impl LineWriter {
-    pub fn create(path: &Path) -> Result<LineWriter, String> {
-        let f = std::fs::File::create(path).map_err(|e| format!("{}: cannot create: {e}", path.display()))?;
+    pub fn create(path: &Path) -> Result<LineWriter, FileError> {
+        let f = std::fs::File::create(path).map_err(|e| FileError::new(path, format!("cannot create: {e}")))?;
         Ok(LineWriter { out: std::io::BufWriter::new(f), path: path.to_path_buf() })
     }
 
-    pub fn write<T: Serialize>(&mut self, v: &T) -> Result<(), String> {
-        let line = serde_json::to_string(v).map_err(|e| e.to_string())?;
-        writeln!(self.out, "{line}").map_err(|e| format!("{}: {e}", self.path.display()))
+    pub fn write<T: Serialize>(&mut self, v: &T) -> Result<(), FileError> {
+        let line = serde_json::to_string(v).map_err(|e| FileError::new(&self.path, e.to_string()))?;
+        writeln!(self.out, "{line}").map_err(|e| FileError::new(&self.path, e.to_string()))
     }
 
-    pub fn finish(mut self) -> Result<(), String> {
-        self.out.flush().map_err(|e| format!("{}: {e}", self.path.display()))
+    pub fn finish(mut self) -> Result<(), FileError> {
+        self.out.flush().map_err(|e| FileError::new(&self.path, e.to_string()))
     }
 }
 
 /// Reads a JSON-lines file; a bad line is an error naming the file and line.
-pub fn read_lines<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<Vec<T>, String> {
-    let f = std::fs::File::open(path).map_err(|e| format!("{}: cannot open: {e}", path.display()))?;
+pub fn read_lines<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<Vec<T>, FileError> {
+    let f = std::fs::File::open(path).map_err(|e| FileError::new(path, format!("cannot open: {e}")))?;
+    let at = |i: usize, message: String| FileError { path: path.to_path_buf(), line: Some(i + 1), message };
     let mut out = Vec::new();
     for (i, line) in std::io::BufReader::new(f).lines().enumerate() {
-        let line = line.map_err(|e| format!("{}: line {}: {e}", path.display(), i + 1))?;
+        let line = line.map_err(|e| at(i, e.to_string()))?;
         if line.trim().is_empty() {
             continue;
         }
-        out.push(serde_json::from_str(&line).map_err(|e| format!("{}: line {}: {e}", path.display(), i + 1))?);
+        out.push(serde_json::from_str(&line).map_err(|e| at(i, e.to_string()))?);
     }
     Ok(out)
 }

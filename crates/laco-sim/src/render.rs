@@ -263,8 +263,8 @@ pub fn frame(world: &World, frames: &[Option<SensorFrame>], view: View) -> Optio
 }
 
 /// Writes a frame as PNG.
-pub fn save(pix: &Pixmap, path: &std::path::Path) -> Result<(), String> {
-    pix.save_png(path).map_err(|e| format!("{}: {e}", path.display()))
+pub fn save(pix: &Pixmap, path: &std::path::Path) -> Result<(), crate::error::FileError> {
+    pix.save_png(path).map_err(|e| crate::error::FileError::new(path, e.to_string()))
 }
 
 /// Draws V2V deliveries over a frame drawn with `view`: a line from each sender to each

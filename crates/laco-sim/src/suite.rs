@@ -84,7 +84,11 @@ impl RouteEntry {
     }
 
     /// The route spec of connected vehicle `k` under this route's layout.
-    pub fn vehicle_spec(&self, map: &Map, k: usize) -> Result<RouteSpec, String> {
+    pub fn vehicle_spec(&self, map: &Map, k: usize) -> Result<RouteSpec, SuiteError> {
+        self.spec_of(map, k).map_err(SuiteError::Plan)
+    }
+
+    fn spec_of(&self, map: &Map, k: usize) -> Result<RouteSpec, String> {
         if let Some(v) = self.vehicles.iter().find(|v| v.index == k) {
             return Ok(RouteSpec { start: v.start.clone(), turns: v.turns.clone(), end_m: v.end_m });
         }
@@ -196,6 +200,9 @@ pub enum SuiteError {
     Config(#[from] ConfigError),
     #[error("unknown suite `{0}` (built in: full, quick, smoke; or give a .toml file)")]
     Unknown(String),
+    /// A route whose connected vehicles cannot be placed or planned on the map.
+    #[error("{0}")]
+    Plan(String),
 }
 
 impl Suite {
@@ -269,11 +276,11 @@ impl Suite {
     }
 
     /// Plans the routes of `n` connected vehicles on route `r`.
-    pub fn plan_vehicles(map: &Map, r: &RouteEntry, n: usize) -> Result<Vec<Route>, String> {
+    pub fn plan_vehicles(map: &Map, r: &RouteEntry, n: usize) -> Result<Vec<Route>, SuiteError> {
         (0..n)
             .map(|k| {
                 let spec = r.vehicle_spec(map, k)?;
-                Route::plan(map, &spec).map_err(|e| format!("vehicle {k}: {}: {}", e.field, e.message))
+                Route::plan(map, &spec).map_err(|e| SuiteError::Plan(format!("vehicle {k}: {}: {}", e.field, e.message)))
             })
             .collect()
     }

@@ -130,11 +130,8 @@ pub struct WorldRng {
 }
 
 fn mix(seed: u64, stream: u64) -> u64 {
-    // splitmix64 of seed and stream.
-    let mut z = seed ^ stream.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+    use laco_common::rng::{GOLDEN_GAMMA, mix64};
+    mix64(seed ^ stream.wrapping_mul(GOLDEN_GAMMA))
 }
 
 impl WorldRng {

@@ -60,11 +60,11 @@ pub struct ThroughputPeerArgs {
 #[derive(Debug, Clone)]
 pub struct Sizes(pub Vec<usize>);
 
-fn parse_sizes(s: &str) -> Result<Sizes, String> {
+fn parse_sizes(s: &str) -> Result<Sizes, laco_bus::bench::BenchError> {
     laco_bus::bench::parse_sizes(s).map(Sizes)
 }
 
-fn parse_transport(s: &str) -> Result<laco_bus::bench::Transport, String> {
+fn parse_transport(s: &str) -> Result<laco_bus::bench::Transport, laco_bus::bench::BenchError> {
     s.parse()
 }
 

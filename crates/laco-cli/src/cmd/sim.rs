@@ -395,7 +395,7 @@ impl TickObserver for Renderer {
         let Some(pix) = render::frame(world, &frames, View::around_cavs(world, 120.0, 6.0)) else { return };
         let path = self.dir.join(format!("{}_t{:05}.png", self.route, world.tick));
         if let Err(e) = render::save(&pix, &path) {
-            self.error = Some(e);
+            self.error = Some(e.to_string());
         }
     }
 }

@@ -254,10 +254,8 @@ fn stat(v: &[f64]) -> Stat {
     if v.is_empty() {
         return Stat::default();
     }
-    let n = v.len() as f64;
-    let mean = v.iter().sum::<f64>() / n;
-    let var = if v.len() > 1 { v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0) } else { 0.0 };
-    Stat { mean, std: var.sqrt() }
+    let (mean, std) = laco_common::stats::mean_std(v);
+    Stat { mean, std }
 }
 
 /// One configuration over its seeds.

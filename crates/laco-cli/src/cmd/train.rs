@@ -246,7 +246,7 @@ struct Validation {
 fn payload_maker(depths: Vec<usize>) -> impl Fn(&Vla, &Sample, usize) -> laco_model::Result<Option<laco_model::vla::TrainPayload>> {
     move |vla, s, prefix| {
         let Some(view) = &s.collab else { return Ok(None) };
-        let h = s.frame.state.iter().chain(&view.frame.state).fold(0xcbf2_9ce4_8422_2325u64, |h, x| (h ^ u64::from(x.to_bits())).wrapping_mul(0x100_0000_01b3));
+        let h = laco_common::hash::fnv1a(s.frame.state.iter().chain(&view.frame.state).map(|x| u64::from(x.to_bits())));
         let depth = depths[(h % depths.len() as u64) as usize].min(vla.lm.num_layers());
         let opts = laco_proto::CommOptions { sskd_depth: laco_proto::Depth::Layers(depth), ..Default::default() };
         laco_agent::comm::training_payload(vla, view, &opts, prefix)

@@ -89,7 +89,7 @@ impl VlaConfig {
                 return Err(bad(f, format!("{v} is not a usable width (1 to 65536)")));
             }
         }
-        let vocab = Vocab::new(&self.vocab).map_err(|e| bad("vocab", e))?;
+        let vocab = Vocab::new(&self.vocab).map_err(|e| bad("vocab", e.to_string()))?;
         if vocab.len() != lm.vocab_size {
             return Err(bad(
                 "vocab",
@@ -281,7 +281,7 @@ const WEIGHTS: &str = "model.safetensors";
 impl Vla {
     fn build(lm: Model, cfg: VlaConfig, tensors: &HashMap<String, Tensor>) -> Result<Vla> {
         let d = lm.config().hidden_size;
-        let vocab = Vocab::new(&cfg.vocab).map_err(ModelError::Input)?;
+        let vocab = Vocab::new(&cfg.vocab)?;
         let mut params = Vec::new();
         for (name, shape, _, _) in vla_specs(&cfg, d) {
             let t = tensors.get(&name).ok_or_else(|| ModelError::MissingTensor { path: PathBuf::from("<vla>"), name: name.clone() })?;
@@ -312,7 +312,7 @@ impl Vla {
     /// A freshly initialised, trainable VLA (f32): the backbone from `lm_cfg` (its
     /// `vocab_size` is set from the vocabulary) and the encoder/head, all seeded by `seed`.
     pub fn new_trainable(mut lm_cfg: ModelConfig, cfg: VlaConfig, seed: u64) -> Result<(Vla, VarMap)> {
-        let vocab = Vocab::new(&cfg.vocab).map_err(ModelError::Input)?;
+        let vocab = Vocab::new(&cfg.vocab)?;
         lm_cfg.vocab_size = vocab.len();
         lm_cfg.bos_token_id = Some(special::BOS);
         lm_cfg.eos_token_ids = vec![special::EOS];

@@ -38,7 +38,11 @@ pub struct Vocab {
 impl Vocab {
     /// The specials followed by `words` (duplicates and specials among them are dropped,
     /// order kept). Fails on a word with whitespace or an empty word.
-    pub fn new<S: AsRef<str>>(words: &[S]) -> Result<Vocab, String> {
+    pub fn new<S: AsRef<str>>(words: &[S]) -> Result<Vocab, crate::ModelError> {
+        Self::build(words).map_err(crate::ModelError::Input)
+    }
+
+    fn build<S: AsRef<str>>(words: &[S]) -> Result<Vocab, String> {
         let mut all: Vec<String> = SPECIALS.iter().map(|s| s.to_string()).collect();
         let mut index: HashMap<String, u32> =
             all.iter().enumerate().map(|(i, w)| (w.clone(), i as u32)).collect();

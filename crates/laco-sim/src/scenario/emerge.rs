@@ -45,7 +45,7 @@ const DESIGN_SPEED: f64 = 8.0;
 /// Half a car length: the trigger aims at the car's front, not its centre.
 const HALF_CAR: f64 = 2.3;
 
-pub fn spawn(world: &mut World, spec: &ScenarioSpec, s: &EmergeSpec, class: ActorClass) -> Result<ScenarioInstance, String> {
+pub(crate) fn spawn(world: &mut World, spec: &ScenarioSpec, s: &EmergeSpec, class: ActorClass) -> Result<ScenarioInstance, String> {
     let site = site(world, s.vehicle, s.at_m)?;
     let speed = s.speed_mps.unwrap_or(if class == ActorClass::Cyclist { 5.0 } else { 2.6 });
     if !(speed.is_finite() && speed > 0.2 && speed < 15.0) {

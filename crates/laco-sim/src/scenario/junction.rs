@@ -186,7 +186,7 @@ fn hazard_vehicle(world: &mut World, p: &Placed, start_m: f64, speed: f64, turn:
     Ok(v)
 }
 
-pub fn spawn_cross(world: &mut World, spec: &ScenarioSpec, s: &CrossSpec) -> Result<ScenarioInstance, String> {
+pub(crate) fn spawn_cross(world: &mut World, spec: &ScenarioSpec, s: &CrossSpec) -> Result<ScenarioInstance, String> {
     let from = s.from;
     // Traffic from the left uses the arm to the left of our heading; its kerb lane is crossed first.
     let arm_of = |h: crate::map::Dir| match from {
@@ -217,7 +217,7 @@ pub fn spawn_cross(world: &mut World, spec: &ScenarioSpec, s: &CrossSpec) -> Res
     Ok(instance(spec, s.vehicle, &p, within, s.trigger_m, s.timeout_s, v))
 }
 
-pub fn spawn_turn(world: &mut World, spec: &ScenarioSpec, s: &TurnSpec) -> Result<ScenarioInstance, String> {
+pub(crate) fn spawn_turn(world: &mut World, spec: &ScenarioSpec, s: &TurnSpec) -> Result<ScenarioInstance, String> {
     // Oncoming traffic comes in on the arm ahead of us and turns left from its inner lane.
     let p = place(world, s.vehicle, s.junction, |h| h, |_| 0, Turn::Left)?;
     let v = hazard_vehicle(world, &p, s.start_m, s.speed_mps, Turn::Left)?;

@@ -42,7 +42,7 @@ fn timeout() -> f64 {
     DEFAULT_TIMEOUT_S
 }
 
-pub fn spawn(world: &mut World, spec: &ScenarioSpec, s: &LeadBrakeSpec) -> Result<ScenarioInstance, String> {
+pub(crate) fn spawn(world: &mut World, spec: &ScenarioSpec, s: &LeadBrakeSpec) -> Result<ScenarioInstance, String> {
     let route = &world.cavs[s.vehicle].route;
     if !(s.gap_m.is_finite() && s.gap_m >= 8.0) {
         return Err(format!("gap_m = {} must be at least 8", s.gap_m));

@@ -150,7 +150,7 @@ impl ScenarioInstance {
 pub const DEFAULT_TIMEOUT_S: f64 = 60.0;
 
 /// Places a scenario's actors in the world.
-pub fn spawn(world: &mut World, spec: &ScenarioSpec) -> Result<ScenarioInstance, String> {
+pub(crate) fn spawn(world: &mut World, spec: &ScenarioSpec) -> Result<ScenarioInstance, String> {
     let v = spec.vehicle();
     if v >= world.cavs.len() {
         return Err(format!("refers to vehicle {v}, but the episode has {} connected vehicles", world.cavs.len()));
@@ -264,7 +264,7 @@ pub struct Site {
 }
 
 /// The site at route arc length `at_m` of vehicle `v`'s route; it must lie on a road, clear of junctions.
-pub fn site(world: &World, v: usize, at_m: f64) -> Result<Site, String> {
+pub(crate) fn site(world: &World, v: usize, at_m: f64) -> Result<Site, String> {
     let route = &world.cavs[v].route;
     if !(at_m.is_finite() && at_m > 0.0 && at_m < route.len()) {
         return Err(format!("at_m = {at_m} is not on the route (0 to {:.1} m)", route.len()));

@@ -23,7 +23,7 @@ fn timeout() -> f64 {
     DEFAULT_TIMEOUT_S
 }
 
-pub fn spawn(world: &mut World, spec: &ScenarioSpec, s: &ObstacleSpec) -> Result<ScenarioInstance, String> {
+pub(crate) fn spawn(world: &mut World, spec: &ScenarioSpec, s: &ObstacleSpec) -> Result<ScenarioInstance, String> {
     let site = site(world, s.vehicle, s.at_m)?;
     let route = &world.cavs[s.vehicle].route;
     if route.piece_at(s.at_m - 15.0).lane != route.piece_at(s.at_m + 15.0).lane {
