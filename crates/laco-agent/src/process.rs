@@ -18,10 +18,12 @@ use laco_sim::actors::ObjectState;
 use laco_sim::actors::Control;
 use laco_sim::driver::{Driver, DriverInput};
 use laco_sim::expert::{DriverKind, Expert};
+use laco_sim::map::Map;
 use laco_sim::observation::Observation;
+use laco_sim::route::Route;
 use laco_proto::Session;
 
-use crate::comm::{CommAgent, Received, codec};
+use crate::comm::{CommAgent, Received, Tick, codec};
 use crate::late_fusion;
 
 /// A checked payload, ready to fuse.
@@ -89,7 +91,247 @@ fn make_brain(session: &Session, mode: CommMode) -> Result<Brain, AgentError> {
     }
 }
 
-/// Runs vehicle `vehicle` of session `session_path` in run `run_id` until its route ends.
+/// The agent's ends of the run's services (the orchestrator created them).
+struct AgentPorts {
+    obs_sub: laco_bus::SliceSubscriber<ObsHeader>,
+    permit_sub: laco_bus::SliceSubscriber<PermitHeader>,
+    ctrl_pub: laco_bus::SlicePublisher<ControlMsg>,
+    /// This vehicle's V2V service (when its mode sends).
+    v2v_pub: Option<laco_bus::SlicePublisher<PayloadHeader>>,
+    /// Every other vehicle's V2V service, by sender.
+    v2v_subs: Vec<(u32, laco_bus::SliceSubscriber<PayloadHeader>)>,
+}
+
+impl AgentPorts {
+    fn open(node: &laco_bus::RunNode, vehicle: u32, n: u32, sends: bool) -> Result<AgentPorts, AgentError> {
+        let obs_sub = SliceChannel::<ObsHeader>::open(node, &service::obs(vehicle))?.subscriber()?;
+        let permit_sub = SliceChannel::<PermitHeader>::open(node, &service::deliver(vehicle))?.subscriber()?;
+        let ctrl_pub = SliceChannel::<ControlMsg>::open(node, &service::ctrl(vehicle))?.publisher()?;
+        let v2v_pub = if sends { Some(SliceChannel::<PayloadHeader>::open(node, &service::v2v(vehicle))?.publisher()?) } else { None };
+        let v2v_subs = if sends {
+            (0..n)
+                .filter(|&s| s != vehicle)
+                .map(|s| Ok((s, SliceChannel::<PayloadHeader>::open(node, &service::v2v(s))?.subscriber()?)))
+                .collect::<Result<_, AgentError>>()?
+        } else {
+            Vec::new()
+        };
+        Ok(AgentPorts { obs_sub, permit_sub, ctrl_pub, v2v_pub, v2v_subs })
+    }
+}
+
+/// What has arrived and waits for the tick it belongs to.
+#[derive(Default)]
+struct Inbox {
+    obs: Option<Observation>,
+    permit: Option<PermitHeader>,
+    /// V2V payloads, held in place in shared memory until a permit delivers or discards them.
+    held: BTreeMap<(u32, u64), SliceSample<PayloadHeader>>,
+}
+
+/// What one pass over the ports found.
+enum Arrival {
+    /// The observation and the permit of the same tick: decide.
+    Tick(Observation, PermitHeader),
+    /// The simulator says this vehicle's route has ended.
+    Ended,
+    /// Not both yet.
+    Waiting,
+}
+
+impl Inbox {
+    /// Takes everything that arrived: the observation, the permit, and every payload (held).
+    fn take(&mut self, ports: &AgentPorts, vehicle: u32) -> Result<Arrival, AgentError> {
+        let mut ended = false;
+        let mut bad_obs = None;
+        let obs = &mut self.obs;
+        ports.obs_sub.drain(|s| {
+            let h = *s.header();
+            if h.active == 0 {
+                ended = true;
+            } else if h.vehicle == vehicle && h.body_len as usize == s.payload().len() {
+                match postcard::from_bytes::<Observation>(s.payload()) {
+                    Ok(o) => *obs = Some(o),
+                    Err(e) => bad_obs = Some(format!("tick {}: undecodable observation: {e}", h.tick)),
+                }
+            }
+        })?;
+        if let Some(e) = bad_obs {
+            return Err(AgentError::Setup(e));
+        }
+        if ended {
+            return Ok(Arrival::Ended);
+        }
+        ports.permit_sub.drain(|s| self.permit = Some(*s.header()))?;
+        for (_, sub) in &ports.v2v_subs {
+            sub.drain(|s| {
+                let h = s.header();
+                self.held.insert((h.sender, h.seq), s);
+            })?;
+        }
+        let ready = matches!((&self.obs, &self.permit), (Some(o), Some(p)) if o.tick == p.tick);
+        match (ready, self.obs.take(), self.permit.take()) {
+            (true, Some(o), Some(p)) => Ok(Arrival::Tick(o, p)),
+            (_, o, p) => {
+                (self.obs, self.permit) = (o, p);
+                Ok(Arrival::Waiting)
+            }
+        }
+    }
+}
+
+/// What the permitted payloads of a tick gave, checked: detections (late fusion) or the
+/// model's received payloads.
+#[derive(Default)]
+struct Delivered {
+    shared: Vec<ObjectState>,
+    received: Vec<(u32, Received)>,
+}
+
+/// The body a permit entry delivers: as sent, with bytes flipped, or truncated (the
+/// channel's damage); `None` for a discard.
+fn delivered_body<'s>(e: &laco_proto::wire::PermitEntry, sample: &'s SliceSample<PayloadHeader>) -> Option<std::borrow::Cow<'s, [u8]>> {
+    match PermitKind::from_u32(e.kind) {
+        Some(PermitKind::Deliver) => Some(std::borrow::Cow::Borrowed(sample.payload())),
+        Some(PermitKind::DeliverFlipped) => {
+            let mut b = sample.payload().to_vec();
+            for &at in e.flips.iter().take((e.param as usize).min(MAX_FLIPS)) {
+                if let Some(x) = b.get_mut(at as usize) {
+                    *x ^= 0xff;
+                }
+            }
+            Some(std::borrow::Cow::Owned(b))
+        }
+        Some(PermitKind::DeliverTruncated) => Some(std::borrow::Cow::Borrowed(&sample.payload()[..(e.param as usize).min(sample.len())])),
+        Some(PermitKind::Discard) | None => None,
+    }
+}
+
+/// Checks a delivered payload against the run's mode and this agent's brain, and decodes it.
+fn check_payload(brain: &Brain, mode: CommMode, lanes: usize, sender: u32, header: &PayloadHeader, body: &[u8]) -> Result<Fused, String> {
+    let m = header.verify(body).map_err(|e| e.to_string())?;
+    match (brain, m) {
+        (_, m) if m != mode => Err(format!("mode {m} payload in a {mode} run")),
+        (Brain::Driver(_), CommMode::Perception) => late_fusion::decode(header, body, lanes).map(Fused::Objects).map_err(|e| e.to_string()),
+        (Brain::Model(agent), _) => agent.decode(header, body).map(|r| Fused::Model(sender, r)).map_err(|e| e.to_string()),
+        (Brain::Driver(_), m) => Err(format!("mode {m} payloads have no use here")),
+    }
+}
+
+/// Takes the payloads `permit` delivers out of the held ones, checks and decodes them
+/// (counting accepted, rejected and missing ones).
+fn fuse_permitted(permit: &PermitHeader, inbox: &mut Inbox, brain: &Brain, mode: CommMode, lanes: usize, vehicle: u32, counts: &mut ReceiveCounts) -> Delivered {
+    let mut out = Delivered::default();
+    for e in permit.entries.iter().take((permit.count as usize).min(MAX_PERMITS)) {
+        let Some(sample) = inbox.held.remove(&(e.sender, e.seq)) else {
+            if e.kind != PermitKind::Discard as u32 {
+                counts.missing += 1;
+            }
+            continue;
+        };
+        let Some(body) = delivered_body(e, &sample) else { continue };
+        match check_payload(brain, mode, lanes, e.sender, sample.header(), &body) {
+            Ok(Fused::Objects(objects)) => {
+                counts.accepted += 1;
+                out.shared.extend(objects);
+            }
+            Ok(Fused::Model(s, r)) => {
+                counts.accepted += 1;
+                out.received.push((s, r));
+            }
+            Err(why) => {
+                counts.rejected_corrupt += 1;
+                tracing::debug!(vehicle, sender = e.sender, seq = e.seq, "payload rejected: {why}");
+            }
+        }
+    }
+    out
+}
+
+/// The tick's decision: the driver's control, or the model's (with the tick's state, from
+/// which its own payload is made). A model that fails brakes.
+fn decide(brain: &mut Brain, o: &Observation, map: &Map, route: &Route, delivered: &Delivered, vehicle: u32) -> (Control, Option<Tick>) {
+    match brain {
+        Brain::Driver(driver) => (driver.drive(&DriverInput { obs: o, map, route, truth: None, shared: &delivered.shared }), None),
+        Brain::Model(agent) => {
+            let mut tick = None;
+            let decided = agent.prefill(o).and_then(|mut t| {
+                let m = agent.decide(&mut t, &delivered.received)?;
+                tick = Some(t);
+                Ok(m)
+            });
+            match decided {
+                Ok(m) => (crate::drive::control_for(o, &m), tick),
+                Err(e) => {
+                    tracing::error!(vehicle, tick = o.tick, "driving model failed, braking: {e}");
+                    (Control::STOP, tick)
+                }
+            }
+        }
+    }
+}
+
+/// This vehicle's own payload of the tick, written straight into shared memory; whether
+/// one was sent.
+fn publish_payload(publisher: &laco_bus::SlicePublisher<PayloadHeader>, brain: &Brain, tick: Option<&mut Tick>, o: &Observation, vehicle: u32, seq: u64, mode: CommMode, decide_ns: u64) -> Result<bool, AgentError> {
+    let gen_start = monotonic_ns();
+    match (brain, tick) {
+        (Brain::Driver(_), _) => {
+            let dets = &o.sensor.detections;
+            let len = late_fusion::body_len(dets.len()).min(publisher.max_slice_len());
+            let keep = len / late_fusion::RECORD_BYTES;
+            let mut loan = publisher.loan(late_fusion::body_len(keep))?;
+            late_fusion::encode(&dets[..keep], loan.payload_mut());
+            let mut h = late_fusion::header(vehicle, o.tick, seq, &o.pose, keep);
+            h.generation_ns = monotonic_ns().saturating_sub(gen_start) + decide_ns;
+            h.seal(loan.payload_mut());
+            h.sent_ns = monotonic_ns();
+            *loan.header_mut() = h;
+            loan.send()?;
+            Ok(true)
+        }
+        (Brain::Model(agent), Some(t)) => {
+            let pose = [o.pose.x, o.pose.y, o.pose.yaw];
+            let made = agent.outgoing(t).map_err(|e| e.to_string()).and_then(|out| match out {
+                Some(out) => codec::header_for(&out, mode, agent.options().kv_dtype, vehicle, o.tick, seq, pose).map(|(h, len)| Some((out, h, len))).map_err(|e| e.to_string()),
+                None => Ok(None),
+            });
+            match made {
+                Ok(Some((_, _, len))) if len > publisher.max_slice_len() => {
+                    tracing::warn!(vehicle, tick = o.tick, "payload of {len} bytes exceeds --max-payload-bytes {}; not sent", publisher.max_slice_len());
+                    Ok(false)
+                }
+                Ok(Some((out, mut h, len))) => {
+                    let mut loan = publisher.loan(len)?;
+                    match codec::encode(&out, &h, loan.payload_mut()) {
+                        Ok(()) => {
+                            h.generation_ns = monotonic_ns().saturating_sub(gen_start);
+                            h.seal(loan.payload_mut());
+                            h.sent_ns = monotonic_ns();
+                            *loan.header_mut() = h;
+                            loan.send()?;
+                            Ok(true)
+                        }
+                        Err(e) => {
+                            tracing::error!(vehicle, tick = o.tick, "payload not encoded: {e}");
+                            Ok(false)
+                        }
+                    }
+                }
+                Ok(None) => Ok(false),
+                Err(e) => {
+                    tracing::error!(vehicle, tick = o.tick, "payload not generated: {e}");
+                    Ok(false)
+                }
+            }
+        }
+        (Brain::Model(_), None) => Ok(false),
+    }
+}
+
+/// Runs vehicle `vehicle` of session `session_path` in run `run_id` until its route ends:
+/// setup (session, map, ports, brain), the handshake, then per tick: take what arrived,
+/// fuse what the permit delivers, decide, publish the own payload, publish the control.
 pub fn run_agent(session_path: &Path, run_id: &str, vehicle: u32) -> Result<ReceiveCounts, AgentError> {
     let session = Session::load(session_path)?;
     let mode = session.comm;
@@ -99,200 +341,48 @@ pub fn run_agent(session_path: &Path, run_id: &str, vehicle: u32) -> Result<Rece
     let route = routes.get(vehicle as usize).cloned().ok_or_else(|| AgentError::Setup(format!("vehicle {vehicle}: the session has {n} vehicles")))?;
     let run = Run::new(RunId::parse(run_id)?)?;
     let node = run.node(&format!("agent{vehicle}"))?;
-    let obs_sub = SliceChannel::<ObsHeader>::open(&node, &service::obs(vehicle))?.subscriber()?;
-    let permit_sub = SliceChannel::<PermitHeader>::open(&node, &service::deliver(vehicle))?.subscriber()?;
-    let ctrl_pub = SliceChannel::<ControlMsg>::open(&node, &service::ctrl(vehicle))?.publisher()?;
-    let sends = mode != CommMode::Noncollab;
-    let v2v_pub = if sends { Some(SliceChannel::<PayloadHeader>::open(&node, &service::v2v(vehicle))?.publisher()?) } else { None };
-    let v2v_sub: Vec<(u32, _)> = if sends {
-        (0..n)
-            .filter(|&s| s != vehicle)
-            .map(|s| Ok((s, SliceChannel::<PayloadHeader>::open(&node, &service::v2v(s))?.subscriber()?)))
-            .collect::<Result<_, AgentError>>()?
-    } else {
-        Vec::new()
-    };
+    let ports = AgentPorts::open(&node, vehicle, n, mode != CommMode::Noncollab)?;
     let waiter = Waiter::new(&node)?;
-    let _a = waiter.attach(&obs_sub)?;
-    let _b = waiter.attach(&permit_sub)?;
+    let _a = waiter.attach(&ports.obs_sub)?;
+    let _b = waiter.attach(&ports.permit_sub)?;
 
     // Every port exists: say so (the simulator starts once everyone has).
-    ctrl_pub.publish(ControlMsg { tick: READY_TICK, vehicle, ..ControlMsg::default() }, &[])?;
+    ports.ctrl_pub.publish(ControlMsg { tick: READY_TICK, vehicle, ..ControlMsg::default() }, &[])?;
 
     let mut brain = make_brain(&session, mode)?;
     let mut counts = ReceiveCounts::default();
-    let mut held: BTreeMap<(u32, u64), SliceSample<PayloadHeader>> = BTreeMap::new();
+    let mut inbox = Inbox::default();
     let mut seq = 0u64;
-    let mut obs: Option<Observation> = None;
-    let mut permit: Option<PermitHeader> = None;
     let mut last_heard = Instant::now();
     loop {
-        // Take what arrived.
-        let mut ended = false;
-        let mut bad_obs = None;
-        obs_sub.drain(|s| {
-            let h = *s.header();
-            if h.active == 0 {
-                ended = true;
-            } else if h.vehicle == vehicle && h.body_len as usize == s.payload().len() {
-                match postcard::from_bytes::<Observation>(s.payload()) {
-                    Ok(o) => obs = Some(o),
-                    Err(e) => bad_obs = Some(format!("tick {}: undecodable observation: {e}", h.tick)),
-                }
-            }
-        })?;
-        if let Some(e) = bad_obs {
-            return Err(AgentError::Setup(e));
-        }
-        if ended {
-            return Ok(counts);
-        }
-        permit_sub.drain(|s| permit = Some(*s.header()))?;
-        for (_, sub) in &v2v_sub {
-            sub.drain(|s| {
-                let h = s.header();
-                held.insert((h.sender, h.seq), s);
-            })?;
-        }
-        let ready = match (&obs, &permit) {
-            (Some(o), Some(p)) => o.tick == p.tick,
-            _ => false,
-        };
-        if !ready {
-            match waiter.wait(Duration::from_millis(500))? {
-                WaitOutcome::Interrupted => return Err(AgentError::Interrupted),
-                WaitOutcome::TimedOut if last_heard.elapsed() > SIM_SILENCE => {
-                    return Err(AgentError::Setup("no observation from the simulator for 120 s".into()));
-                }
-                WaitOutcome::TimedOut => {}
-                WaitOutcome::Ready => last_heard = Instant::now(),
-            }
-            continue;
-        }
-        let (Some(o), Some(p)) = (obs.take(), permit.take()) else { continue };
-        last_heard = Instant::now();
-        let t0 = Instant::now();
-
-        // Fuse what the permit delivers.
-        let mut shared: Vec<ObjectState> = Vec::new();
-        let mut received: Vec<(u32, Received)> = Vec::new();
-        for e in p.entries.iter().take((p.count as usize).min(MAX_PERMITS)) {
-            let Some(sample) = held.remove(&(e.sender, e.seq)) else {
-                if e.kind != PermitKind::Discard as u32 {
-                    counts.missing += 1;
+        let (o, p) = match inbox.take(&ports, vehicle)? {
+            Arrival::Ended => return Ok(counts),
+            Arrival::Tick(o, p) => (o, p),
+            Arrival::Waiting => {
+                match waiter.wait(Duration::from_millis(500))? {
+                    WaitOutcome::Interrupted => return Err(AgentError::Interrupted),
+                    WaitOutcome::TimedOut if last_heard.elapsed() > SIM_SILENCE => {
+                        return Err(AgentError::Setup("no observation from the simulator for 120 s".into()));
+                    }
+                    WaitOutcome::TimedOut => {}
+                    WaitOutcome::Ready => last_heard = Instant::now(),
                 }
                 continue;
-            };
-            let kind = PermitKind::from_u32(e.kind);
-            let damaged;
-            let body: &[u8] = match kind {
-                Some(PermitKind::Deliver) => sample.payload(),
-                Some(PermitKind::DeliverFlipped) => {
-                    let mut b = sample.payload().to_vec();
-                    for &at in e.flips.iter().take((e.param as usize).min(MAX_FLIPS)) {
-                        if let Some(x) = b.get_mut(at as usize) {
-                            *x ^= 0xff;
-                        }
-                    }
-                    damaged = b;
-                    &damaged
-                }
-                Some(PermitKind::DeliverTruncated) => &sample.payload()[..(e.param as usize).min(sample.len())],
-                Some(PermitKind::Discard) | None => continue,
-            };
-            let header = *sample.header();
-            let checked = header.verify(body).map_err(|e| e.to_string()).and_then(|m| match (&brain, m) {
-                (_, m) if m != mode => Err(format!("mode {m} payload in a {mode} run")),
-                (Brain::Driver(_), CommMode::Perception) => late_fusion::decode(&header, body, map.lanes.len()).map(Fused::Objects).map_err(|e| e.to_string()),
-                (Brain::Model(agent), _) => agent.decode(&header, body).map(|r| Fused::Model(e.sender, r)).map_err(|e| e.to_string()),
-                (Brain::Driver(_), m) => Err(format!("mode {m} payloads have no use here")),
-            });
-            match checked {
-                Ok(f) => {
-                    counts.accepted += 1;
-                    match f {
-                        Fused::Objects(objects) => shared.extend(objects),
-                        Fused::Model(s, r) => received.push((s, r)),
-                    }
-                }
-                Err(why) => {
-                    counts.rejected_corrupt += 1;
-                    tracing::debug!(vehicle, sender = e.sender, seq = e.seq, "payload rejected: {why}");
-                }
             }
-        }
-        // Anything held past the channel's expiry will never be permitted.
-        held.retain(|_, s| s.header().tick + session.max_held_payloads as u64 >= o.tick);
-
-        let mut tick = None;
-        let control = match &mut brain {
-            Brain::Driver(driver) => driver.drive(&DriverInput { obs: &o, map: &map, route: &route, truth: None, shared: &shared }),
-            Brain::Model(agent) => match agent.prefill(&o).and_then(|mut t| {
-                let m = agent.decide(&mut t, &received)?;
-                tick = Some(t);
-                Ok(m)
-            }) {
-                Ok(m) => crate::drive::control_for(&o, &m),
-                Err(e) => {
-                    tracing::error!(vehicle, tick = o.tick, "driving model failed, braking: {e}");
-                    Control::STOP
-                }
-            },
         };
+        last_heard = Instant::now();
+        let t0 = Instant::now();
+        let delivered = fuse_permitted(&p, &mut inbox, &brain, mode, map.lanes.len(), vehicle, &mut counts);
+        // Anything held past the channel's expiry will never be permitted.
+        inbox.held.retain(|_, s| s.header().tick + session.max_held_payloads as u64 >= o.tick);
+        let (control, mut tick) = decide(&mut brain, &o, &map, &route, &delivered, vehicle);
         let decide_ns = t0.elapsed().as_nanos() as u64;
-
-        // Our own payload, written straight into shared memory.
-        let mut sent = false;
-        if let Some(publisher) = &v2v_pub {
-            let gen_start = monotonic_ns();
-            match (&brain, tick.as_mut()) {
-                (Brain::Driver(_), _) => {
-                    let dets = &o.sensor.detections;
-                    let len = late_fusion::body_len(dets.len()).min(publisher.max_slice_len());
-                    let keep = len / late_fusion::RECORD_BYTES;
-                    let mut loan = publisher.loan(late_fusion::body_len(keep))?;
-                    late_fusion::encode(&dets[..keep], loan.payload_mut());
-                    let mut h = late_fusion::header(vehicle, o.tick, seq, &o.pose, keep);
-                    h.generation_ns = monotonic_ns().saturating_sub(gen_start) + decide_ns;
-                    h.seal(loan.payload_mut());
-                    h.sent_ns = monotonic_ns();
-                    *loan.header_mut() = h;
-                    loan.send()?;
-                    sent = true;
-                }
-                (Brain::Model(agent), Some(t)) => {
-                    let pose = [o.pose.x, o.pose.y, o.pose.yaw];
-                    let made = agent.outgoing(t).map_err(|e| e.to_string()).and_then(|out| match out {
-                        Some(out) => codec::header_for(&out, mode, agent.options().kv_dtype, vehicle, o.tick, seq, pose).map(|(h, len)| Some((out, h, len))).map_err(|e| e.to_string()),
-                        None => Ok(None),
-                    });
-                    match made {
-                        Ok(Some((_, _, len))) if len > publisher.max_slice_len() => {
-                            tracing::warn!(vehicle, tick = o.tick, "payload of {len} bytes exceeds --max-payload-bytes {}; not sent", publisher.max_slice_len());
-                        }
-                        Ok(Some((out, mut h, len))) => {
-                            let mut loan = publisher.loan(len)?;
-                            match codec::encode(&out, &h, loan.payload_mut()) {
-                                Ok(()) => {
-                                    h.generation_ns = monotonic_ns().saturating_sub(gen_start);
-                                    h.seal(loan.payload_mut());
-                                    h.sent_ns = monotonic_ns();
-                                    *loan.header_mut() = h;
-                                    loan.send()?;
-                                    sent = true;
-                                }
-                                Err(e) => tracing::error!(vehicle, tick = o.tick, "payload not encoded: {e}"),
-                            }
-                        }
-                        Ok(None) => {}
-                        Err(e) => tracing::error!(vehicle, tick = o.tick, "payload not generated: {e}"),
-                    }
-                }
-                (Brain::Model(_), None) => {}
-            }
-            if sent {
-                seq += 1;
-            }
+        let sent = match &ports.v2v_pub {
+            Some(publisher) => publish_payload(publisher, &brain, tick.as_mut(), &o, vehicle, seq, mode, decide_ns)?,
+            None => false,
+        };
+        if sent {
+            seq += 1;
         }
         let msg = ControlMsg {
             tick: o.tick,
@@ -306,6 +396,6 @@ pub fn run_agent(session_path: &Path, run_id: &str, vehicle: u32) -> Result<Rece
             rejected: counts.rejected_corrupt,
             missing: counts.missing,
         };
-        ctrl_pub.publish(msg, &[])?;
+        ports.ctrl_pub.publish(msg, &[])?;
     }
 }

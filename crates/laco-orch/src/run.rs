@@ -247,52 +247,78 @@ pub fn run_route(opts: &RunOptions, entry: &RouteEntry) -> Result<RouteRun, RunE
     result
 }
 
-/// The body of `run_route`, once the run's folder exists: services, children, the tick
-/// loop and the results. Every child is reaped when it returns, whatever it returns.
-fn drive_route(opts: &RunOptions, entry: &RouteEntry, started: Instant, guard: RunGuard, node: RunNode, dir: &Path) -> Result<RouteRun, RunError> {
-    let n = opts.episode.vehicles;
-    let tick_s = opts.episode.timing.tick_s();
-    let run_id = guard.run().id().to_string();
+/// The orchestrator's ends of one route's services: it creates them all, so they exist
+/// (sized) before any child opens them, and keeps them until the route is over.
+struct OrchPorts {
+    /// Observation services (the simulator publishes, agents subscribe): kept alive here.
+    _obs: Vec<SliceChannel<ObsHeader>>,
+    _ctrl: Vec<SliceChannel<ControlMsg>>,
+    ctrl_subs: Vec<laco_bus::SliceSubscriber<ControlMsg>>,
+    _permits: Vec<SliceChannel<PermitHeader>>,
+    permit_pubs: Vec<laco_bus::SlicePublisher<PermitHeader>>,
+    _v2v: Vec<SliceChannel<PayloadHeader>>,
+    /// (sender, its V2V service's subscriber): the orchestrator reads every payload's header.
+    v2v_subs: Vec<(u32, laco_bus::SliceSubscriber<PayloadHeader>)>,
+    _truth: SliceChannel<TruthHeader>,
+    truth_sub: laco_bus::SliceSubscriber<TruthHeader>,
+    _to_sim: SliceChannel<VehicleEndHeader>,
+    to_sim_pub: laco_bus::SlicePublisher<VehicleEndHeader>,
+}
 
-    // Services, sized before anyone opens them.
-    let small = |subs: usize| SliceChannelConfig { max_slice_len: 1, max_subscribers: subs, subscriber_buffer: 4, ..SliceChannelConfig::default() };
-    let obs_cfg = SliceChannelConfig { max_slice_len: 4 << 20, max_subscribers: 1, ..SliceChannelConfig::default() };
-    let held = max_held(&opts.channel, tick_s);
-    let sends = opts.comm != CommMode::Noncollab;
-    let v2v_cfg = SliceChannelConfig {
-        max_slice_len: opts.max_payload_bytes,
-        max_subscribers: n.max(2),
-        subscriber_buffer: held + 2,
-        subscriber_max_borrowed: held + 2,
-        ..SliceChannelConfig::default()
-    };
-    let mut keep_obs = Vec::new();
-    let mut ctrl_subs = Vec::new();
-    let mut permit_pubs = Vec::new();
-    let mut v2v_subs = Vec::new();
-    let mut keep = Vec::new();
-    let mut keep_v2v = Vec::new();
-    for v in 0..n as u32 {
-        keep_obs.push(SliceChannel::<ObsHeader>::create(&node, &service::obs(v), &obs_cfg)?);
-        let ctrl = SliceChannel::<ControlMsg>::create(&node, &service::ctrl(v), &small(2))?;
-        ctrl_subs.push(ctrl.subscriber()?);
-        keep.push(ctrl);
-        let permits = SliceChannel::<PermitHeader>::create(&node, &service::deliver(v), &small(1))?;
-        permit_pubs.push(permits.publisher()?);
-        if sends {
-            let ch = SliceChannel::<PayloadHeader>::create(&node, &service::v2v(v), &v2v_cfg)?;
-            v2v_subs.push((v, ch.subscriber()?));
-            keep_v2v.push(ch);
+impl OrchPorts {
+    /// Phase 1: every service of the route, sized for `n` vehicles and `held` held payloads.
+    fn open(node: &RunNode, opts: &RunOptions, held: usize) -> Result<OrchPorts, RunError> {
+        let n = opts.episode.vehicles;
+        let small = |subs: usize| SliceChannelConfig { max_slice_len: 1, max_subscribers: subs, subscriber_buffer: 4, ..SliceChannelConfig::default() };
+        let obs_cfg = SliceChannelConfig { max_slice_len: 4 << 20, max_subscribers: 1, ..SliceChannelConfig::default() };
+        let v2v_cfg = SliceChannelConfig {
+            max_slice_len: opts.max_payload_bytes,
+            max_subscribers: n.max(2),
+            subscriber_buffer: held + 2,
+            subscriber_max_borrowed: held + 2,
+            ..SliceChannelConfig::default()
+        };
+        let sends = opts.comm != CommMode::Noncollab;
+        let (mut obs, mut ctrl, mut ctrl_subs, mut permits, mut permit_pubs, mut v2v, mut v2v_subs) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for v in 0..n as u32 {
+            obs.push(SliceChannel::<ObsHeader>::create(node, &service::obs(v), &obs_cfg)?);
+            let c = SliceChannel::<ControlMsg>::create(node, &service::ctrl(v), &small(2))?;
+            ctrl_subs.push(c.subscriber()?);
+            ctrl.push(c);
+            let p = SliceChannel::<PermitHeader>::create(node, &service::deliver(v), &small(1))?;
+            permit_pubs.push(p.publisher()?);
+            permits.push(p);
+            if sends {
+                let ch = SliceChannel::<PayloadHeader>::create(node, &service::v2v(v), &v2v_cfg)?;
+                v2v_subs.push((v, ch.subscriber()?));
+                v2v.push(ch);
+            }
         }
+        let truth = SliceChannel::<TruthHeader>::create(node, service::TRUTH, &small(1))?;
+        let truth_sub = truth.subscriber()?;
+        let to_sim = SliceChannel::<VehicleEndHeader>::create(node, service::ORCH_TO_SIM, &small(1))?;
+        let to_sim_pub = to_sim.publisher()?;
+        Ok(OrchPorts { _obs: obs, _ctrl: ctrl, ctrl_subs, _permits: permits, permit_pubs, _v2v: v2v, v2v_subs, _truth: truth, truth_sub, _to_sim: to_sim, to_sim_pub })
     }
-    let truth = SliceChannel::<TruthHeader>::create(&node, service::TRUTH, &small(1))?;
-    let truth_sub = truth.subscriber()?;
-    let to_sim = SliceChannel::<VehicleEndHeader>::create(&node, service::ORCH_TO_SIM, &small(1))?;
-    let to_sim_pub = to_sim.publisher()?;
 
-    // The session every child reads.
+    /// The latest receive counters each agent reported with its control.
+    fn read_counts(&self, counts: &mut [(u64, u64, u64)]) -> Result<(), RunError> {
+        for (v, sub) in self.ctrl_subs.iter().enumerate() {
+            sub.drain(|s| {
+                let c = s.header();
+                counts[v] = (c.accepted, c.rejected, c.missing);
+            })?;
+        }
+        Ok(())
+    }
+}
+
+/// Phase 2: the session every child reads (and, with `--record`, the route's recording
+/// folder with a copy of it).
+fn write_session(opts: &RunOptions, entry: &RouteEntry, run_id: &str, dir: &Path, held: usize) -> Result<(Session, PathBuf), RunError> {
     let session = Session {
-        run_id: run_id.clone(),
+        run_id: run_id.to_string(),
         map: opts.map.clone(),
         route: entry.clone(),
         episode: opts.episode.clone(),
@@ -305,41 +331,44 @@ fn drive_route(opts: &RunOptions, entry: &RouteEntry, started: Instant, guard: R
         model: opts.model.clone(),
         record: opts.record.as_ref().map(|d| d.join(&entry.name)),
     };
-    let session_path = dir.join("session.json");
-    session.save(&session_path)?;
-    let mut v2v_log = match &session.record {
-        Some(rd) => {
-            std::fs::create_dir_all(rd).map_err(|e| RunError::Setup(format!("--record: cannot create {}: {e}", rd.display())))?;
-            session.save(&rd.join(laco_sim::record::SESSION))?;
-            Some(laco_sim::record::LineWriter::create(&rd.join(laco_sim::record::V2V))?)
-        }
-        None => None,
-    };
+    let path = dir.join("session.json");
+    session.save(&path)?;
+    if let Some(rd) = &session.record {
+        std::fs::create_dir_all(rd).map_err(|e| RunError::Setup(format!("--record: cannot create {}: {e}", rd.display())))?;
+        session.save(&rd.join(laco_sim::record::SESSION))?;
+    }
+    Ok((session, path))
+}
+
+/// Phase 2: the simulator and one agent per vehicle, from the same binary.
+fn spawn_children(opts: &RunOptions, run_id: &str, session_path: &Path, dir: &Path) -> Result<Children, RunError> {
     let sp = session_path.display().to_string();
     let mut children = Children { sim: None, agents: Vec::new() };
-    children.sim = Some(spawn(&opts.program, &["sim".into(), "--serve".into(), "--run-id".into(), run_id.clone(), "--session".into(), sp.clone()], &dir.join("sim.log"))?);
-    for v in 0..n {
-        let args = ["agent".into(), "--vehicle".into(), v.to_string(), "--run-id".into(), run_id.clone(), "--session".into(), sp.clone()];
+    let sim_args = ["sim".into(), "--serve".into(), "--run-id".into(), run_id.to_string(), "--session".into(), sp.clone()];
+    children.sim = Some(spawn(&opts.program, &sim_args, &dir.join("sim.log"))?);
+    for v in 0..opts.episode.vehicles {
+        let args = ["agent".into(), "--vehicle".into(), v.to_string(), "--run-id".into(), run_id.to_string(), "--session".into(), sp.clone()];
         children.agents.push(Some(spawn(&opts.program, &args, &dir.join(format!("agent{v}.log")))?));
     }
+    Ok(children)
+}
 
-    let waiter = Waiter::new(&node)?;
-    let _t = waiter.attach(&truth_sub)?;
-    let _c: Vec<_> = ctrl_subs.iter().map(|c| waiter.attach(c)).collect::<Result<_, _>>()?;
-    // Start-up handshake: wait until the simulator and every agent have their ports, so no
-    // message is published before its subscribers exist; then let the simulator start.
+/// Phase 3, the start-up handshake: waits until the simulator and every agent have their
+/// ports (each announces [`READY_TICK`]), so no message is published before its
+/// subscribers exist; then tells the simulator to start.
+fn handshake(ports: &OrchPorts, waiter: &Waiter, children: &mut Children, dir: &Path) -> Result<(), RunError> {
     let mut ready_sim = false;
-    let mut ready_agents = vec![false; n];
+    let mut ready_agents = vec![false; ports.ctrl_subs.len()];
     let since = Instant::now();
-    while !(ready_sim && ready_agents.iter().all(|&r| r)) {
-        truth_sub.drain(|s| ready_sim |= s.header().tick == READY_TICK)?;
-        for (v, sub) in ctrl_subs.iter().enumerate() {
+    loop {
+        ports.truth_sub.drain(|s| ready_sim |= s.header().tick == READY_TICK)?;
+        for (v, sub) in ports.ctrl_subs.iter().enumerate() {
             sub.drain(|s| ready_agents[v] |= s.header().tick == READY_TICK)?;
         }
         if ready_sim && ready_agents.iter().all(|&r| r) {
             break;
         }
-        if let Some(e) = child_failed(&mut children, &dir) {
+        if let Some(e) = child_failed(children, dir) {
             return Err(e);
         }
         if since.elapsed() > Duration::from_secs(60) {
@@ -349,244 +378,347 @@ fn drive_route(opts: &RunOptions, entry: &RouteEntry, started: Instant, guard: R
             return Err(RunError::Interrupted);
         }
     }
-    to_sim_pub.publish(VehicleEndHeader { start: 1, ..VehicleEndHeader::default() }, &[])?;
-    let mut channel = Channel::new(opts.channel.clone(), tick_s, opts.episode.seed ^ 0xc0ffee);
-    let mut history: BTreeMap<u64, [TruthEntry; MAX_VEHICLES]> = BTreeMap::new();
-    let mut schedule: Vec<Vec<(u64, PermitEntry)>> = vec![Vec::new(); n];
-    let mut stats: Vec<StatsBuilder> = vec![StatsBuilder::default(); n];
-    let mut counts: Vec<(u64, u64, u64)> = vec![(0, 0, 0); n];
-    let mut dead = vec![false; n];
-    let mut crashed = vec![false; n];
-    let mut active = vec![true; n];
-    let mut faults_done = vec![false; opts.faults.processes.len()];
-    let mut last_tick = 0u64;
-    let mut finished = false;
-    while !finished {
-        match waiter.wait(Duration::from_millis(200))? {
-            WaitOutcome::Interrupted => return Err(RunError::Interrupted),
-            WaitOutcome::TimedOut | WaitOutcome::Ready => {}
+    ports.to_sim_pub.publish(VehicleEndHeader { start: 1, ..VehicleEndHeader::default() }, &[])?;
+    Ok(())
+}
+
+/// The simulator's exit status as the route's error, with its log.
+fn sim_failed(status: std::process::ExitStatus, dir: &Path) -> RunError {
+    let log = std::fs::read_to_string(dir.join("sim.log")).unwrap_or_default();
+    RunError::Simulator(format!("{status}: {}", log.trim()))
+}
+
+/// What the orchestrator tracks during a route's tick loop.
+struct Enforcer<'o> {
+    opts: &'o RunOptions,
+    n: usize,
+    held: usize,
+    channel: Channel,
+    /// Connected vehicles' ground truth of recent ticks (where a receiver was when a message was sent).
+    history: BTreeMap<u64, [TruthEntry; MAX_VEHICLES]>,
+    /// Per receiver: (tick it may consume it, the permit entry), decided but not yet published.
+    schedule: Vec<Vec<(u64, PermitEntry)>>,
+    stats: Vec<StatsBuilder>,
+    /// Per vehicle: the receive counters its agent last reported (accepted, rejected, missing).
+    counts: Vec<(u64, u64, u64)>,
+    dead: Vec<bool>,
+    crashed: Vec<bool>,
+    active: Vec<bool>,
+    faults_done: Vec<bool>,
+    last_tick: u64,
+    v2v_log: Option<laco_sim::record::LineWriter>,
+}
+
+impl<'o> Enforcer<'o> {
+    fn new(opts: &'o RunOptions, held: usize, v2v_log: Option<laco_sim::record::LineWriter>) -> Self {
+        let n = opts.episode.vehicles;
+        Enforcer {
+            opts,
+            n,
+            held,
+            channel: Channel::new(opts.channel.clone(), opts.episode.timing.tick_s(), opts.episode.seed ^ 0xc0ffee),
+            history: BTreeMap::new(),
+            schedule: vec![Vec::new(); n],
+            stats: vec![StatsBuilder::default(); n],
+            counts: vec![(0, 0, 0); n],
+            dead: vec![false; n],
+            crashed: vec![false; n],
+            active: vec![true; n],
+            faults_done: vec![false; opts.faults.processes.len()],
+            last_tick: 0,
+            v2v_log,
         }
-        // Dead children: an agent that exits while its vehicle drives has crashed. One that
-        // exits successfully has read its vehicle's end from the simulator, whose truth
-        // saying so may simply not have been read here yet: not a crash.
+    }
+
+    /// Phase 4, the tick loop: until the simulator says the route is done (or exits), each
+    /// wake-up reaps dead agents, then handles every new truth ([`Enforcer::on_truth`]),
+    /// then reads the agents' receive counters.
+    fn tick_loop(&mut self, ports: &OrchPorts, waiter: &Waiter, children: &mut Children, dir: &Path) -> Result<(), RunError> {
+        let mut finished = false;
+        while !finished {
+            match waiter.wait(Duration::from_millis(200))? {
+                WaitOutcome::Interrupted => return Err(RunError::Interrupted),
+                WaitOutcome::TimedOut | WaitOutcome::Ready => {}
+            }
+            self.reap_agents(ports, children)?;
+            // A simulator that has exited normally may have published truths (the last one
+            // included) and the agents messages that are not read yet: read them all first, or
+            // a loaded machine would end the run a tick early (seen as one message and one tick
+            // fewer in deterministic results).
+            let mut sim_exited = false;
+            if let Some(c) = &mut children.sim {
+                if let Ok(Some(status)) = c.try_wait() {
+                    children.sim = None;
+                    if !status.success() {
+                        return Err(sim_failed(status, dir));
+                    }
+                    sim_exited = true;
+                }
+            }
+            let mut truths = Vec::new();
+            ports.truth_sub.drain(|s| {
+                if s.header().tick != READY_TICK {
+                    truths.push(*s.header())
+                }
+            })?;
+            for t in truths {
+                finished |= self.on_truth(&t, ports, children)?;
+            }
+            ports.read_counts(&mut self.counts)?;
+            if sim_exited {
+                break;
+            }
+        }
+        Ok(())
+    }
+
+    /// Dead children: an agent that exits while its vehicle drives has crashed (the
+    /// simulator is told). One that exits successfully has read its vehicle's end from the
+    /// simulator, whose truth saying so may simply not have been read here yet: not a crash.
+    fn reap_agents(&mut self, ports: &OrchPorts, children: &mut Children) -> Result<(), RunError> {
         let mut ended = VehicleEndHeader::default();
         for (v, slot) in children.agents.iter_mut().enumerate() {
             let Some(c) = slot else { continue };
             if let Ok(Some(status)) = c.try_wait() {
                 *slot = None;
                 if status.success() {
-                    dead[v] = true;
-                } else if active[v] && !dead[v] {
+                    self.dead[v] = true;
+                } else if self.active[v] && !self.dead[v] {
                     tracing::warn!(vehicle = v, "agent exited while driving ({status})");
-                    dead[v] = true;
-                    crashed[v] = true;
+                    self.dead[v] = true;
+                    self.crashed[v] = true;
                     ended.ended[ended.count as usize] = [v as u32, VehicleEnd::AgentCrashed as u32];
                     ended.count += 1;
                 }
             }
         }
         if ended.count > 0 {
-            to_sim_pub.publish(ended, &[])?;
+            ports.to_sim_pub.publish(ended, &[])?;
         }
-        // A simulator that has exited normally may have published truths (the last one
-        // included) and the agents messages that are not read yet: read them all first, or
-        // a loaded machine would end the run a tick early (seen as one message and one tick
-        // fewer in deterministic results).
-        let mut sim_exited = false;
-        if let Some(c) = &mut children.sim {
-            if let Ok(Some(status)) = c.try_wait() {
-                children.sim = None;
-                if !status.success() {
-                    let log = std::fs::read_to_string(dir.join("sim.log")).unwrap_or_default();
-                    return Err(RunError::Simulator(format!("{status}: {}", log.trim())));
-                }
-                sim_exited = true;
-            }
+        Ok(())
+    }
+
+    /// One tick's truth: remember where everyone was, inject the process faults due, decide
+    /// the fate of the messages sent during the previous tick, publish this tick's permits.
+    /// Returns whether the route is done.
+    fn on_truth(&mut self, t: &TruthHeader, ports: &OrchPorts, children: &Children) -> Result<bool, RunError> {
+        self.last_tick = t.tick;
+        self.history.insert(t.tick, t.entries);
+        while self.history.len() > self.held + 4 {
+            self.history.pop_first();
         }
-        let mut truths = Vec::new();
-        truth_sub.drain(|s| {
-            if s.header().tick != READY_TICK {
-                truths.push(*s.header())
-            }
-        })?;
-        for t in truths {
-            last_tick = t.tick;
-            history.insert(t.tick, t.entries);
-            while history.len() > held + 4 {
-                history.pop_first();
-            }
-            for v in 0..n {
-                active[v] = t.entries[v].active == 1 && !dead[v];
-            }
-            // Process faults due by now.
-            for (k, f) in opts.faults.processes.iter().enumerate() {
-                if faults_done[k] || t.time_s < f.at_s {
-                    continue;
-                }
-                faults_done[k] = true;
-                if let Some(Some(c)) = children.agents.get(f.vehicle as usize) {
-                    let sig = match f.kind {
-                        ProcessFaultKind::Kill => libc::SIGKILL,
-                        ProcessFaultKind::Hang => libc::SIGSTOP,
-                    };
-                    tracing::info!(vehicle = f.vehicle, ?f.kind, at_s = t.time_s, "injecting a process fault");
-                    unsafe {
-                        libc::kill(c.id() as i32, sig);
-                    }
-                }
-            }
-            // Messages sent during the previous tick: decide their fate per receiver.
-            let mut msgs: Vec<MessageInfo> = Vec::new();
-            for (sender, sub) in &v2v_subs {
-                sub.drain(|s| {
-                    let h = s.header();
-                    if h.sender == *sender {
-                        msgs.push(MessageInfo {
-                            sender: h.sender,
-                            seq: h.seq,
-                            tick: h.tick,
-                            bytes: s.len(),
-                            // Measured on the wall clock: left out of deterministic results.
-                            generation_s: if opts.deterministic { 0.0 } else { h.generation_ns as f64 * 1e-9 },
-                            sender_pos: [h.pose[0], h.pose[1]],
-                        });
-                    }
-                })?;
-            }
-            msgs.sort_by_key(|m| (m.tick, m.sender, m.seq));
-            for m in &msgs {
-                stats[m.sender as usize].sent(m.bytes);
-                let tx = channel.transmit(m);
-                let Some(at_send) = history.get(&m.tick) else { continue };
-                for r in 0..n {
-                    // Whether the receiver drove when the message was sent decides, not when
-                    // this process noticed that a finished agent exited (a wall-clock race
-                    // that made deterministic results differ by a delivery under load).
-                    if r == m.sender as usize || crashed[r] || at_send[r].active == 0 {
-                        continue;
-                    }
-                    let fate = channel.fate(m, tx, r as u32, [at_send[r].x, at_send[r].y]);
-                    let latency_ms = (m.generation_s + if let Fate::Deliver { delay_s, .. } = &fate { *delay_s } else { 0.0 }) * 1e3;
-                    stats[r].received(&fate, latency_ms);
-                    if let Some(log) = v2v_log.as_mut() {
-                        let (name, at_tick) = match &fate {
-                            Fate::Deliver { at_tick, .. } => ("deliver", Some(*at_tick)),
-                            Fate::OutOfRange => ("out_of_range", None),
-                            Fate::Lost => ("lost", None),
-                            Fate::Expired => ("expired", None),
-                        };
-                        let rec = laco_sim::record::V2vRecord { tick: m.tick, sender: m.sender, receiver: r as u32, seq: m.seq, bytes: m.bytes as u64, fate: name.into(), at_tick, latency_ms };
-                        log.write(&rec)?;
-                    }
-                    let mut e = PermitEntry { sender: m.sender, seq: m.seq, kind: PermitKind::Discard as u32, ..PermitEntry::default() };
-                    let at = match &fate {
-                        Fate::Deliver { at_tick, delay_s, damage } => {
-                            e.delay_ns = (delay_s * 1e9) as u64;
-                            match damage {
-                                None => e.kind = PermitKind::Deliver as u32,
-                                Some(Damage::Truncate(len)) => {
-                                    e.kind = PermitKind::DeliverTruncated as u32;
-                                    e.param = *len;
-                                }
-                                Some(Damage::Flip(at)) => {
-                                    e.kind = PermitKind::DeliverFlipped as u32;
-                                    e.param = at.len().min(MAX_FLIPS) as u64;
-                                    for (slot, &a) in e.flips.iter_mut().zip(at) {
-                                        *slot = a;
-                                    }
-                                }
-                            }
-                            *at_tick
-                        }
-                        _ => t.tick,
-                    };
-                    schedule[r].push((at, e));
-                }
-            }
-            // Permits of this tick for every driving vehicle (empty ones too: they release it).
-            for r in 0..n {
-                if !active[r] {
-                    schedule[r].clear();
-                    continue;
-                }
-                let mut p = PermitHeader { tick: t.tick, vehicle: r as u32, ..PermitHeader::default() };
-                let mut later = Vec::new();
-                for (at, e) in schedule[r].drain(..) {
-                    if at <= t.tick && (p.count as usize) < MAX_PERMITS {
-                        p.entries[p.count as usize] = e;
-                        p.count += 1;
-                    } else {
-                        later.push((at, e));
-                    }
-                }
-                schedule[r] = later;
-                permit_pubs[r].publish(p, &[])?;
-            }
-            if t.done == 1 {
-                finished = true;
-            }
+        for v in 0..self.n {
+            self.active[v] = t.entries[v].active == 1 && !self.dead[v];
         }
-        for (v, sub) in ctrl_subs.iter().enumerate() {
-            sub.drain(|s| {
-                let c = s.header();
-                counts[v] = (c.accepted, c.rejected, c.missing);
-            })?;
-        }
-        if sim_exited {
-            break;
+        self.inject_faults(t, children);
+        self.route_messages(t, ports)?;
+        self.publish_permits(t, ports)?;
+        Ok(t.done == 1)
+    }
+
+    /// Process faults due by the truth's time: SIGKILL (kill) or SIGSTOP (hang) to an agent.
+    fn inject_faults(&mut self, t: &TruthHeader, children: &Children) {
+        for (k, f) in self.opts.faults.processes.iter().enumerate() {
+            if self.faults_done[k] || t.time_s < f.at_s {
+                continue;
+            }
+            self.faults_done[k] = true;
+            if let Some(Some(c)) = children.agents.get(f.vehicle as usize) {
+                let sig = match f.kind {
+                    ProcessFaultKind::Kill => libc::SIGKILL,
+                    ProcessFaultKind::Hang => libc::SIGSTOP,
+                };
+                tracing::info!(vehicle = f.vehicle, ?f.kind, at_s = t.time_s, "injecting a process fault");
+                unsafe {
+                    libc::kill(c.id() as i32, sig);
+                }
+            }
         }
     }
-    // The simulator writes its results and exits; agents end with their routes.
+
+    /// The messages sent since the last truth, from their headers alone, in a fixed order
+    /// (tick, sender, sequence), so the channel's random draws do not depend on arrival.
+    fn read_messages(&self, ports: &OrchPorts) -> Result<Vec<MessageInfo>, RunError> {
+        let mut msgs: Vec<MessageInfo> = Vec::new();
+        for (sender, sub) in &ports.v2v_subs {
+            sub.drain(|s| {
+                let h = s.header();
+                if h.sender == *sender {
+                    msgs.push(MessageInfo {
+                        sender: h.sender,
+                        seq: h.seq,
+                        tick: h.tick,
+                        bytes: s.len(),
+                        // Measured on the wall clock: left out of deterministic results.
+                        generation_s: if self.opts.deterministic { 0.0 } else { h.generation_ns as f64 * 1e-9 },
+                        sender_pos: [h.pose[0], h.pose[1]],
+                    });
+                }
+            })?;
+        }
+        msgs.sort_by_key(|m| (m.tick, m.sender, m.seq));
+        Ok(msgs)
+    }
+
+    /// Decides each message's fate for each receiver (the channel model), counts it, records
+    /// it, and schedules the receiver's permit for the tick it may consume it.
+    fn route_messages(&mut self, t: &TruthHeader, ports: &OrchPorts) -> Result<(), RunError> {
+        for m in &self.read_messages(ports)? {
+            self.stats[m.sender as usize].sent(m.bytes);
+            let tx = self.channel.transmit(m);
+            let Some(at_send) = self.history.get(&m.tick) else { continue };
+            for r in 0..self.n {
+                // Whether the receiver drove when the message was sent decides, not when
+                // this process noticed that a finished agent exited (a wall-clock race
+                // that made deterministic results differ by a delivery under load).
+                if r == m.sender as usize || self.crashed[r] || at_send[r].active == 0 {
+                    continue;
+                }
+                let fate = self.channel.fate(m, tx, r as u32, [at_send[r].x, at_send[r].y]);
+                let latency_ms = (m.generation_s + if let Fate::Deliver { delay_s, .. } = &fate { *delay_s } else { 0.0 }) * 1e3;
+                self.stats[r].received(&fate, latency_ms);
+                if let Some(log) = self.v2v_log.as_mut() {
+                    log.write(&v2v_record(m, r as u32, &fate, latency_ms))?;
+                }
+                let (at, e) = permit_for(m, &fate, t.tick);
+                self.schedule[r].push((at, e));
+            }
+        }
+        Ok(())
+    }
+
+    /// This tick's permit for every driving vehicle (empty ones too: they release it).
+    fn publish_permits(&mut self, t: &TruthHeader, ports: &OrchPorts) -> Result<(), RunError> {
+        for r in 0..self.n {
+            if !self.active[r] {
+                self.schedule[r].clear();
+                continue;
+            }
+            let mut p = PermitHeader { tick: t.tick, vehicle: r as u32, ..PermitHeader::default() };
+            let mut later = Vec::new();
+            for (at, e) in self.schedule[r].drain(..) {
+                if at <= t.tick && (p.count as usize) < MAX_PERMITS {
+                    p.entries[p.count as usize] = e;
+                    p.count += 1;
+                } else {
+                    later.push((at, e));
+                }
+            }
+            self.schedule[r] = later;
+            ports.permit_pubs[r].publish(p, &[])?;
+        }
+        Ok(())
+    }
+
+    /// Each vehicle's scored result with what the channel did to its messages.
+    fn vehicle_runs(&self, result: Vec<laco_sim::episode::VehicleResult>) -> Vec<VehicleRun> {
+        result
+            .into_iter()
+            .map(|r| {
+                let v = r.id as usize;
+                let mut s = self.stats.get(v).cloned().unwrap_or_default();
+                let (_, rejected, missing) = self.counts.get(v).copied().unwrap_or_default();
+                s.rejected_corrupt = rejected;
+                s.lost += missing;
+                s.delivered = s.delivered.saturating_sub(missing);
+                VehicleRun { result: r, comm: s.finish() }
+            })
+            .collect()
+    }
+}
+
+/// The recording line of one message's fate at one receiver.
+fn v2v_record(m: &MessageInfo, receiver: u32, fate: &Fate, latency_ms: f64) -> laco_sim::record::V2vRecord {
+    let (name, at_tick) = match fate {
+        Fate::Deliver { at_tick, .. } => ("deliver", Some(*at_tick)),
+        Fate::OutOfRange => ("out_of_range", None),
+        Fate::Lost => ("lost", None),
+        Fate::Expired => ("expired", None),
+    };
+    laco_sim::record::V2vRecord { tick: m.tick, sender: m.sender, receiver, seq: m.seq, bytes: m.bytes as u64, fate: name.into(), at_tick, latency_ms }
+}
+
+/// The permit entry of a message's fate, and the tick from which the receiver may use it
+/// (a discard is published at once: the receiver releases the message).
+fn permit_for(m: &MessageInfo, fate: &Fate, now: u64) -> (u64, PermitEntry) {
+    let mut e = PermitEntry { sender: m.sender, seq: m.seq, kind: PermitKind::Discard as u32, ..PermitEntry::default() };
+    let Fate::Deliver { at_tick, delay_s, damage } = fate else { return (now, e) };
+    e.delay_ns = (delay_s * 1e9) as u64;
+    match damage {
+        None => e.kind = PermitKind::Deliver as u32,
+        Some(Damage::Truncate(len)) => {
+            e.kind = PermitKind::DeliverTruncated as u32;
+            e.param = *len;
+        }
+        Some(Damage::Flip(at)) => {
+            e.kind = PermitKind::DeliverFlipped as u32;
+            e.param = at.len().min(MAX_FLIPS) as u64;
+            for (slot, &a) in e.flips.iter_mut().zip(at) {
+                *slot = a;
+            }
+        }
+    }
+    (*at_tick, e)
+}
+
+/// Phase 5: the simulator writes its results and exits (within 30 s of the last tick).
+fn await_sim_exit(children: &mut Children, dir: &Path) -> Result<(), RunError> {
     let deadline = Instant::now() + Duration::from_secs(30);
     while let Some(c) = &mut children.sim {
         match c.try_wait() {
             Ok(Some(status)) => {
                 children.sim = None;
                 if !status.success() {
-                    let log = std::fs::read_to_string(dir.join("sim.log")).unwrap_or_default();
-                    return Err(RunError::Simulator(format!("{status}: {}", log.trim())));
+                    return Err(sim_failed(status, dir));
                 }
             }
             _ if Instant::now() > deadline => return Err(RunError::Simulator("did not exit after the last tick".into())),
             _ => std::thread::sleep(Duration::from_millis(10)),
         }
     }
-    for (v, sub) in ctrl_subs.iter().enumerate() {
-        sub.drain(|s| {
-            let c = s.header();
-            counts[v] = (c.accepted, c.rejected, c.missing);
-        })?;
-    }
+    Ok(())
+}
+
+/// The body of `run_route`, once the run's folder exists, in its phases: services (1), the
+/// session and the children (2), the handshake (3), the tick loop (4), shutdown and results
+/// (5). Every child is reaped when it returns, whatever it returns.
+fn drive_route(opts: &RunOptions, entry: &RouteEntry, started: Instant, guard: RunGuard, node: RunNode, dir: &Path) -> Result<RouteRun, RunError> {
+    let run_id = guard.run().id().to_string();
+    let held = max_held(&opts.channel, opts.episode.timing.tick_s());
+    let ports = OrchPorts::open(&node, opts, held)?;
+    let (session, session_path) = write_session(opts, entry, &run_id, dir, held)?;
+    let v2v_log = match &session.record {
+        Some(rd) => Some(laco_sim::record::LineWriter::create(&rd.join(laco_sim::record::V2V))?),
+        None => None,
+    };
+    let mut children = spawn_children(opts, &run_id, &session_path, dir)?;
+    let waiter = Waiter::new(&node)?;
+    let truth_wakeup = waiter.attach(&ports.truth_sub)?;
+    let ctrl_wakeups: Vec<_> = ports.ctrl_subs.iter().map(|c| waiter.attach(c)).collect::<Result<_, _>>()?;
+    handshake(&ports, &waiter, &mut children, dir)?;
+    let mut enforcer = Enforcer::new(opts, held, v2v_log);
+    enforcer.tick_loop(&ports, &waiter, &mut children, dir)?;
+    await_sim_exit(&mut children, dir)?;
+    ports.read_counts(&mut enforcer.counts)?;
     children.kill_all();
-    if let Some(log) = v2v_log {
+    if let Some(log) = enforcer.v2v_log.take() {
         log.finish()?;
     }
     let text = std::fs::read_to_string(&session.results).map_err(|e| RunError::Io { what: format!("{}", session.results.display()), source: e })?;
     let result: RouteResult = serde_json::from_str(&text).map_err(|e| RunError::Simulator(format!("unreadable results: {e}")))?;
-    let vehicles: Vec<VehicleRun> = result
-        .vehicles
-        .into_iter()
-        .map(|r| {
-            let v = r.id as usize;
-            let mut s = stats.get(v).cloned().unwrap_or_default();
-            let (_, rejected, missing) = counts.get(v).copied().unwrap_or_default();
-            s.rejected_corrupt = rejected;
-            s.lost += missing;
-            s.delivered = s.delivered.saturating_sub(missing);
-            VehicleRun { result: r, comm: s.finish() }
-        })
-        .collect();
-    drop(_c);
-    drop(_t);
+    let vehicles = enforcer.vehicle_runs(result.vehicles);
+    let last_tick = enforcer.last_tick;
+    drop(ctrl_wakeups);
+    drop(truth_wakeup);
     drop(waiter);
-    drop((keep_obs, keep, keep_v2v, truth, to_sim, permit_pubs, v2v_subs, ctrl_subs, truth_sub, to_sim_pub));
+    drop(ports);
     drop(node);
     guard.cleanup()?;
     let troubled = vehicles.iter().any(|v| matches!(v.result.termination, Termination::AgentCrashed | Termination::CommTimeout));
     if troubled {
         tracing::warn!(dir = %dir.display(), "a vehicle's agent crashed or timed out: its log is kept");
     } else if !opts.keep_work_dir {
-        if let Err(e) = std::fs::remove_dir_all(&dir) {
+        if let Err(e) = std::fs::remove_dir_all(dir) {
             // The route is scored: a folder that cannot be removed is no reason to lose that.
             tracing::warn!(dir = %dir.display(), "could not remove the route's process folder: {e}");
         }

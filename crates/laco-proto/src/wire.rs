@@ -11,6 +11,37 @@
 //!
 //! Every header is `#[repr(C)]` with a fixed type name; every field that came from another
 //! process is checked by its reader before use.
+//!
+//! ## The tick protocol
+//!
+//! A route has three kinds of process: the orchestrator (`laco run`: `laco_orch::run`), the
+//! simulator (`laco sim --serve`: `laco_orch::sim_server`) and one agent per connected
+//! vehicle (`laco agent`: `laco_agent::process`).
+//!
+//! Start-up:
+//! 1. the orchestrator creates every service above, writes the [`Session`](crate::Session)
+//!    and spawns the simulator and the agents;
+//! 2. each child opens its ports, then announces [`READY_TICK`] (the simulator on
+//!    `sim/truth`, agent v on `agent/ctrl/<v>`);
+//! 3. once all have, the orchestrator sends `start` on `orch/sim`.
+//!
+//! Each tick k:
+//! 1. the simulator publishes each driving vehicle's observation of tick k (`sim/obs/<v>`)
+//!    and the ground truth of tick k (`sim/truth`);
+//! 2. on that truth, the orchestrator reads the headers of the payloads sent during tick
+//!    k − 1 (`v2v/out/*`), decides each one's fate per receiver with the channel model, and
+//!    publishes every driving vehicle's permit of tick k (`orch/deliver/<v>`), empty or not;
+//! 3. agent v, holding its observation and permit of tick k, fuses what the permit delivers
+//!    (payloads wait in shared memory from their publication until a permit names them),
+//!    decides, publishes its own payload of tick k (`v2v/out/<v>`), then its control with
+//!    its receive counters (`agent/ctrl/<v>`);
+//! 4. the simulator, once it has the control of tick k of every driving vehicle (a vehicle
+//!    silent for the communication timeout, or whose agent the orchestrator reports dead on
+//!    `orch/sim`, ends its route), steps the world to tick k + 1.
+//!
+//! End: the simulator publishes a last truth marked `done`, writes its results and exits;
+//! agents end with their vehicles; the orchestrator reaps every child and removes the
+//! run's shared memory.
 
 use iceoryx2::prelude::ZeroCopySend;
 
