@@ -369,11 +369,7 @@ pub fn rollout(
                 .iter()
                 .map(|&(i, trace, reason, shared_trace)| {
                     let collab = shared_trace.map(|(trace, alone)| {
-                        let me = obs[i].pose.pos();
-                        let sender = (0..n)
-                            .filter(|&j| j != i && world.cavs[j].active())
-                            .filter_map(|j| previous[j].as_ref().map(|(o, m)| (j, o, m)))
-                            .min_by(|a, b| (a.1.pose.pos() - me).norm().total_cmp(&(b.1.pose.pos() - me).norm()));
+                        let sender = nearest_sender(i, &obs[i], &world, &previous);
                         CollabTick { shared: &shared_with[i], trace, alone, fused_memory: &fused_memories[i], fused: &fused_obs[i], sender, hazards: &hazards }
                     });
                     TickView { vehicle: i, obs: &obs[i], memory: &memories[i], trace, reason, collab }
@@ -389,6 +385,21 @@ pub fn rollout(
         world.step(&controls);
     }
     Ok(())
+}
+
+/// The nearest other driving vehicle's observation and memory of the previous tick: the
+/// collaborator whose payload vehicle `i`'s sample carries.
+fn nearest_sender<'a>(
+    i: usize,
+    obs: &laco_sim::observation::Observation,
+    world: &laco_sim::world::World,
+    previous: &'a [Option<(laco_sim::observation::Observation, EgoMemory)>],
+) -> Option<(usize, &'a laco_sim::observation::Observation, &'a EgoMemory)> {
+    let me = obs.pose.pos();
+    (0..previous.len())
+        .filter(|&j| j != i && world.cavs[j].active())
+        .filter_map(|j| previous[j].as_ref().map(|(o, m)| (j, o, m)))
+        .min_by(|a, b| (a.1.pose.pos() - me).norm().total_cmp(&(b.1.pose.pos() - me).norm()))
 }
 
 /// `obs` with `shared` detections merged into its own (late fusion,

@@ -796,8 +796,18 @@ pub fn route_world(obs: &Observation) -> Vec<Vec2> {
     obs.waypoints.iter().map(|w| obs.pose.to_world(Vec2::new(w[0], w[1]))).collect()
 }
 
-/// The model's input frame for `obs` (taken with `rig`) and the ego's memory, in `layout`.
+/// The model's input frame for `obs` (taken with `rig`) and the ego's memory, in `layout`:
+/// the observation tokens (patches, then objects), the state, the route.
 pub fn frame(layout: Layout, obs: &Observation, rig: &RigSpec, mem: &EgoMemory) -> Frame {
+    let (obs_f, n_obs) = observation_tokens(layout, obs, rig, mem);
+    let state = state_features(layout, obs, mem);
+    let (route, n_route) = route_features(obs);
+    Frame { obs: obs_f, n_obs, state, route, n_route }
+}
+
+/// The observation tokens, flattened (`layout.obs_dim()` floats each), and their count: one
+/// patch token per `RAYS_PER_TOKEN` rays of each camera, then the object tokens.
+fn observation_tokens(layout: Layout, obs: &Observation, rig: &RigSpec, mem: &EgoMemory) -> (Vec<f32>, usize) {
     let obs_dim = layout.obs_dim();
     let pose = obs.pose;
     let origin = pose.pos() + pose.forward() * rig.mount_forward_m;
@@ -847,7 +857,13 @@ pub fn frame(layout: Layout, obs: &Observation, rig: &RigSpec, mem: &EgoMemory) 
         push_object(&mut obs_f, layout, k, users.get(k), pose.pos());
         n_obs += 1;
     }
+    (obs_f, n_obs)
+}
 
+/// The state vector: pose, speed, steer, the light and stop sign ahead, standing time, the
+/// command, route left, and the layout's lead, stop-point and kerb fields.
+fn state_features(layout: Layout, obs: &Observation, mem: &EgoMemory) -> Vec<f32> {
+    let pose = obs.pose;
     let mut state = Vec::with_capacity(layout.state_dim());
     push_pos(&mut state, pose.pos());
     state.push(pose.yaw.cos() as f32);
@@ -913,7 +929,12 @@ pub fn frame(layout: Layout, obs: &Observation, rig: &RigSpec, mem: &EgoMemory) 
         }
     }
     debug_assert_eq!(state.len(), layout.state_dim());
+    state
+}
 
+/// The route waypoints' features (position, direction, distance along) and their count.
+fn route_features(obs: &Observation) -> (Vec<f32>, usize) {
+    let pose = obs.pose;
     let wps = route_world(obs);
     let mut route = Vec::with_capacity(wps.len().max(1) * ROUTE_DIM);
     for (k, &w) in wps.iter().enumerate() {
@@ -930,7 +951,7 @@ pub fn frame(layout: Layout, obs: &Observation, rig: &RigSpec, mem: &EgoMemory) 
         route.push((((k + 1) as f64 * WAYPOINT_SPACING_M) / 40.0) as f32);
     }
     let n_route = wps.len();
-    Frame { obs: obs_f, n_obs, state, route, n_route }
+    (route, n_route)
 }
 
 #[cfg(test)]

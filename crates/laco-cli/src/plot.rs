@@ -162,52 +162,9 @@ fn plot_png(path: &std::path::Path, title: &str, x_label: &str, series: &[Series
     let (left, right, top, bottom) = (90.0f32, 20.0f32, 50.0f32, 60.0f32);
     let pw = w as f32 - left - right;
     let ph = h as f32 - top - bottom;
-    let shown = |y: f64| y.is_finite() && (axis == YAxis::Linear || y > 0.0);
-    let spread_at = |s: &Series, i: usize| s.spread.get(i).copied().filter(|d| d.is_finite() && *d > 0.0).unwrap_or(0.0);
-    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-    for s in series {
-        for (i, &(x, y)) in s.points.iter().enumerate() {
-            if !shown(y) || !x.is_finite() {
-                continue;
-            }
-            let d = if axis == YAxis::Linear { spread_at(s, i) } else { 0.0 };
-            x0 = x0.min(x);
-            x1 = x1.max(x);
-            y0 = y0.min(y - d);
-            y1 = y1.max(y + d);
-        }
-    }
-    if x0 > x1 {
-        return Err("nothing to plot".into());
-    }
-    if x1 - x0 < 1e-9 {
-        x1 = x0 + 1.0;
-    }
-    // The y range in axis units (log10 for Log) and the grid values.
-    let (a0, a1, grid) = match axis {
-        YAxis::Log => {
-            let (a0, a1) = (y0.log10().floor(), y1.log10().ceil().max(y0.log10().floor() + 1.0));
-            let mut grid = Vec::new();
-            let mut k = a0;
-            while k < a1 + 1e-9 {
-                for m in [1.0, 2.0, 5.0] {
-                    let y = m * 10f64.powf(k);
-                    if y.log10() <= a1 + 1e-9 {
-                        grid.push(y);
-                    }
-                }
-                k += 1.0;
-            }
-            (a0, a1, grid)
-        }
-        YAxis::Linear => {
-            let lo = y0.min(0.0);
-            let hi = if y1 - lo < 1e-9 { lo + 1.0 } else { y1 };
-            let step = nice_step(hi - lo, 5.0);
-            let (lo, hi) = ((lo / step).floor() * step, (hi / step).ceil() * step);
-            (lo, hi, round_ticks(lo, hi, 5.0))
-        }
-    };
+    let shown = |y: f64| shown(axis, y);
+    let (x0, x1, y0, y1) = data_range(series, axis).ok_or("nothing to plot")?;
+    let (a0, a1, grid) = y_grid(axis, y0, y1);
     let to_axis = |y: f64| if axis == YAxis::Log { y.log10() } else { y };
     let sx = |x: f64| left + ((x - x0) / (x1 - x0)) as f32 * pw;
     let sy = |y: f64| top + ph - ((to_axis(y) - a0) / (a1 - a0)) as f32 * ph;
@@ -278,6 +235,69 @@ fn plot_png(path: &std::path::Path, title: &str, x_label: &str, series: &[Series
         text(&mut pix, left + pw - 240.0, ly, 2.0, black, s.label);
     }
     pix.save_png(path).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// Whether a value can be drawn on `axis` (finite; positive on a log axis).
+fn shown(axis: YAxis, y: f64) -> bool {
+    y.is_finite() && (axis == YAxis::Linear || y > 0.0)
+}
+
+/// Series `s`'s spread at point `i` (0 where none is given).
+fn spread_at(s: &Series, i: usize) -> f64 {
+    s.spread.get(i).copied().filter(|d| d.is_finite() && *d > 0.0).unwrap_or(0.0)
+}
+
+/// The drawable points' x and y range (error bars included on a linear axis); `None`
+/// when nothing can be drawn.
+fn data_range(series: &[Series], axis: YAxis) -> Option<(f64, f64, f64, f64)> {
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for s in series {
+        for (i, &(x, y)) in s.points.iter().enumerate() {
+            if !shown(axis, y) || !x.is_finite() {
+                continue;
+            }
+            let d = if axis == YAxis::Linear { spread_at(s, i) } else { 0.0 };
+            x0 = x0.min(x);
+            x1 = x1.max(x);
+            y0 = y0.min(y - d);
+            y1 = y1.max(y + d);
+        }
+    }
+    if x0 > x1 {
+        return None;
+    }
+    if x1 - x0 < 1e-9 {
+        x1 = x0 + 1.0;
+    }
+    Some((x0, x1, y0, y1))
+}
+
+/// The y range in axis units (log10 on a log axis) and the grid values.
+fn y_grid(axis: YAxis, y0: f64, y1: f64) -> (f64, f64, Vec<f64>) {
+    match axis {
+        YAxis::Log => {
+            let (a0, a1) = (y0.log10().floor(), y1.log10().ceil().max(y0.log10().floor() + 1.0));
+            let mut grid = Vec::new();
+            let mut k = a0;
+            while k < a1 + 1e-9 {
+                for m in [1.0, 2.0, 5.0] {
+                    let y = m * 10f64.powf(k);
+                    if y.log10() <= a1 + 1e-9 {
+                        grid.push(y);
+                    }
+                }
+                k += 1.0;
+            }
+            (a0, a1, grid)
+        }
+        YAxis::Linear => {
+            let lo = y0.min(0.0);
+            let hi = if y1 - lo < 1e-9 { lo + 1.0 } else { y1 };
+            let step = nice_step(hi - lo, 5.0);
+            let (lo, hi) = ((lo / step).floor() * step, (hi / step).ceil() * step);
+            (lo, hi, round_ticks(lo, hi, 5.0))
+        }
+    }
 }
 
 /// Mean of each window of `n` points (a readable curve from noisy per-step losses).

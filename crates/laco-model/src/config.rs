@@ -182,6 +182,13 @@ impl ModelConfig {
             field: field.to_string(),
             reason,
         };
+        self.check_sizes(&bad)?;
+        self.check_numbers(&bad)?;
+        self.check_biases(&bad)
+    }
+
+    /// Sizes and head counts: nonzero, dividing, even where rotary positions need it, no overflow.
+    fn check_sizes(&self, bad: &dyn Fn(&str, String) -> ModelError) -> Result<()> {
         for (field, v) in [
             ("vocab_size", self.vocab_size),
             ("hidden_size", self.hidden_size),
@@ -228,6 +235,11 @@ impl ModelConfig {
         {
             return Err(bad("hidden_size", "sizes overflow".into()));
         }
+        Ok(())
+    }
+
+    /// The norm's epsilon and the rotary embedding's base and scaling.
+    fn check_numbers(&self, bad: &dyn Fn(&str, String) -> ModelError) -> Result<()> {
         if !(self.rms_norm_eps.is_finite() && self.rms_norm_eps > 0.0) {
             return Err(bad(
                 "rms_norm_eps",
@@ -282,6 +294,11 @@ impl ModelConfig {
                 }
             }
         }
+        Ok(())
+    }
+
+    /// Biases the architecture allows.
+    fn check_biases(&self, bad: &dyn Fn(&str, String) -> ModelError) -> Result<()> {
         match self.architecture {
             Architecture::Llama => {
                 if self.qkv_bias != self.o_bias {
@@ -416,60 +433,16 @@ enum TokenIds {
     Many(Vec<u32>),
 }
 
+fn config_error(path: &Path, field: &str, reason: String) -> ModelError {
+    ModelError::Config { path: path.to_path_buf(), field: field.to_string(), reason }
+}
+
 impl RawConfig {
     fn into_config(self, path: &Path) -> Result<ModelConfig> {
-        let missing = |field: &str| ModelError::Config {
-            path: path.to_path_buf(),
-            field: field.to_string(),
-            reason: "missing".into(),
-        };
-        let bad = |field: &str, reason: String| ModelError::Config {
-            path: path.to_path_buf(),
-            field: field.to_string(),
-            reason,
-        };
-        let model_type = self.model_type.ok_or_else(|| missing("model_type"))?;
-        let architecture = match model_type.as_str() {
-            "llama" => Architecture::Llama,
-            "qwen2" => Architecture::Qwen2,
-            _ => {
-                return Err(ModelError::UnsupportedArchitecture {
-                    path: path.to_path_buf(),
-                    model_type,
-                });
-            }
-        };
-        if let Some(act) = &self.hidden_act
-            && act != "silu"
-        {
-            return Err(bad(
-                "hidden_act",
-                format!("`{act}` is not supported (only silu)"),
-            ));
-        }
-        if self.use_sliding_window == Some(true) {
-            return Err(bad(
-                "use_sliding_window",
-                "sliding-window attention is not supported".into(),
-            ));
-        }
-        if let Some(types) = &self.layer_types
-            && let Some(t) = types.iter().find(|t| t.as_str() != "full_attention")
-        {
-            return Err(bad(
-                "layer_types",
-                format!("layer type `{t}` is not supported (only full_attention)"),
-            ));
-        }
-        if let Some(p) = self.partial_rotary_factor
-            && p != 1.0
-        {
-            return Err(bad(
-                "partial_rotary_factor",
-                format!("{p} is not supported (only 1.0)"),
-            ));
-        }
-
+        let missing = |field: &str| config_error(path, field, "missing".into());
+        let bad = |field: &str, reason: String| config_error(path, field, reason);
+        let architecture = self.architecture(path)?;
+        self.check_supported(&bad)?;
         let hidden_size = self.hidden_size.ok_or_else(|| missing("hidden_size"))?;
         let num_attention_heads = self
             .num_attention_heads
@@ -492,62 +465,7 @@ impl RawConfig {
             }
         };
 
-        // Rotary settings: the newer `rope_parameters` wins; else top-level `rope_theta`
-        // plus the older `rope_scaling`.
-        let (rope_field, rope) = match (self.rope_parameters, self.rope_scaling) {
-            (Some(p), _) => ("rope_parameters", Some(p)),
-            (None, s) => ("rope_scaling", s),
-        };
-        let rope_theta = rope
-            .as_ref()
-            .and_then(|r| r.rope_theta)
-            .or(self.rope_theta)
-            .unwrap_or(10_000.0);
-        let rope_scaling = match rope {
-            None => RopeScaling::Default,
-            Some(r) => {
-                if let Some(p) = r.partial_rotary_factor
-                    && p != 1.0
-                {
-                    return Err(bad(
-                        &format!("{rope_field}.partial_rotary_factor"),
-                        format!("{p} is not supported (only 1.0)"),
-                    ));
-                }
-                let kind = r
-                    .rope_type
-                    .clone()
-                    .or(r.legacy_type.clone())
-                    .unwrap_or_else(|| "default".into());
-                let need = |v: Option<f64>, f: &str| {
-                    v.ok_or_else(|| missing(&format!("{rope_field}.{f}")))
-                };
-                match kind.as_str() {
-                    "default" => RopeScaling::Default,
-                    "linear" => RopeScaling::Linear {
-                        factor: need(r.factor, "factor")?,
-                    },
-                    "llama3" => RopeScaling::Llama3 {
-                        factor: need(r.factor, "factor")?,
-                        low_freq_factor: need(r.low_freq_factor, "low_freq_factor")?,
-                        high_freq_factor: need(r.high_freq_factor, "high_freq_factor")?,
-                        original_max_position_embeddings: r
-                            .original_max_position_embeddings
-                            .or(self.max_position_embeddings)
-                            .ok_or_else(|| {
-                                missing(&format!("{rope_field}.original_max_position_embeddings"))
-                            })?,
-                    },
-                    _ => {
-                        return Err(ModelError::UnsupportedRope {
-                            path: path.to_path_buf(),
-                            field: format!("{rope_field}.rope_type"),
-                            rope_type: kind,
-                        });
-                    }
-                }
-            }
-        };
+        let (rope_theta, rope_scaling) = rope_settings(self.rope_parameters, self.rope_scaling, self.rope_theta, self.max_position_embeddings, path)?;
 
         let (qkv_bias, o_bias, mlp_bias) = match architecture {
             Architecture::Llama => {
@@ -595,6 +513,120 @@ impl RawConfig {
             eos_token_ids,
         })
     }
+
+    /// The architecture `model_type` names (llama or qwen2).
+    fn architecture(&self, path: &Path) -> Result<Architecture> {
+        let missing = |field: &str| config_error(path, field, "missing".into());
+        let model_type = self.model_type.clone().ok_or_else(|| missing("model_type"))?;
+        Ok(match model_type.as_str() {
+            "llama" => Architecture::Llama,
+            "qwen2" => Architecture::Qwen2,
+            _ => {
+                return Err(ModelError::UnsupportedArchitecture {
+                    path: path.to_path_buf(),
+                    model_type,
+                });
+            }
+        })
+    }
+
+    /// Refuses what this implementation does not support: activations other than silu,
+    /// sliding windows, other layer types, partial rotary embeddings.
+    fn check_supported(&self, bad: &dyn Fn(&str, String) -> ModelError) -> Result<()> {
+        if let Some(act) = &self.hidden_act
+            && act != "silu"
+        {
+            return Err(bad(
+                "hidden_act",
+                format!("`{act}` is not supported (only silu)"),
+            ));
+        }
+        if self.use_sliding_window == Some(true) {
+            return Err(bad(
+                "use_sliding_window",
+                "sliding-window attention is not supported".into(),
+            ));
+        }
+        if let Some(types) = &self.layer_types
+            && let Some(t) = types.iter().find(|t| t.as_str() != "full_attention")
+        {
+            return Err(bad(
+                "layer_types",
+                format!("layer type `{t}` is not supported (only full_attention)"),
+            ));
+        }
+        if let Some(p) = self.partial_rotary_factor
+            && p != 1.0
+        {
+            return Err(bad(
+                "partial_rotary_factor",
+                format!("{p} is not supported (only 1.0)"),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Rotary settings: the newer `rope_parameters` wins; else the top-level `rope_theta` plus
+/// the older `rope_scaling`.
+fn rope_settings(rope_parameters: Option<RawRope>, rope_scaling_raw: Option<RawRope>, rope_theta_top: Option<f64>, max_position_embeddings: Option<usize>, path: &Path) -> Result<(f64, RopeScaling)> {
+    let missing = |field: &str| config_error(path, field, "missing".into());
+    let bad = |field: &str, reason: String| config_error(path, field, reason);
+    let (rope_field, rope) = match (rope_parameters, rope_scaling_raw) {
+        (Some(p), _) => ("rope_parameters", Some(p)),
+        (None, s) => ("rope_scaling", s),
+    };
+    let rope_theta = rope
+        .as_ref()
+        .and_then(|r| r.rope_theta)
+        .or(rope_theta_top)
+        .unwrap_or(10_000.0);
+    let rope_scaling = match rope {
+        None => RopeScaling::Default,
+        Some(r) => {
+            if let Some(p) = r.partial_rotary_factor
+                && p != 1.0
+            {
+                return Err(bad(
+                    &format!("{rope_field}.partial_rotary_factor"),
+                    format!("{p} is not supported (only 1.0)"),
+                ));
+            }
+            let kind = r
+                .rope_type
+                .clone()
+                .or(r.legacy_type.clone())
+                .unwrap_or_else(|| "default".into());
+            let need = |v: Option<f64>, f: &str| {
+                v.ok_or_else(|| missing(&format!("{rope_field}.{f}")))
+            };
+            match kind.as_str() {
+                "default" => RopeScaling::Default,
+                "linear" => RopeScaling::Linear {
+                    factor: need(r.factor, "factor")?,
+                },
+                "llama3" => RopeScaling::Llama3 {
+                    factor: need(r.factor, "factor")?,
+                    low_freq_factor: need(r.low_freq_factor, "low_freq_factor")?,
+                    high_freq_factor: need(r.high_freq_factor, "high_freq_factor")?,
+                    original_max_position_embeddings: r
+                        .original_max_position_embeddings
+                        .or(max_position_embeddings)
+                        .ok_or_else(|| {
+                            missing(&format!("{rope_field}.original_max_position_embeddings"))
+                        })?,
+                },
+                _ => {
+                    return Err(ModelError::UnsupportedRope {
+                        path: path.to_path_buf(),
+                        field: format!("{rope_field}.rope_type"),
+                        rope_type: kind,
+                    });
+                }
+            }
+        }
+    };
+    Ok((rope_theta, rope_scaling))
 }
 
 #[cfg(test)]

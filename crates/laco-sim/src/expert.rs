@@ -22,6 +22,7 @@ use crate::actors::vehicle::{lookahead, pedals_for, pure_pursuit};
 use crate::actors::{ActorClass, ActorRef, Control, ObjectState, VehicleParams, VehicleState};
 use crate::geom::{Vec2, dir};
 use crate::map::{Control as JunctionControl, LaneKind, LightState, Map, Turn};
+use crate::observation::Observation;
 use crate::route::Route;
 use crate::rules::{self, Idm, LaneIndex, arrival_time};
 
@@ -344,69 +345,87 @@ impl Expert {
         }
     }
 
-    /// One control decision.
+    /// One control decision, in stages: where the vehicle is ([`Expert::situation`]), what it
+    /// perceives, then each rule that may lower the planned acceleration (objects in or
+    /// entering the corridor, kerb walkers, scripted threats for the privileged expert, the
+    /// next stop line, a left turn's gap), the overtaking plan, and the control.
     pub fn drive(&mut self, input: &DriverInput) -> Control {
-        let obs = input.obs;
-        let map = input.map;
-        let route = input.route;
-        let me = ActorRef::Cav(obs.vehicle);
-        let p = self.params;
-        let idm = Idm::DEFAULT;
-        let half_len = 0.5 * self.vehicle.length;
-        let half_w = 0.5 * self.vehicle.width;
-        let state = VehicleState { pose: obs.pose, speed: obs.speed, steer: obs.steer };
-        let v = obs.speed;
-        let t = obs.time_s;
-        self.now = t;
+        let at = self.situation(input);
+        let objects = self.perceive(input, at.me);
+        let mut plan = Plan { acc: at.idm.free(at.v, at.v_cap), reason: "cruise", v_des: at.v_cap, stop: None };
+        let nearest = self.follow_objects(&at, &objects, &mut plan);
+        kerb_caution(&at, &objects, &mut plan);
+        if self.kind == DriverKind::Privileged {
+            anticipate_threats(&at, &objects, &mut plan);
+        }
+        let index = LaneIndex::build(at.map, &objects, |_| None);
+        self.junction_control(&at, input, &objects, &index, &mut plan);
+        left_turn_yield(&at, &objects, &index, &mut plan);
+        self.update_overtake(&at, nearest, &objects);
+        self.control(&at, &plan)
+    }
 
-        // Where we are on the route (tracked, so loops in the route cannot confuse it).
+    /// Where the vehicle stands at this observation: its route position (tracked, so loops in
+    /// the route cannot confuse it) and its cruise speed capped for the curvature ahead.
+    fn situation<'a>(&mut self, input: &DriverInput<'a>) -> Situation<'a> {
+        let obs = input.obs;
+        let route = input.route;
+        let p = self.params;
+        self.now = obs.time_s;
         let pr = route.path.project_window(obs.pose.pos(), self.s.max(obs.route_s) - 5.0, self.s.max(obs.route_s) + 10.0);
         self.s = pr.s.max(0.0);
-        let s = self.s;
-        let objects = self.perceive(input, me);
-        let overtake = self.overtake;
-        let offset = move |x: f64| overtake.map_or(0.0, |o| o.at(x, route, map));
-
-        // A conflict inside a junction is waited for at its stop line, not in the box
-        // (stopping past the line would run a light that turns red meanwhile).
-        let junction_stop = |s_c: f64| -> Option<f64> {
-            let j = route.next_junction(s)?;
-            (s_c >= j.s_in - 1.0 && s_c <= j.s_out && s + half_len < j.s_in).then_some(j.s_in - s - half_len - 0.6)
-        };
-
-        // Target speed: cruise, slowed for curvature ahead.
-        let mut v_cap = p.cruise_mps.min(map.speed_limit);
+        let half_len = 0.5 * self.vehicle.length;
+        let mut v_cap = p.cruise_mps.min(input.map.speed_limit);
         let mut x = 0.0;
         while x < 40.0 {
-            let k = route.path.curvature_at(s + x, 2.0).abs();
+            let k = route.path.curvature_at(self.s + x, 2.0).abs();
             if k > 1e-3 {
                 let vk = (p.lat_accel / k).sqrt();
                 v_cap = v_cap.min((vk * vk + 2.0 * p.plan_decel * (x - half_len).max(0.0)).sqrt());
             }
             x += 2.0;
         }
-        let mut plan = Plan { acc: idm.free(v, v_cap), reason: "cruise", v_des: v_cap, stop: None };
+        Situation {
+            obs,
+            map: input.map,
+            route,
+            me: ActorRef::Cav(obs.vehicle),
+            p,
+            idm: Idm::DEFAULT,
+            half_len,
+            half_w: 0.5 * self.vehicle.width,
+            v: obs.speed,
+            t: obs.time_s,
+            s: self.s,
+            overtake: self.overtake,
+            v_cap,
+        }
+    }
 
-        // Objects in the corridor, or predicted to be in it when we get there.
-        let corridor = |o: &ObjectState| half_w + 0.5 * o.size[1].min(o.size[0]) + p.corridor_margin;
-        // The nearest object in the corridor, and whether it stands for good (an overtaking candidate).
+    /// Objects in the corridor are followed; moving ones predicted to enter it when we get
+    /// there are waited for. Returns the nearest one in the corridor and whether it stands
+    /// for good (an overtaking candidate).
+    fn follow_objects(&self, at: &Situation, objects: &[ObjectState], plan: &mut Plan) -> Option<(f64, ObjectState, bool)> {
+        let (s, v, p) = (at.s, at.v, &at.p);
+        let corridor = |o: &ObjectState| at.half_w + 0.5 * o.size[1].min(o.size[0]) + p.corridor_margin;
+        let offset = |x: f64| at.offset(x);
         let mut nearest: Option<(f64, ObjectState, bool)> = None;
-        for o in &objects {
-            let rel = o.pos() - obs.pose.pos();
+        for o in objects {
+            let rel = o.pos() - at.obs.pose.pos();
             if rel.norm() > 60.0 {
                 continue;
             }
-            let on = route.path.project_window(o.pos(), s - 3.0, s + 50.0);
-            let lat = on.lateral - offset(on.s);
+            let on = at.route.path.project_window(o.pos(), s - 3.0, s + 50.0);
+            let lat = on.lateral - at.offset(on.s);
             let reach = 0.5 * o.size[0].max(o.size[1]);
-            if lat.abs() < corridor(o) && on.s > s - half_len && on.s < s + 50.0 {
-                let gap = on.s - s - half_len - reach;
-                if on.s - s < -0.5 && gap < -half_len {
+            if lat.abs() < corridor(o) && on.s > s - at.half_len && on.s < s + 50.0 {
+                let gap = on.s - s - at.half_len - reach;
+                if on.s - s < -0.5 && gap < -at.half_len {
                     continue;
                 }
-                let heading = route.path.heading_at(on.s);
+                let heading = at.route.path.heading_at(on.s);
                 let v_along = o.vel().dot(&dir(heading)).max(0.0);
-                plan.follow(&idm, v, v_cap, gap, v_along, standstill_behind(o), "leader");
+                plan.follow(&at.idm, v, at.v_cap, gap, v_along, standstill_behind(o), "leader");
                 let stands = o.speed() < 0.3 && (o.hazard_lights || o.class == ActorClass::Static);
                 if nearest.is_none_or(|(g, _, _)| gap < g) {
                     nearest = Some((gap, *o, stands));
@@ -416,141 +435,97 @@ impl Expert {
             if o.speed() < 0.3 {
                 continue;
             }
-            if let Some((s_c, t_in, t_out)) = self.predict_entry(route, s, o, &offset, corridor(o), map) {
-                let d_front = s_c - s - half_len - reach;
+            if let Some((s_c, t_in, t_out)) = self.predict_entry(at.route, s, o, &offset, corridor(o), at.map) {
+                let d_front = s_c - s - at.half_len - reach;
                 let t_front = arrival_time(d_front, v);
-                let t_rear = arrival_time(d_front + 2.0 * half_len + 2.0 * reach, v);
+                let t_rear = arrival_time(d_front + 2.0 * at.half_len + 2.0 * reach, v);
                 // Once past the point where it could stop short, clearing the path beats stopping in it.
-                let stop_gap = junction_stop(s_c).unwrap_or(d_front - 1.5);
+                let stop_gap = at.junction_stop(s_c).unwrap_or(d_front - 1.5);
                 if t_front < t_out + 0.8 && t_rear > t_in - 0.8 && stop_gap > 0.0 {
-                    plan.follow(&idm, v, v_cap, stop_gap, 0.0, 0.5, "crossing");
+                    plan.follow(&at.idm, v, at.v_cap, stop_gap, 0.0, 0.5, "crossing");
                 }
             }
         }
+        nearest
+    }
 
-        // Pedestrians and cyclists standing at the kerb ahead may step out: pass them slowly.
-        for o in objects.iter().filter(|o| matches!(o.class, ActorClass::Pedestrian | ActorClass::Cyclist)) {
-            if o.speed() > KERB_STANDING_MPS || map.road_lane_at(o.pos()).is_some() {
-                continue;
-            }
-            let on = route.path.project_window(o.pos(), s, s + KERB_AHEAD_M);
-            if on.s <= s || on.s >= s + KERB_AHEAD_M || on.lateral.abs() > KERB_LATERAL_M {
-                continue;
-            }
-            let lane = route.lane_at(on.s);
-            let Some(road) = map.lanes[lane].road() else { continue };
-            if map.roads[road].area.distance(o.pos()) < p.kerb_band_m {
-                plan.cap(&idm, v, kerb_cap(on.s - s - half_len, &p).min(v_cap), "kerb");
-            }
+    /// Junction control at the next stop line: a light that is not green (or a yellow it
+    /// cannot clear), a stop sign not yet served (stopped for 1 s, then priority, a busy
+    /// conflict zone, a blocked exit).
+    fn junction_control(&mut self, at: &Situation, input: &DriverInput, objects: &[ObjectState], index: &LaneIndex, plan: &mut Plan) {
+        let (s, v, t, map) = (at.s, at.v, at.t, at.map);
+        let Some(stop) = at.route.next_stop(s + at.half_len - 0.5).copied() else { return };
+        let d = stop.s - s - at.half_len;
+        let connector = at.route.next_junction(stop.s).map(|j| j.connector);
+        if !(d < 50.0) {
+            return;
         }
-
-        // Privileged anticipation of scripted hazards (cleared once they are over).
-        if self.kind == DriverKind::Privileged {
-            for o in &objects {
-                let Some(tp) = o.threat else { continue };
-                let on = route.path.project_window(Vec2::new(tp[0], tp[1]), s, s + 40.0);
-                if on.distance > 6.0 || on.s <= s - half_len || on.s > s + 40.0 {
-                    continue;
-                }
-                // Inside the junction already: clear it rather than crawl through the conflict.
-                let in_box = route.next_junction(s).is_some_and(|j| on.s >= j.s_in - 1.0 && on.s <= j.s_out && s + half_len >= j.s_in);
-                if in_box {
-                    continue;
-                }
-                let d = junction_stop(on.s).unwrap_or(on.s - s - half_len - 3.0).max(0.0);
-                let cap = (9.0 + 2.0 * p.plan_decel * d).sqrt();
-                plan.cap(&idm, v, cap.min(v_cap), "threat");
-            }
-        }
-
-        // Junction control at the next stop line.
-        let index = LaneIndex::build(map, &objects, |_| None);
-        if let Some(stop) = route.next_stop(s + half_len - 0.5).copied() {
-            let d = stop.s - s - half_len;
-            let connector = route.next_junction(stop.s).map(|j| j.connector);
-            if d < 50.0 {
-                let stop_at_line = |plan: &mut Plan, why| plan.follow(&idm, v, v_cap, (d - LINE_GAP_M).max(0.02), 0.0, LINE_S0_M, why);
-                match stop.control {
-                    JunctionControl::Signal => {
-                        let go = match self.light_state(input, stop.lane) {
-                            Some(LightState::Green) => true,
-                            Some(LightState::Yellow) => !yellow_stops(v, d),
-                            Some(LightState::Red) => false,
-                            // Not seen yet: approach ready to stop.
-                            None => false,
-                        };
-                        if !go {
-                            stop_at_line(&mut plan, "light");
-                        }
-                    }
-                    JunctionControl::Stop => {
-                        let served = self.stops_served.iter().any(|&x| (x - stop.s).abs() < 0.5);
-                        if !served {
-                            // The same notion of "stopped at the line" as the world's queueing
-                            // (first come, first served needs everyone to agree on who came first).
-                            if d < crate::world::AT_STOP_LINE_M && v < crate::actors::traffic::STOPPED_MPS {
-                                self.stopped_since.get_or_insert(t);
-                            }
-                            let ready = self.stopped_since.is_some_and(|t0| t - t0 >= 1.0);
-                            let since = self.stopped_since.unwrap_or(t);
-                            let wait = match connector {
-                                _ if !ready => Some("stop_sign"),
-                                Some(c) if !rules::stop_turn(map, &index, &objects, stop.node, c, since, me) => Some("stop_priority"),
-                                Some(c) if rules::conflict_busy(map, &index, &objects, c, me) => Some("stop_busy"),
-                                Some(c) if !rules::exit_clear(map, &index, c, me, self.vehicle.length) => Some("stop_exit"),
-                                _ => None,
-                            };
-                            match wait {
-                                None => {
-                                    self.stops_served.push(stop.s);
-                                    self.stopped_since = None;
-                                }
-                                Some(why) => stop_at_line(&mut plan, why),
-                            }
-                        }
-                    }
-                    JunctionControl::None => {}
-                }
-            }
-        }
-
-        // Turning left across oncoming traffic: move into the junction and wait for a gap
-        // short of the oncoming lanes (finishing the turn when the light changes, if need be).
-        if let Some(j) = route.next_junction(s).copied() {
-            if j.turn == Turn::Left && j.s_in - s < 30.0 {
-                let control = route.stops.iter().find(|st| st.node == j.node).map_or(JunctionControl::None, |st| st.control);
-                let gap_needed = match control {
-                    JunctionControl::Signal | JunctionControl::None => {
-                        rules::oncoming_conflict(map, &index, &objects, j.connector, me, t)
-                            || rules::conflict_busy(map, &index, &objects, j.connector, me)
-                    }
-                    JunctionControl::Stop => false,
+        let stop_at_line = |plan: &mut Plan, why| plan.follow(&at.idm, v, at.v_cap, (d - LINE_GAP_M).max(0.02), 0.0, LINE_S0_M, why);
+        match stop.control {
+            JunctionControl::Signal => {
+                let go = match self.light_state(input, stop.lane) {
+                    Some(LightState::Green) => true,
+                    Some(LightState::Yellow) => !yellow_stops(v, d),
+                    Some(LightState::Red) => false,
+                    // Not seen yet: approach ready to stop.
+                    None => false,
                 };
-                if gap_needed {
-                    // Wait inside only if the whole car is then past the stop line (entering on green).
-                    let along = left_turn_wait_along(map, j.connector);
-                    let wait = if along >= half_len + 1.0 { j.s_in + along - s - half_len } else { j.s_in - s - half_len - 0.6 };
-                    if wait > 0.0 {
-                        plan.follow(&idm, v, v_cap, wait, 0.0, 0.2, "yield");
-                    }
+                if !go {
+                    stop_at_line(plan, "light");
                 }
             }
+            JunctionControl::Stop => {
+                if self.stops_served.iter().any(|&x| (x - stop.s).abs() < 0.5) {
+                    return;
+                }
+                // The same notion of "stopped at the line" as the world's queueing
+                // (first come, first served needs everyone to agree on who came first).
+                if d < crate::rules::AT_STOP_LINE_M && v < crate::actors::traffic::STOPPED_MPS {
+                    self.stopped_since.get_or_insert(t);
+                }
+                let ready = self.stopped_since.is_some_and(|t0| t - t0 >= 1.0);
+                let since = self.stopped_since.unwrap_or(t);
+                let me = at.me;
+                let wait = match connector {
+                    _ if !ready => Some("stop_sign"),
+                    Some(c) if !rules::stop_turn(map, index, objects, stop.node, c, since, me) => Some("stop_priority"),
+                    Some(c) if rules::conflict_busy(map, index, objects, c, me) => Some("stop_busy"),
+                    Some(c) if !rules::exit_clear(map, index, c, me, self.vehicle.length) => Some("stop_exit"),
+                    _ => None,
+                };
+                match wait {
+                    None => {
+                        self.stops_served.push(stop.s);
+                        self.stopped_since = None;
+                    }
+                    Some(why) => stop_at_line(plan, why),
+                }
+            }
+            JunctionControl::None => {}
         }
+    }
 
-        // Around a broken-down vehicle or obstacle in the lane: shift into the neighbouring lane.
+    /// Around a broken-down vehicle or obstacle in the lane: plan a shift into the
+    /// neighbouring lane when one stands within 35 m; drop the plan once past it.
+    fn update_overtake(&mut self, at: &Situation, nearest: Option<(f64, ObjectState, bool)>, objects: &[ObjectState]) {
         if let Some((gap, o, true)) = nearest {
             if self.overtake.is_none() && gap < 35.0 {
-                if let Some(plan) = self.plan_overtake(map, route, s, &o, &objects) {
+                if let Some(plan) = self.plan_overtake(at.map, at.route, at.s, &o, objects) {
                     self.overtake = Some(plan);
                 }
             }
         }
-        if self.overtake.is_some_and(|o| s > o.s[3]) {
+        if self.overtake.is_some_and(|o| at.s > o.s[3]) {
             self.overtake = None;
         }
+    }
 
-        let ld = lookahead(v);
-        let x = s + ld;
+    /// Steering (pure pursuit of the route, shifted by the overtaking plan) and pedals for the
+    /// planned acceleration; keeps the plan's trace.
+    fn control(&mut self, at: &Situation, plan: &Plan) -> Control {
+        let (route, map, v) = (at.route, at.map, at.v);
+        let state = VehicleState { pose: at.obs.pose, speed: at.obs.speed, steer: at.obs.steer };
+        let x = at.s + lookahead(v);
         let h = route.path.heading_at(x);
         let shift = self.overtake.map_or(0.0, |o| o.at(x, route, map));
         let target = route.path.point_at(x) + Vec2::new(-h.sin(), h.cos()) * shift;
@@ -563,7 +538,7 @@ impl Expert {
             stop_m: plan.stop.map(|(_, m, _)| m),
             lead_mps: plan.stop.map_or(0.0, |(_, _, l)| l),
             shift_m: shift,
-            cautious: plan.v_des < v_cap - CAUTION_MPS,
+            cautious: plan.v_des < at.v_cap - CAUTION_MPS,
         };
         let brake = if v < 0.05 && plan.acc < 0.0 { 1.0 } else { brake };
         Control { steer, throttle, brake }
@@ -657,6 +632,106 @@ impl Driver for Expert {
 
     fn reason(&self) -> &str {
         self.reason
+    }
+}
+
+/// What one decision of the expert knows: its inputs, its vehicle's geometry, where it is
+/// on its route, and the overtaking plan it had when the decision started.
+struct Situation<'a> {
+    obs: &'a Observation,
+    map: &'a Map,
+    route: &'a Route,
+    me: ActorRef,
+    p: ExpertParams,
+    idm: Idm,
+    half_len: f64,
+    half_w: f64,
+    /// Own speed, m/s, and the observation's time, s.
+    v: f64,
+    t: f64,
+    /// Route arc length reached.
+    s: f64,
+    overtake: Option<Overtake>,
+    /// Cruise speed, capped for the curvature ahead.
+    v_cap: f64,
+}
+
+impl Situation<'_> {
+    /// The overtaking plan's lateral shift at route arc length `x`.
+    fn offset(&self, x: f64) -> f64 {
+        self.overtake.map_or(0.0, |o| o.at(x, self.route, self.map))
+    }
+
+    /// A conflict inside the next junction (at arc length `s_c`) is waited for at its stop
+    /// line, not in the box (stopping past the line would run a light that turns red
+    /// meanwhile): the distance to stop at, if the vehicle has not entered yet.
+    fn junction_stop(&self, s_c: f64) -> Option<f64> {
+        let j = self.route.next_junction(self.s)?;
+        (s_c >= j.s_in - 1.0 && s_c <= j.s_out && self.s + self.half_len < j.s_in).then_some(j.s_in - self.s - self.half_len - 0.6)
+    }
+}
+
+/// Pedestrians and cyclists standing at the kerb ahead may step out: pass them slowly.
+fn kerb_caution(at: &Situation, objects: &[ObjectState], plan: &mut Plan) {
+    let (s, map, p) = (at.s, at.map, &at.p);
+    for o in objects.iter().filter(|o| matches!(o.class, ActorClass::Pedestrian | ActorClass::Cyclist)) {
+        if o.speed() > KERB_STANDING_MPS || map.road_lane_at(o.pos()).is_some() {
+            continue;
+        }
+        let on = at.route.path.project_window(o.pos(), s, s + KERB_AHEAD_M);
+        if on.s <= s || on.s >= s + KERB_AHEAD_M || on.lateral.abs() > KERB_LATERAL_M {
+            continue;
+        }
+        let lane = at.route.lane_at(on.s);
+        let Some(road) = map.lanes[lane].road() else { continue };
+        if map.roads[road].area.distance(o.pos()) < p.kerb_band_m {
+            plan.cap(&at.idm, at.v, kerb_cap(on.s - s - at.half_len, p).min(at.v_cap), "kerb");
+        }
+    }
+}
+
+/// The privileged expert's anticipation of scripted hazards (cleared once they are over).
+fn anticipate_threats(at: &Situation, objects: &[ObjectState], plan: &mut Plan) {
+    let s = at.s;
+    for o in objects {
+        let Some(tp) = o.threat else { continue };
+        let on = at.route.path.project_window(Vec2::new(tp[0], tp[1]), s, s + 40.0);
+        if on.distance > 6.0 || on.s <= s - at.half_len || on.s > s + 40.0 {
+            continue;
+        }
+        // Inside the junction already: clear it rather than crawl through the conflict.
+        let in_box = at.route.next_junction(s).is_some_and(|j| on.s >= j.s_in - 1.0 && on.s <= j.s_out && s + at.half_len >= j.s_in);
+        if in_box {
+            continue;
+        }
+        let d = at.junction_stop(on.s).unwrap_or(on.s - s - at.half_len - 3.0).max(0.0);
+        let cap = (9.0 + 2.0 * at.p.plan_decel * d).sqrt();
+        plan.cap(&at.idm, at.v, cap.min(at.v_cap), "threat");
+    }
+}
+
+/// Turning left across oncoming traffic: move into the junction and wait for a gap short
+/// of the oncoming lanes (finishing the turn when the light changes, if need be).
+fn left_turn_yield(at: &Situation, objects: &[ObjectState], index: &LaneIndex, plan: &mut Plan) {
+    let (s, map) = (at.s, at.map);
+    let Some(j) = at.route.next_junction(s).copied() else { return };
+    if !(j.turn == Turn::Left && j.s_in - s < 30.0) {
+        return;
+    }
+    let control = at.route.stops.iter().find(|st| st.node == j.node).map_or(JunctionControl::None, |st| st.control);
+    let gap_needed = match control {
+        JunctionControl::Signal | JunctionControl::None => {
+            rules::oncoming_conflict(map, index, objects, j.connector, at.me, at.t) || rules::conflict_busy(map, index, objects, j.connector, at.me)
+        }
+        JunctionControl::Stop => false,
+    };
+    if gap_needed {
+        // Wait inside only if the whole car is then past the stop line (entering on green).
+        let along = left_turn_wait_along(map, j.connector);
+        let wait = if along >= at.half_len + 1.0 { j.s_in + along - s - at.half_len } else { j.s_in - s - at.half_len - 0.6 };
+        if wait > 0.0 {
+            plan.follow(&at.idm, at.v, at.v_cap, wait, 0.0, 0.2, "yield");
+        }
     }
 }
 

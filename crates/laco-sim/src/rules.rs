@@ -7,6 +7,9 @@
 use crate::actors::{ActorClass, ActorRef, ObjectState};
 use crate::map::{Control, JunctionKind, LaneId, LaneKind, LightState, Map, Turn};
 
+/// A vehicle whose front is this close to a stop-sign line (and stopped) queues there.
+pub const AT_STOP_LINE_M: f64 = 3.0;
+
 /// IDM parameters (highway-env `behavior.py`, reference-facts.md).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Idm {

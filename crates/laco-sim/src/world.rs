@@ -26,8 +26,6 @@ use crate::rules::LaneIndex;
 use crate::scenario::{ScenarioInstance, ScenarioSpec};
 use crate::scoring::{EpisodeSummary, ScoringProtocol};
 
-/// A vehicle whose front is this close to a stop-sign line (and stopped) queues there.
-pub const AT_STOP_LINE_M: f64 = 3.0;
 
 /// Background population (the paper's benchmark: 60 / 60 / 60, half of walkers breaking rules).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -613,7 +611,7 @@ impl World {
             let at_stop = lane.and_then(|(l, s)| {
                 let ln = &map.lanes[l];
                 let app = ln.approach?;
-                (app.control == JunctionControl::Stop && ln.path.len() - s - 0.5 * cav.params.length < AT_STOP_LINE_M).then_some(())
+                (app.control == JunctionControl::Stop && ln.path.len() - s - 0.5 * cav.params.length < crate::rules::AT_STOP_LINE_M).then_some(())
             });
             if at_stop.is_some() && cav.state.speed < crate::actors::traffic::STOPPED_MPS {
                 cav.waiting_since.get_or_insert(self.time);

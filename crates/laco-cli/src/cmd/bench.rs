@@ -208,107 +208,119 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
     match cmd {
         BenchCommand::Collab(a) => bench_collab(a),
         BenchCommand::Suite(a) => super::suite::run(a),
-        BenchCommand::Comm(a) => {
-            if a.iters == 0 {
-                bail!("--iters must be at least 1");
-            }
-            let opts = a.laco.options()?;
-            let vla = std::sync::Arc::new(super::sim::load_vla(a.model.as_deref())?);
-            let map = super::sim::load_map(None)?;
-            let suite = laco_sim::suite::Suite::load("quick", &map)?;
-            let cfg = laco_agent::dataset::CollectConfig { every: 5, ..Default::default() };
-            let scenes = laco_agent::eval::scenes(map, &suite.routes[0], 0, &cfg)?;
-            let pairs = laco_agent::eval::tick_pairs(&scenes);
-            let r = laco_agent::bench::bench_comm(&vla, &pairs, &cfg.rig, a.iters, &opts)?;
-            let text = if a.json {
-                serde_json::to_string_pretty(&r)? + "\n"
-            } else {
-                use std::fmt::Write;
-                let which = a.model.as_ref().map_or_else(|| "the built-in model".to_string(), |d| format!("model {}", d.display()));
-                let mut o = format!("communication modes, {which} ({}), {} calls each (p50 / p95)\n", vla.fingerprint()?, r.calls);
-                let _ = writeln!(o, "{:<10} {:>19} {:>19} {:>19} {:>10}", "mode", "comm latency ms", "decision ms", "tick ms", "payload KB");
-                for m in &r.modes {
-                    let _ = writeln!(
-                        o,
-                        "{:<10} {:>8.2} / {:>8.2} {:>8.2} / {:>8.2} {:>8.2} / {:>8.2} {:>10.2}",
-                        m.mode.name(),
-                        m.comm_ms.p50,
-                        m.comm_ms.p95,
-                        m.decision_ms.p50,
-                        m.decision_ms.p95,
-                        m.tick_ms.p50,
-                        m.tick_ms.p95,
-                        m.payload_bytes.p50 / 1e3
-                    );
-                }
-                let _ = writeln!(o, "language / laco communication latency (p50): {:.1}x", r.language_over_laco);
-                let _ = writeln!(o, "language sends {:.1} words per message (mean) against laco's {} latent steps; a latent step costs about a word's decoding, so the ratio follows words / latent steps", r.language_words, r.latent_steps);
-                o
-            };
-            super::sim::emit(&text)
-        }
-        BenchCommand::Model(a) => {
-            if a.iters == 0 {
-                bail!("--iters must be at least 1");
-            }
-            let vla = super::sim::load_vla(a.model.as_deref())?;
-            let map = super::sim::load_map(None)?;
-            let suite = laco_sim::suite::Suite::load("quick", &map)?;
-            let cfg = laco_agent::dataset::CollectConfig { every: 5, ..Default::default() };
-            let scenes = laco_agent::eval::scenes(map, &suite.routes[0], 0, &cfg)?;
-            let r = laco_agent::bench::bench_model(&vla, &scenes, &cfg.rig, a.iters)?;
-            let text = if a.json {
-                serde_json::to_string_pretty(&r)? + "\n"
-            } else {
-                let row = |name: &str, t: &laco_agent::bench::Timing| format!("{name:<12} p50 {:>7.2} ms   p90 {:>7.2} ms\n", t.p50_ms, t.p90_ms);
-                format!(
-                    "driving model: {} parameters, {:.0}-token decision prompt, {} calls\n{}{}{}{}",
-                    r.parameters,
-                    r.prompt_tokens,
-                    r.calls,
-                    row("features", &r.features),
-                    row("prefill", &r.prefill),
-                    row("decision", &r.decision),
-                    row("decode step", &r.decode_step)
-                )
-            };
-            super::sim::emit(&text)
-        }
-        BenchCommand::Throughput(a) => {
-            use laco_bus::bench::{BenchOptions, PeerCommand, run_bench};
-            if a.iters == Some(0) {
-                bail!("--iters must be at least 1");
-            }
-            let program = std::env::current_exe().context("finding the laco executable to start the benchmark peer")?;
-            let peer = PeerCommand { program, args: vec!["bench".into(), "throughput-peer".into()] };
-            let mut opts = BenchOptions { sizes: a.sizes.0, iters: a.iters, write_payload: a.write_payload, ..BenchOptions::new(peer) };
-            if !a.transports.is_empty() {
-                opts.transports = a.transports;
-            }
-            let report = run_bench(&opts)?;
-            let text = if a.json { serde_json::to_string_pretty(&report)? + "\n" } else { report.table() };
-            super::sim::emit(&text)
-        }
+        BenchCommand::Comm(a) => bench_comm(a),
+        BenchCommand::Model(a) => bench_model(a),
+        BenchCommand::Throughput(a) => bench_throughput(a),
         BenchCommand::ThroughputPeer(a) => {
             let args = laco_bus::bench::PeerArgs { run_id: a.run_id, transport: a.transport, connect: a.connect };
             laco_bus::bench::run_peer(&args)?;
             Ok(ExitCode::SUCCESS)
         }
-        BenchCommand::Sim(a) => {
-            if a.ticks == 0 {
-                bail!("--ticks must be at least 1");
-            }
-            let map = super::sim::load_map(None)?;
-            let r = laco_sim::bench::bench_sim(map, a.ticks, a.seed).map_err(anyhow::Error::msg)?;
-            let text = if a.json {
-                serde_json::to_string_pretty(&r)? + "\n"
-            } else {
-                format!(
-                    "{:.0} ticks/s ({} ticks in {:.2} s; {:.0}x real time; {} CAVs x {} rays, {} vehicles, {} walkers, {} physics steps per tick; one thread)\n",
-                    r.ticks_per_s, r.ticks, r.seconds, r.realtime_factor, r.vehicles, r.rays_per_tick / r.vehicles.max(1), r.background_vehicles, r.walkers, r.physics_steps_per_tick
-                )
-            };
-            super::sim::emit(&text)
-        }
+        BenchCommand::Sim(a) => bench_sim(a),
     }
+}
+
+/// `laco bench comm`: each communication mode's latency, decision time and payload size.
+fn bench_comm(a: CommBenchArgs) -> Result<ExitCode> {
+    if a.iters == 0 {
+        bail!("--iters must be at least 1");
+    }
+    let opts = a.laco.options()?;
+    let vla = std::sync::Arc::new(super::sim::load_vla(a.model.as_deref())?);
+    let map = super::sim::load_map(None)?;
+    let suite = laco_sim::suite::Suite::load("quick", &map)?;
+    let cfg = laco_agent::dataset::CollectConfig { every: 5, ..Default::default() };
+    let scenes = laco_agent::eval::scenes(map, &suite.routes[0], 0, &cfg)?;
+    let pairs = laco_agent::eval::tick_pairs(&scenes);
+    let r = laco_agent::bench::bench_comm(&vla, &pairs, &cfg.rig, a.iters, &opts)?;
+    let text = if a.json {
+        serde_json::to_string_pretty(&r)? + "\n"
+    } else {
+        use std::fmt::Write;
+        let which = a.model.as_ref().map_or_else(|| "the built-in model".to_string(), |d| format!("model {}", d.display()));
+        let mut o = format!("communication modes, {which} ({}), {} calls each (p50 / p95)\n", vla.fingerprint()?, r.calls);
+        let _ = writeln!(o, "{:<10} {:>19} {:>19} {:>19} {:>10}", "mode", "comm latency ms", "decision ms", "tick ms", "payload KB");
+        for m in &r.modes {
+            let _ = writeln!(
+                o,
+                "{:<10} {:>8.2} / {:>8.2} {:>8.2} / {:>8.2} {:>8.2} / {:>8.2} {:>10.2}",
+                m.mode.name(),
+                m.comm_ms.p50,
+                m.comm_ms.p95,
+                m.decision_ms.p50,
+                m.decision_ms.p95,
+                m.tick_ms.p50,
+                m.tick_ms.p95,
+                m.payload_bytes.p50 / 1e3
+            );
+        }
+        let _ = writeln!(o, "language / laco communication latency (p50): {:.1}x", r.language_over_laco);
+        let _ = writeln!(o, "language sends {:.1} words per message (mean) against laco's {} latent steps; a latent step costs about a word's decoding, so the ratio follows words / latent steps", r.language_words, r.latent_steps);
+        o
+    };
+    super::sim::emit(&text)
+}
+
+/// `laco bench model`: the driving model's feature, prefill, decision and decode times.
+fn bench_model(a: ModelBenchArgs) -> Result<ExitCode> {
+    if a.iters == 0 {
+        bail!("--iters must be at least 1");
+    }
+    let vla = super::sim::load_vla(a.model.as_deref())?;
+    let map = super::sim::load_map(None)?;
+    let suite = laco_sim::suite::Suite::load("quick", &map)?;
+    let cfg = laco_agent::dataset::CollectConfig { every: 5, ..Default::default() };
+    let scenes = laco_agent::eval::scenes(map, &suite.routes[0], 0, &cfg)?;
+    let r = laco_agent::bench::bench_model(&vla, &scenes, &cfg.rig, a.iters)?;
+    let text = if a.json {
+        serde_json::to_string_pretty(&r)? + "\n"
+    } else {
+        let row = |name: &str, t: &laco_agent::bench::Timing| format!("{name:<12} p50 {:>7.2} ms   p90 {:>7.2} ms\n", t.p50_ms, t.p90_ms);
+        format!(
+            "driving model: {} parameters, {:.0}-token decision prompt, {} calls\n{}{}{}{}",
+            r.parameters,
+            r.prompt_tokens,
+            r.calls,
+            row("features", &r.features),
+            row("prefill", &r.prefill),
+            row("decision", &r.decision),
+            row("decode step", &r.decode_step)
+        )
+    };
+    super::sim::emit(&text)
+}
+
+/// `laco bench throughput`: payload delivery between two processes per transport and size.
+fn bench_throughput(a: ThroughputArgs) -> Result<ExitCode> {
+    use laco_bus::bench::{BenchOptions, PeerCommand, run_bench};
+    if a.iters == Some(0) {
+        bail!("--iters must be at least 1");
+    }
+    let program = std::env::current_exe().context("finding the laco executable to start the benchmark peer")?;
+    let peer = PeerCommand { program, args: vec!["bench".into(), "throughput-peer".into()] };
+    let mut opts = BenchOptions { sizes: a.sizes.0, iters: a.iters, write_payload: a.write_payload, ..BenchOptions::new(peer) };
+    if !a.transports.is_empty() {
+        opts.transports = a.transports;
+    }
+    let report = run_bench(&opts)?;
+    let text = if a.json { serde_json::to_string_pretty(&report)? + "\n" } else { report.table() };
+    super::sim::emit(&text)
+}
+
+/// `laco bench sim`: simulator ticks per second on the quick suite's routes.
+fn bench_sim(a: SimBenchArgs) -> Result<ExitCode> {
+    if a.ticks == 0 {
+        bail!("--ticks must be at least 1");
+    }
+    let map = super::sim::load_map(None)?;
+    let r = laco_sim::bench::bench_sim(map, a.ticks, a.seed).map_err(anyhow::Error::msg)?;
+    let text = if a.json {
+        serde_json::to_string_pretty(&r)? + "\n"
+    } else {
+        format!(
+            "{:.0} ticks/s ({} ticks in {:.2} s; {:.0}x real time; {} CAVs x {} rays, {} vehicles, {} walkers, {} physics steps per tick; one thread)\n",
+            r.ticks_per_s, r.ticks, r.seconds, r.realtime_factor, r.vehicles, r.rays_per_tick / r.vehicles.max(1), r.background_vehicles, r.walkers, r.physics_steps_per_tick
+        )
+    };
+    super::sim::emit(&text)
 }

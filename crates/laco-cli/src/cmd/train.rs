@@ -14,7 +14,9 @@ use laco_agent::{features, text};
 use laco_model::ModelConfig;
 use laco_model::vla::{Batch, SHIFT_SAMPLE_M, Sample, Task, TrainConfig, Trainer, Vla, VlaConfig, Vocab};
 use laco_sim::sensors::RigSpec;
-use laco_sim::suite::Suite;
+use laco_sim::map::Map;
+use laco_sim::suite::{RouteEntry, Suite};
+use std::sync::Arc;
 use serde::Serialize;
 
 use super::sim::{Progress, load_map};
@@ -287,6 +289,70 @@ fn validate(vla: &Vla, data: &[Sample], step: usize, labels: laco_model::vla::La
 }
 
 pub fn run(args: TrainArgs) -> Result<ExitCode> {
+    check_args(&args)?;
+    let collab = args.collab_mix.iter().any(|m| *m > 0.0);
+    let payloads = payload_maker(args.collab_depths.clone());
+    let dagger_at = dagger_steps(&args)?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("--out: cannot create {}", args.out.display()))?;
+    let ck = args.out.join("checkpoint");
+    if args.resume && !ck.join("trainer.json").exists() {
+        bail!("--resume: no checkpoint in {}", ck.display());
+    }
+    let map = load_map(None)?;
+    let vocab = Vocab::new(&text::vocabulary())?;
+    let (routes, val_routes) = training_routes(&map, &args)?;
+    let mut trainer = make_trainer(&args, &vocab, &ck)?;
+    let collected = collect_samples(&args, &trainer, &map, &vocab, &routes, &val_routes, collab)?;
+    let mut data = Data { train: collected.train, skipped: collected.skipped };
+    let val = collected.val;
+    let cfg = collected.cfg;
+    let collect_s = collected.collect_s;
+    let parameters = trainer.vla.parameter_count();
+    let t1 = Instant::now();
+    let (dagger_rounds, time) = train_loop(&args, &mut trainer, &mut data, &val, &cfg, &map, &vocab, &routes, &dagger_at, &ck, &payloads, collab)?;
+    let train_s = t1.elapsed().as_secs_f64();
+    let (train, skipped) = (data.train, data.skipped);
+    let model_dir = args.out.join("model");
+    trainer.vla.save(&model_dir)?;
+    let final_validation = validate(&trainer.vla, &val, trainer.step, trainer.config.labels(), &payloads)?;
+    let report = TrainReport {
+        command: &args,
+        samples_train: train.len(),
+        samples_validation: val.len(),
+        routes_train: routes.len(),
+        routes_validation: val_routes.len(),
+        skipped: &skipped,
+        collect_s,
+        train_s,
+        parameters,
+        dagger_rounds,
+        final_validation,
+        time,
+    };
+    std::fs::write(args.out.join("train.json"), serde_json::to_string_pretty(&report)? + "\n")?;
+    eprintln!(
+        "trained in {train_s:.0} s; validation drive {:.4} describe {:.4} drive-with-context {:.4} drive-shared {:.4} drive-with-payload {:.4}; model in {}",
+        final_validation.drive,
+        final_validation.describe,
+        final_validation.drive_with_context,
+        final_validation.drive_shared,
+        final_validation.drive_with_payload,
+        model_dir.display()
+    );
+    let t = &report.time;
+    let steps: Vec<String> = t.steps.iter().map(|x| format!("{:?} {} steps {:.2} s/step ({:.0} samples/s)", x.task, x.steps, x.seconds_per_step, x.samples_per_s)).collect();
+    eprintln!("time: {}; DAgger {:.0?} s; validation and checkpoints {:.0} s", steps.join(", "), t.dagger_s, t.validation_s);
+    Ok(ExitCode::SUCCESS)
+}
+
+
+/// Rollout threads: `--jobs`, or every core this process may use.
+fn jobs(args: &TrainArgs) -> usize {
+    args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+}
+
+/// The checks of `laco train`'s arguments that clap cannot make.
+fn check_args(args: &TrainArgs) -> Result<()> {
     if args.mix.len() != 3 || args.mix.iter().any(|m| !m.is_finite() || *m < 0.0) || args.mix.iter().sum::<f64>() <= 0.0 {
         bail!("--mix: give three shares, drive,describe,context, each at least 0 and not all 0 (got {:?})", args.mix);
     }
@@ -315,7 +381,11 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     if args.sensor_labels && !collab {
         bail!("--sensor-labels: the sensor expert's labels are recorded by collaboration rollouts; give --collab-mix too");
     }
-    let payloads = payload_maker(args.collab_depths.clone());
+    Ok(())
+}
+
+/// The steps at which DAgger rounds run (sorted, unique, before the last step).
+fn dagger_steps(args: &TrainArgs) -> Result<Vec<usize>> {
     let mut dagger_at: Vec<usize> = if args.no_dagger { Vec::new() } else { args.dagger_at.clone() };
     if dagger_at.contains(&0) {
         bail!("--dagger-at: a round needs a model that has trained, so step 0 is not allowed");
@@ -326,14 +396,12 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         eprintln!("DAgger rounds at step {} or later do not happen (--steps {})", args.steps, args.steps);
         dagger_at.retain(|&a| a < args.steps);
     }
-    std::fs::create_dir_all(&args.out).with_context(|| format!("--out: cannot create {}", args.out.display()))?;
-    let ck = args.out.join("checkpoint");
-    if args.resume && !ck.join("trainer.json").exists() {
-        bail!("--resume: no checkpoint in {}", ck.display());
-    }
-    let map = load_map(None)?;
-    let vocab = Vocab::new(&text::vocabulary()).map_err(anyhow::Error::msg)?;
+    Ok(dagger_at)
+}
 
+/// The training routes (generated ones, overtaking ones, optionally the full suite's routes
+/// outside the quick suite) and the validation routes (the last 8 % of the generated ones).
+fn training_routes(map: &Map, args: &TrainArgs) -> Result<(Vec<RouteEntry>, Vec<RouteEntry>)> {
     // Routes: generated ones (the last 8 % held out for validation) and suite routes.
     let mut routes = dataset::random_routes(&map, args.routes, args.seed);
     let n_val = (routes.len() / 12).max(usize::from(routes.len() >= 2));
@@ -347,6 +415,12 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     if routes.is_empty() {
         bail!("no training routes (--routes {} gave none the map accepts)", args.routes);
     }
+    Ok((routes, val_routes))
+}
+
+/// The trainer: resumed from the checkpoint, fine-tuning (`--init`, possibly widened to a
+/// layout that extends the model's), or a new model.
+fn make_trainer(args: &TrainArgs, vocab: &Vocab, ck: &std::path::Path) -> Result<Trainer> {
     let tcfg = TrainConfig {
         steps: args.steps,
         batch: args.batch,
@@ -361,7 +435,7 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         sensor_labels: args.sensor_labels,
         ..TrainConfig::default()
     };
-    let mut trainer = if args.resume && ck.join("trainer.json").exists() {
+    let trainer = if args.resume && ck.join("trainer.json").exists() {
         let t = Trainer::resume(&ck, Some(args.steps)).with_context(|| format!("--resume: {}", ck.display()))?;
         eprintln!("resuming at step {} of {}", t.step, t.config.steps);
         t
@@ -407,6 +481,27 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         let train_only = trained_parts(&args.train_only, &vla)?;
         Trainer::new(vla, varmap, TrainConfig { train_only, ..tcfg }).context("--train-only, --mix, --collab-mix")?
     };
+    Ok(trainer)
+}
+
+/// What the expert's rollouts gave: training and validation samples, the problems met, the
+/// collection's configuration and time.
+struct Collected {
+    train: Vec<Sample>,
+    val: Vec<Sample>,
+    skipped: Vec<String>,
+    cfg: CollectConfig,
+    collect_s: f64,
+}
+
+/// The training data as it grows (DAgger rounds add to it) and the problems met.
+struct Data {
+    train: Vec<Sample>,
+    skipped: Vec<String>,
+}
+
+/// Rolls the expert out on the training and validation routes and reports what the samples hold.
+fn collect_samples(args: &TrainArgs, trainer: &Trainer, map: &Arc<Map>, vocab: &Vocab, routes: &[RouteEntry], val_routes: &[RouteEntry], collab: bool) -> Result<Collected> {
     // The samples' frames are in the layout of the model they train.
     let layout = features::Layout::of(&trainer.vla);
     let cfg = CollectConfig {
@@ -422,13 +517,13 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         collab,
         layout,
     };
-    let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let jobs = jobs(args);
     let t0 = Instant::now();
     let episodes = (routes.len() + val_routes.len()) as u64 * args.seeds;
     let progress = Progress::new(episodes, "episodes recorded");
-    let (mut train, mut skipped) = dataset::collect(map.clone(), &routes, &cfg, &vocab, None, jobs, &|d, _| progress.set(d as u64, episodes));
+    let (train, mut skipped) = dataset::collect(map.clone(), routes, &cfg, vocab, None, jobs, &|d, _| progress.set(d as u64, episodes));
     let offset = routes.len() as u64 * args.seeds;
-    let (val, skipped_val) = dataset::collect(map.clone(), &val_routes, &CollectConfig { noise_share: 0.0, stall_share: 0.0, ..cfg.clone() }, &vocab, None, jobs, &|d, _| progress.set(offset + d as u64, episodes));
+    let (val, skipped_val) = dataset::collect(map.clone(), val_routes, &CollectConfig { noise_share: 0.0, stall_share: 0.0, ..cfg.clone() }, vocab, None, jobs, &|d, _| progress.set(offset + d as u64, episodes));
     progress.finish();
     skipped.extend(skipped_val);
     let collect_s = t0.elapsed().as_secs_f64();
@@ -462,8 +557,26 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     } else {
         eprintln!("training {trained} of {parameters} parameters ({}) for {} steps of {} samples", trainer.config.train_only.join(", "), trainer.config.steps, trainer.config.batch);
     }
+    Ok(Collected { train, val, skipped, cfg, collect_s })
+}
 
-    let t1 = Instant::now();
+/// The training steps, with DAgger rounds at their steps, and validation, checkpoint and
+/// loss plot every `--checkpoint-every` steps and at the end.
+#[allow(clippy::too_many_arguments)]
+fn train_loop(
+    args: &TrainArgs,
+    trainer: &mut Trainer,
+    data: &mut Data,
+    val: &[Sample],
+    cfg: &CollectConfig,
+    map: &Arc<Map>,
+    vocab: &Vocab,
+    routes: &[RouteEntry],
+    dagger_at: &[usize],
+    ck: &std::path::Path,
+    payloads: &laco_model::vla::PayloadFn,
+    collab: bool,
+) -> Result<(Vec<(usize, usize)>, TimeReport)> {
     let mut dagger_done = 0usize;
     let mut dagger_rounds: Vec<(usize, usize)> = Vec::new();
     let mut vals: Vec<Validation> = Vec::new();
@@ -477,16 +590,16 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
             let dcfg = CollectConfig { seeds: vec![2000 + dagger_done as u64], noise_share: 0.0, stall_share: 0.0, ..cfg.clone() };
             let n_ep = routes.len() as u64;
             let p = Progress::new(n_ep, "DAgger episodes");
-            let (more, problems) = dataset::collect(map.clone(), &routes, &dcfg, &vocab, Some(&policy), jobs, &|d, _| p.set(d as u64, n_ep));
+            let (more, problems) = dataset::collect(map.clone(), routes, &dcfg, vocab, Some(&policy), jobs(args), &|d, _| p.set(d as u64, n_ep));
             p.finish();
-            skipped.extend(problems);
+            data.skipped.extend(problems);
             eprintln!("DAgger round {dagger_done} (step {at}): {} samples from the model's own drives", more.len());
             dagger_rounds.push((trainer.step, more.len()));
-            train.extend(more);
+            data.train.extend(more);
             time.dagger_s.push(t_dagger.elapsed().as_secs_f64());
         }
         let t_step = Instant::now();
-        let rec = trainer.train_step_with(&train, &payloads)?;
+        let rec = trainer.train_step_with(&data.train, payloads)?;
         time.add_step(rec.task, t_step.elapsed().as_secs_f64());
         bar.set(trainer.step as u64, trainer.config.steps as u64);
         if trainer.step % 10 == 0 {
@@ -501,48 +614,17 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         let last = trainer.step == trainer.config.steps;
         if trainer.step % args.checkpoint_every.max(1) == 0 || last {
             let t_val = Instant::now();
-            let v = validate(&trainer.vla, &val, trainer.step, trainer.config.labels(), &payloads)?;
+            let v = validate(&trainer.vla, val, trainer.step, trainer.config.labels(), payloads)?;
             tracing::info!(?v, "validation");
             vals.push(v);
-            trainer.save_checkpoint(&ck)?;
-            write_plot(&args.out, &trainer, &vals)?;
+            trainer.save_checkpoint(ck)?;
+            write_plot(&args.out, trainer, &vals)?;
             time.validation_s += t_val.elapsed().as_secs_f64();
         }
     }
     bar.finish();
     time.finish(trainer.config.batch);
-    let train_s = t1.elapsed().as_secs_f64();
-    let model_dir = args.out.join("model");
-    trainer.vla.save(&model_dir)?;
-    let final_validation = validate(&trainer.vla, &val, trainer.step, trainer.config.labels(), &payloads)?;
-    let report = TrainReport {
-        command: &args,
-        samples_train: train.len(),
-        samples_validation: val.len(),
-        routes_train: routes.len(),
-        routes_validation: val_routes.len(),
-        skipped: &skipped,
-        collect_s,
-        train_s,
-        parameters,
-        dagger_rounds,
-        final_validation,
-        time,
-    };
-    std::fs::write(args.out.join("train.json"), serde_json::to_string_pretty(&report)? + "\n")?;
-    eprintln!(
-        "trained in {train_s:.0} s; validation drive {:.4} describe {:.4} drive-with-context {:.4} drive-shared {:.4} drive-with-payload {:.4}; model in {}",
-        final_validation.drive,
-        final_validation.describe,
-        final_validation.drive_with_context,
-        final_validation.drive_shared,
-        final_validation.drive_with_payload,
-        model_dir.display()
-    );
-    let t = &report.time;
-    let steps: Vec<String> = t.steps.iter().map(|x| format!("{:?} {} steps {:.2} s/step ({:.0} samples/s)", x.task, x.steps, x.seconds_per_step, x.samples_per_s)).collect();
-    eprintln!("time: {}; DAgger {:.0?} s; validation and checkpoints {:.0} s", steps.join(", "), t.dagger_s, t.validation_s);
-    Ok(ExitCode::SUCCESS)
+    Ok((dagger_rounds, time))
 }
 
 fn write_plot(out: &std::path::Path, t: &Trainer, vals: &[Validation]) -> Result<()> {

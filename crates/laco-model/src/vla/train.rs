@@ -251,8 +251,26 @@ impl Vla {
         if n == 0 {
             return Err(ModelError::Input("empty batch".into()));
         }
-        let dev = Device::Cpu;
-        let c = self.config();
+        let task = batch.task;
+        self.check_batch(batch)?;
+        let (obs, state, route) = self.project_batch(batch)?;
+        let (seqs, tails, fused) = self.sequences(batch, &obs, &state, &route, payloads)?;
+        let (x, t_max) = pad_and_stack(&seqs, self.hidden_size())?;
+        let hidden = if task == Task::DriveWithPayload {
+            let foreign = self.batch_foreign(&fused, &tails, t_max)?;
+            self.lm.forward_batch_foreign(&x, &foreign, Exec::Differentiable)?
+        } else {
+            self.lm.forward_batch(&x, Exec::Differentiable)?
+        };
+        let hidden = hidden.reshape((n * t_max, self.hidden_size()))?;
+        if task == Task::Describe {
+            return self.description_loss(batch, &hidden, &tails, t_max);
+        }
+        self.decision_loss(batch, &hidden, &tails, t_max, raw_out)
+    }
+
+    /// Every sample holds what its batch's task needs, in this model's widths.
+    fn check_batch(&self, batch: &Batch) -> Result<()> {
         let task = batch.task;
         // (A driving-with-context sample without a context just drives.)
         if let Some(s) = batch.samples.iter().find(|s| task != Task::DriveWithContext && !task.accepts(s)) {
@@ -265,9 +283,16 @@ impl Vla {
                 return Err(ModelError::Input(format!("a sample's description mark {m} lies outside its {len} observation floats")));
             }
         }
-        let with_context = batch.task == Task::DriveWithContext;
-        let describe = batch.task == Task::Describe;
-        // Project every sample's features at once.
+        Ok(())
+    }
+
+    /// Every sample's observation, state and route features projected at once (a
+    /// description batch with its description slots marked).
+    fn project_batch(&self, batch: &Batch) -> Result<(Tensor, Tensor, Tensor)> {
+        let dev = Device::Cpu;
+        let c = self.config();
+        let task = batch.task;
+        let describe = task == Task::Describe;
         let cat_rows = |get: &dyn Fn(&Sample) -> &[f32], width: usize| -> Result<Tensor> {
             let data: Vec<f32> = batch.samples.iter().flat_map(|s| get(s).iter().copied()).collect();
             let rows = data.len() / width;
@@ -287,6 +312,18 @@ impl Vla {
         let obs = self.obs_proj.forward(&Tensor::from_vec(obs_rows, (n_rows, c.obs_dim), &dev)?)?;
         let state = self.state_proj.forward(&cat_rows(&|s| &s.frame_for(task).state, c.state_dim)?)?;
         let route = self.route_proj.forward(&cat_rows(&|s| &s.frame_for(task).route, c.route_dim)?)?;
+        Ok((obs, state, route))
+    }
+
+    /// Each sample's embedded sequence (prompt, description words or a payload's band of
+    /// placeholder rows), the row of its tail token, and a payload batch's fused payloads.
+    #[allow(clippy::type_complexity)]
+    fn sequences(&self, batch: &Batch, obs: &Tensor, state: &Tensor, route: &Tensor, payloads: &PayloadFn) -> Result<(Vec<Tensor>, Vec<usize>, Vec<Option<(TrainPayload, std::ops::Range<usize>)>>)> {
+        let dev = Device::Cpu;
+        let n = batch.samples.len();
+        let task = batch.task;
+        let with_context = task == Task::DriveWithContext;
+        let describe = task == Task::Describe;
         let tail = if describe { special::DESC } else { special::ACT };
         let mut seqs = Vec::with_capacity(n);
         let mut tails = Vec::with_capacity(n);
@@ -327,42 +364,35 @@ impl Vla {
             tails.push(tail_at);
             seqs.push(e);
         }
-        let t_max = seqs.iter().map(|e| e.dims()[0]).max().unwrap_or(1);
-        let d = self.hidden_size();
-        let padded = seqs
-            .iter()
-            .map(|e| {
-                let t = e.dims()[0];
-                if t == t_max { Ok(e.clone()) } else { Ok(Tensor::cat(&[e, &Tensor::zeros((t_max - t, d), DType::F32, &dev)?], 0)?) }
-            })
-            .collect::<Result<Vec<_>>>()?;
-        let x = Tensor::stack(&padded, 0)?;
-        let hidden = if task == Task::DriveWithPayload {
-            let foreign = self.batch_foreign(&fused, &tails, t_max)?;
-            self.lm.forward_batch_foreign(&x, &foreign, Exec::Differentiable)?
-        } else {
-            self.lm.forward_batch(&x, Exec::Differentiable)?
-        };
-        let hidden = hidden.reshape((n * t_max, d))?;
+        Ok((seqs, tails, fused))
+    }
 
-        if describe {
-            let mut rows = Vec::new();
-            let mut targets = Vec::new();
-            for (i, s) in batch.samples.iter().enumerate() {
-                let words = s.description.iter().copied().chain(std::iter::once(special::EOS));
-                for (k, w) in words.enumerate() {
-                    rows.push((i * t_max + tails[i] + k) as u32);
-                    targets.push(w);
-                }
+    /// The description loss: cross-entropy of the words after `<desc>` (and `<eos>`).
+    fn description_loss(&self, batch: &Batch, hidden: &Tensor, tails: &[usize], t_max: usize) -> Result<(Tensor, LossParts)> {
+        let dev = Device::Cpu;
+        let mut rows = Vec::new();
+        let mut targets = Vec::new();
+        for (i, s) in batch.samples.iter().enumerate() {
+            let words = s.description.iter().copied().chain(std::iter::once(special::EOS));
+            for (k, w) in words.enumerate() {
+                rows.push((i * t_max + tails[i] + k) as u32);
+                targets.push(w);
             }
-            let idx = Tensor::from_vec(rows, targets.len(), &dev)?;
-            let logits = self.lm.logits(&hidden.index_select(&idx, 0)?)?;
-            let tgt = Tensor::from_vec(targets.clone(), targets.len(), &dev)?;
-            let loss = candle_nn::loss::cross_entropy(&logits, &tgt)?;
-            let v = loss.to_scalar::<f32>()?;
-            return Ok((loss, LossParts { total: v, motion: 0.0, text: v }));
         }
+        let idx = Tensor::from_vec(rows, targets.len(), &dev)?;
+        let logits = self.lm.logits(&hidden.index_select(&idx, 0)?)?;
+        let tgt = Tensor::from_vec(targets.clone(), targets.len(), &dev)?;
+        let loss = candle_nn::loss::cross_entropy(&logits, &tgt)?;
+        let v = loss.to_scalar::<f32>()?;
+        Ok((loss, LossParts { total: v, motion: 0.0, text: v }))
+    }
 
+    /// The decision loss at each sample's `<act>` row against the task's labels (the raw
+    /// decisions go to `raw_out` when asked for).
+    fn decision_loss(&self, batch: &Batch, hidden: &Tensor, tails: &[usize], t_max: usize, raw_out: Option<&mut Option<Tensor>>) -> Result<(Tensor, LossParts)> {
+        let dev = Device::Cpu;
+        let n = batch.samples.len();
+        let task = batch.task;
         let idx = Tensor::from_vec(tails.iter().enumerate().map(|(i, &t)| (i * t_max + t) as u32).collect::<Vec<_>>(), n, &dev)?;
         let raw = self.motion_raw(&hidden.index_select(&idx, 0)?)?; // [n, MOTION_OUT]
         if let Some(out) = raw_out {
@@ -374,6 +404,21 @@ impl Vla {
         let v = loss.to_scalar::<f32>()?;
         Ok((loss, LossParts { total: v, motion: v, text: 0.0 }))
     }
+}
+
+/// Sequences padded with zero rows to the longest and stacked `[n, t_max, d]`.
+fn pad_and_stack(seqs: &[Tensor], d: usize) -> Result<(Tensor, usize)> {
+    let dev = Device::Cpu;
+    let t_max = seqs.iter().map(|e| e.dims()[0]).max().unwrap_or(1);
+    let padded = seqs
+        .iter()
+        .map(|e| {
+            let t = e.dims()[0];
+            if t == t_max { Ok(e.clone()) } else { Ok(Tensor::cat(&[e, &Tensor::zeros((t_max - t, d), DType::F32, &dev)?], 0)?) }
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let x = Tensor::stack(&padded, 0)?;
+    Ok((x, t_max))
 }
 
 impl Vla {

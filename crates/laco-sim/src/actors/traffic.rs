@@ -170,18 +170,31 @@ impl TrafficVehicle {
         }
     }
 
-    /// The desired acceleration and updates to the junction decision.
+    /// The desired acceleration and updates to the junction decision: free driving at the
+    /// desired speed (slowed for turns ahead), limited by leaders, walkers in the path, the
+    /// junction ahead and scripted braking; the most restrictive gives the reason.
     fn longitudinal(&mut self, view: &TrafficView) -> f64 {
-        let map = view.map;
         let idm = Idm::DEFAULT;
         let v = self.state.speed;
-        let me = self.actor();
-        let half = 0.5 * self.params.length;
-        let mut v0 = self.behavior.speed.unwrap_or(self.desired_speed);
-        let ahead = self.lanes_ahead(map, 60.0);
+        let ahead = self.lanes_ahead(view.map, 60.0);
+        let v0 = self.turn_speed(view.map, &ahead);
+        let mut acc = Limited { acc: idm.free(v, v0), reason: "free" };
+        self.follow_leaders(view, &ahead, v0, &mut acc);
+        if self.behavior.yields {
+            self.yield_to_walkers(view, &ahead, v0, &mut acc);
+        }
+        self.approach_junction(view, v0, &mut acc);
+        if self.behavior.emergency_brake || self.behavior.hold || self.behavior.parked {
+            acc.limit(-self.params.max_brake, "scripted");
+        }
+        self.reason = acc.reason;
+        acc.acc
+    }
 
-        // Slow for turns ahead.
-        for &(lane, _, dist) in &ahead {
+    /// The desired speed, slowed for turns within 25 m on the lanes ahead.
+    fn turn_speed(&self, map: &Map, ahead: &[(LaneId, f64, f64)]) -> f64 {
+        let mut v0 = self.behavior.speed.unwrap_or(self.desired_speed);
+        for &(lane, _, dist) in ahead {
             if let Some(turn) = map.lanes[lane].turn() {
                 if turn != Turn::Straight && dist < 25.0 {
                     let p = &map.lanes[lane].path;
@@ -190,98 +203,94 @@ impl TrafficVehicle {
                 }
             }
         }
-        let mut acc = idm.free(v, v0);
-        let mut reason = "free";
-        let mut limit = |a: f64, why: &'static str, acc: &mut f64| {
-            if a < *acc {
-                *acc = a;
-                reason = why;
-            }
-        };
+        v0
+    }
 
-        // Leaders on our lanes (and on the target lane of a lane change).
+    /// Leaders on our lanes (and on the target lane of a lane change).
+    fn follow_leaders(&self, view: &TrafficView, ahead: &[(LaneId, f64, f64)], v0: f64, acc: &mut Limited) {
+        let idm = Idm::DEFAULT;
+        let (v, me, half) = (self.state.speed, self.actor(), 0.5 * self.params.length);
         let mut lanes: Vec<(LaneId, f64, f64, bool)> = ahead.iter().map(|&(l, s, d)| (l, s, d, true)).collect();
         if let Some(c) = self.change {
             let other = if self.lane == c.to { c.from } else { c.to };
             lanes.insert(1, (other, self.s, 0.0, false));
         }
         for &(lane, from_s, dist, on_path) in &lanes {
-            let leader = view.index.on(lane).iter().find(|o| {
-                o.who != me && o.s > from_s && (self.behavior.yields || !matches!(o.who, ActorRef::Cav(_)))
-            });
+            let leader = view.index.on(lane).iter().find(|o| o.who != me && o.s > from_s && (self.behavior.yields || !matches!(o.who, ActorRef::Cav(_))));
             if let Some(o) = leader {
                 let obj = &view.objects[o.object];
                 let gap = (o.s - from_s) + dist - half - 0.5 * o.length;
                 let s0 = if obj.hazard_lights { 2.0 } else { idm.s0 };
-                limit(idm.follow(v, v0, gap, obj.speed(), s0), "leader", &mut acc);
+                acc.limit(idm.follow(v, v0, gap, obj.speed(), s0), "leader");
                 if on_path {
                     break;
                 }
             }
         }
+    }
 
-        // Pedestrians and cyclists in (or stepping into) our path.
-        if self.behavior.yields {
-            let lim_base = 0.5 * self.params.width + 0.4;
-            for o in view.objects.iter().filter(|o| matches!(o.class, ActorClass::Pedestrian | ActorClass::Cyclist)) {
-                if (o.pos() - self.state.pose.pos()).norm_squared() > 30.0 * 30.0 {
-                    continue;
+    /// Pedestrians and cyclists in (or stepping into) our path within 30 m; the one that
+    /// binds becomes the blocker.
+    fn yield_to_walkers(&mut self, view: &TrafficView, ahead: &[(LaneId, f64, f64)], v0: f64, acc: &mut Limited) {
+        let idm = Idm::DEFAULT;
+        let map = view.map;
+        let (v, half) = (self.state.speed, 0.5 * self.params.length);
+        let lim_base = 0.5 * self.params.width + 0.4;
+        for o in view.objects.iter().filter(|o| matches!(o.class, ActorClass::Pedestrian | ActorClass::Cyclist)) {
+            if (o.pos() - self.state.pose.pos()).norm_squared() > 30.0 * 30.0 {
+                continue;
+            }
+            // Someone standing on the sidewalk is no obstacle; someone on the road, or walking onto it, is.
+            let on_road = map.on_carriageway(o.pos());
+            if !on_road && o.speed() < 0.2 {
+                continue;
+            }
+            let lim = lim_base + 0.5 * o.size[1];
+            for &(lane, from_s, dist) in ahead {
+                if dist > 30.0 {
+                    break;
                 }
-                // Someone standing on the sidewalk is no obstacle; someone on the road, or walking onto it, is.
-                let on_road = map.on_carriageway(o.pos());
-                if !on_road && o.speed() < 0.2 {
-                    continue;
-                }
-                let lim = lim_base + 0.5 * o.size[1];
-                for &(lane, from_s, dist) in &ahead {
-                    if dist > 30.0 {
-                        break;
+                let p = &map.lanes[lane].path;
+                let hi = (from_s + 30.0 - dist).min(p.len());
+                let now = p.project_window(o.pos(), from_s, hi);
+                let soon = p.project_window(o.pos() + o.vel() * 1.5, from_s, hi);
+                let within = |pr: &crate::geom::Projection| pr.lateral.abs() < lim && pr.s >= from_s && pr.s <= hi;
+                let hit = if on_road && within(&now) {
+                    Some(now.s)
+                } else if within(&soon) && soon.lateral.abs() < now.lateral.abs() {
+                    Some(soon.s)
+                } else {
+                    None
+                };
+                if let Some(s) = hit {
+                    let gap = s - from_s + dist - half - o.radius();
+                    let a = idm.follow(v, v0, gap.max(0.1), 0.0, 2.0);
+                    if a < acc.acc {
+                        self.blocker = Some(o.id);
                     }
-                    let p = &map.lanes[lane].path;
-                    let hi = (from_s + 30.0 - dist).min(p.len());
-                    let now = p.project_window(o.pos(), from_s, hi);
-                    let soon = p.project_window(o.pos() + o.vel() * 1.5, from_s, hi);
-                    let within = |pr: &crate::geom::Projection| pr.lateral.abs() < lim && pr.s >= from_s && pr.s <= hi;
-                    let hit = if on_road && within(&now) {
-                        Some(now.s)
-                    } else if within(&soon) && soon.lateral.abs() < now.lateral.abs() {
-                        Some(soon.s)
-                    } else {
-                        None
-                    };
-                    if let Some(s) = hit {
-                        let gap = s - from_s + dist - half - o.radius();
-                        let a = idm.follow(v, v0, gap.max(0.1), 0.0, 2.0);
-                        if a < acc {
-                            self.blocker = Some(o.id);
-                        }
-                        limit(a, "walker", &mut acc);
-                        break;
-                    }
+                    acc.limit(a, "walker");
+                    break;
                 }
             }
         }
+    }
 
-        // The junction at the end of the road lane.
-        let lane = &map.lanes[self.lane];
-        if !lane.is_junction() {
-            if let (Some(app), Some(next)) = (lane.approach, self.next) {
-                let stop_dist = lane.path.len() - self.s - half;
-                if stop_dist < 40.0 && !self.committed && self.behavior.obey_rules {
-                    let go = self.may_enter(view, app.control, next, stop_dist);
-                    if go {
-                        self.committed = true;
-                    } else {
-                        limit(idm.follow(v, v0, stop_dist.max(0.05), 0.0, 0.5), "junction", &mut acc);
-                    }
-                }
+    /// The junction at the end of the road lane: commit to entering, or stop at the line.
+    fn approach_junction(&mut self, view: &TrafficView, v0: f64, acc: &mut Limited) {
+        let idm = Idm::DEFAULT;
+        let lane = &view.map.lanes[self.lane];
+        if lane.is_junction() {
+            return;
+        }
+        let (Some(app), Some(next)) = (lane.approach, self.next) else { return };
+        let stop_dist = lane.path.len() - self.s - 0.5 * self.params.length;
+        if stop_dist < 40.0 && !self.committed && self.behavior.obey_rules {
+            if self.may_enter(view, app.control, next, stop_dist) {
+                self.committed = true;
+            } else {
+                acc.limit(idm.follow(self.state.speed, v0, stop_dist.max(0.05), 0.0, 0.5), "junction");
             }
         }
-        if self.behavior.emergency_brake || self.behavior.hold || self.behavior.parked {
-            limit(-self.params.max_brake, "scripted", &mut acc);
-        }
-        self.reason = reason;
-        acc
     }
 
     fn may_enter(&mut self, view: &TrafficView, control: JunctionControl, next: LaneId, stop_dist: f64) -> bool {
@@ -324,7 +333,7 @@ impl TrafficVehicle {
             }
             JunctionControl::Stop => {
                 if !self.stop_served {
-                    if stop_dist < crate::world::AT_STOP_LINE_M && v < STOPPED_MPS {
+                    if stop_dist < rules::AT_STOP_LINE_M && v < STOPPED_MPS {
                         self.waiting_since.get_or_insert(view.time);
                     }
                     let Some(since) = self.waiting_since else { return false };
@@ -489,3 +498,19 @@ impl TrafficVehicle {
         self.change.map(|c| (if self.lane == c.to { c.from } else { c.to }, self.s))
     }
 }
+
+/// An acceleration limited by several rules, with the reason of the most restrictive.
+struct Limited {
+    acc: f64,
+    reason: &'static str,
+}
+
+impl Limited {
+    fn limit(&mut self, a: f64, why: &'static str) {
+        if a < self.acc {
+            self.acc = a;
+            self.reason = why;
+        }
+    }
+}
+

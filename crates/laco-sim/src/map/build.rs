@@ -11,136 +11,63 @@ use super::*;
 use crate::config::{ConfigDoc, ConfigError};
 use crate::geom::{Path, Rect, Vec2, segment_intersection, v2};
 
-/// Builds the town; `doc` locates errors in the file the config came from.
+/// The grid's dimensions: lane and sidewalk widths and each street's lanes per direction.
+struct Grid {
+    w: f64,
+    sw: f64,
+    nx: usize,
+    ny: usize,
+    lanes_v: Vec<usize>,
+    lanes_h: Vec<usize>,
+}
+
+impl Grid {
+    fn new(cfg: &MapConfig) -> Grid {
+        let (nx, ny) = (cfg.grid.xs.len(), cfg.grid.ys.len());
+        Grid {
+            w: cfg.lane_width_m,
+            sw: cfg.sidewalk_width_m,
+            nx,
+            ny,
+            lanes_v: lanes_or_default(&cfg.grid.lanes_vertical, nx),
+            lanes_h: lanes_or_default(&cfg.grid.lanes_horizontal, ny),
+        }
+    }
+    /// Half the width of vertical street `i` and of horizontal street `j`.
+    fn half_v(&self, i: usize) -> f64 {
+        self.lanes_v[i] as f64 * self.w
+    }
+    fn half_h(&self, j: usize) -> f64 {
+        self.lanes_h[j] as f64 * self.w
+    }
+    fn node_id(&self, i: usize, j: usize) -> NodeId {
+        j * self.nx + i
+    }
+    /// The block between streets `ci`, `ci + 1` and `cj`, `cj + 1`.
+    fn cell(&self, ci: usize, cj: usize) -> usize {
+        cj * (self.nx - 1) + ci
+    }
+}
+
+/// Builds the town; `doc` locates errors in the file the config came from. Stages:
+/// junctions, roads and their lanes, junction control, connectors, blocks and sidewalks,
+/// crosswalks, buildings, props.
 pub fn build_map(cfg: &MapConfig, doc: &ConfigDoc) -> Result<Map, ConfigError> {
     validate(cfg, doc)?;
-    let w = cfg.lane_width_m;
-    let sw = cfg.sidewalk_width_m;
-    let r = cfg.corner_radius_m;
-    let (nx, ny) = (cfg.grid.xs.len(), cfg.grid.ys.len());
-    let lanes_v = lanes_or_default(&cfg.grid.lanes_vertical, nx);
-    let lanes_h = lanes_or_default(&cfg.grid.lanes_horizontal, ny);
-    let half_v = |i: usize| lanes_v[i] as f64 * w;
-    let half_h = |j: usize| lanes_h[j] as f64 * w;
+    let grid = Grid::new(cfg);
     let signals = SignalPlan {
         green_s: cfg.signals.green_s,
         yellow_s: cfg.signals.yellow_s,
         all_red_s: cfg.signals.all_red_s,
     };
-
-    // Junctions.
-    let node_id = |i: usize, j: usize| j * nx + i;
-    let mut junctions = Vec::with_capacity(nx * ny);
-    for j in 0..ny {
-        for i in 0..nx {
-            let c = v2(cfg.grid.xs[i], cfg.grid.ys[j]);
-            let (hx, hy) = (half_v(i) + r, half_h(j) + r);
-            junctions.push(Junction {
-                id: node_id(i, j),
-                grid: [i, j],
-                center: c,
-                area: Rect::new(c.x - hx, c.y - hy, c.x + hx, c.y + hy),
-                arms: [None; 4],
-                kind: JunctionKind::Bend,
-                signal_offset_s: ((i + j) as f64 * cfg.signals.offset_step_s).rem_euclid(signals.cycle_s()),
-            });
-        }
-    }
-
-    // Roads and their lanes.
-    let mut roads: Vec<Road> = Vec::new();
-    let mut lanes: Vec<Lane> = Vec::new();
-    let mut add_road = |vertical: bool, a: NodeId, b: NodeId, n: usize, junctions: &mut Vec<Junction>| {
-        let id = roads.len();
-        let (ja, jb) = (&junctions[a], &junctions[b]);
-        let (p0, p1) = if vertical {
-            (v2(ja.center.x, ja.area.max[1]), v2(jb.center.x, jb.area.min[1]))
-        } else {
-            (v2(ja.area.max[0], ja.center.y), v2(jb.area.min[0], jb.center.y))
-        };
-        let half = n as f64 * w;
-        let area = if vertical {
-            Rect::new(p0.x - half, p0.y, p0.x + half, p1.y)
-        } else {
-            Rect::new(p0.x, p0.y - half, p1.x, p0.y + half)
-        };
-        let up = if vertical { Dir::North } else { Dir::East };
-        let mut lanes_up = Vec::new();
-        let mut lanes_down = Vec::new();
-        for (heading, list) in [(up, &mut lanes_up), (up.opposite(), &mut lanes_down)] {
-            let right = heading.right().unit();
-            let (from, to) = if heading == up { (p0, p1) } else { (p1, p0) };
-            let end_node = if heading == up { b } else { a };
-            for k in 0..n {
-                let off = right * ((k as f64 + 0.5) * w);
-                let (s, e) = (from + off, to + off);
-                let lid = lanes.len();
-                let hw = right * (w / 2.0);
-                let area = Rect::new((s - hw).x, (s - hw).y, (e + hw).x, (e + hw).y);
-                lanes.push(Lane {
-                    id: lid,
-                    kind: LaneKind::Road { road: id, heading, index: k },
-                    path: Path::new([s, e]),
-                    next: Vec::new(),
-                    prev: Vec::new(),
-                    left: None,
-                    right: None,
-                    approach: Some(Approach { node: end_node, arm: heading.opposite(), control: Control::None }),
-                    conflicts: Vec::new(),
-                    crosswalks: Vec::new(),
-                    area,
-                });
-                list.push(lid);
-            }
-            for k in 0..n {
-                lanes[list[k]].left = (k > 0).then(|| list[k - 1]);
-                lanes[list[k]].right = list.get(k + 1).copied();
-            }
-        }
-        junctions[a].arms[up.index()] = Some(id);
-        junctions[b].arms[up.opposite().index()] = Some(id);
-        roads.push(Road { id, vertical, nodes: [a, b], lanes_per_dir: n, center: [p0, p1], lanes_up, lanes_down, area });
-    };
-    for (i, &n) in lanes_v.iter().enumerate() {
-        for j in 0..ny - 1 {
-            add_road(true, node_id(i, j), node_id(i, j + 1), n, &mut junctions);
-        }
-    }
-    for (j, &n) in lanes_h.iter().enumerate() {
-        for i in 0..nx - 1 {
-            add_road(false, node_id(i, j), node_id(i + 1, j), n, &mut junctions);
-        }
-    }
-
-    // Junction control.
-    for jn in &mut junctions {
-        let priority = cfg.junctions.priority.iter().find(|p| p.at == jn.grid);
-        jn.kind = if jn.arm_count() <= 2 {
-            JunctionKind::Bend
-        } else if let Some(p) = priority {
-            JunctionKind::Priority { major_vertical: p.major == super::config::Axis::Vertical }
-        } else if cfg.junctions.stop.contains(&jn.grid) {
-            JunctionKind::AllWayStop
-        } else if cfg.junctions.signal.contains(&jn.grid) {
-            JunctionKind::Signal
-        } else {
-            match cfg.junctions.default {
-                ControlKind::Signal => JunctionKind::Signal,
-                ControlKind::Stop => JunctionKind::AllWayStop,
-            }
-        };
-    }
-    for lane in &mut lanes {
-        if let Some(a) = &mut lane.approach {
-            a.control = junctions[a.node].control_for(a.arm);
-        }
-    }
-
-    // Connectors through each junction.
+    let mut junctions = junctions_of(cfg, &grid, &signals);
+    let (roads, mut lanes) = roads_of(&grid, &mut junctions);
+    assign_control(cfg, &mut junctions, &mut lanes);
+    let (nx, ny) = (grid.nx, grid.ny);
     let mut map = Map {
         name: cfg.name.clone(),
-        lane_width: w,
-        sidewalk_width: sw,
+        lane_width: grid.w,
+        sidewalk_width: grid.sw,
         speed_limit: cfg.speed_limit_mps,
         xs: cfg.grid.xs.clone(),
         ys: cfg.grid.ys.clone(),
@@ -163,21 +90,146 @@ pub fn build_map(cfg: &MapConfig, doc: &ConfigDoc) -> Result<Map, ConfigError> {
     for node in 0..map.junctions.len() {
         add_connectors(&mut map, node);
     }
+    let corner_nodes = add_blocks(&mut map, cfg, &grid);
+    add_crosswalks(&mut map, &grid, &corner_nodes);
+    mark_lane_crosswalks(&mut map);
+    add_buildings(&mut map, cfg);
+    add_props(&mut map, cfg, doc)?;
+    Ok(map)
+}
 
-    // Blocks, sidewalks, crosswalks, buildings.
-    let cell = |ci: usize, cj: usize| cj * (nx - 1) + ci;
-    for cj in 0..ny - 1 {
-        for ci in 0..nx - 1 {
-            let area = Rect::new(
-                cfg.grid.xs[ci] + half_v(ci),
-                cfg.grid.ys[cj] + half_h(cj),
-                cfg.grid.xs[ci + 1] - half_v(ci + 1),
-                cfg.grid.ys[cj + 1] - half_h(cj + 1),
-            );
-            map.blocks.push(Block { area, ring: area.inflate(-sw / 2.0) });
+/// One junction per grid node, its area the crossing streets plus the corner radius.
+fn junctions_of(cfg: &MapConfig, grid: &Grid, signals: &SignalPlan) -> Vec<Junction> {
+    let r = cfg.corner_radius_m;
+    let mut junctions = Vec::with_capacity(grid.nx * grid.ny);
+    for j in 0..grid.ny {
+        for i in 0..grid.nx {
+            let c = v2(cfg.grid.xs[i], cfg.grid.ys[j]);
+            let (hx, hy) = (grid.half_v(i) + r, grid.half_h(j) + r);
+            junctions.push(Junction {
+                id: grid.node_id(i, j),
+                grid: [i, j],
+                center: c,
+                area: Rect::new(c.x - hx, c.y - hy, c.x + hx, c.y + hy),
+                arms: [None; 4],
+                kind: JunctionKind::Bend,
+                signal_offset_s: ((i + j) as f64 * cfg.signals.offset_step_s).rem_euclid(signals.cycle_s()),
+            });
         }
     }
-    // Ring corners: index 0 = SW, 1 = SE, 2 = NE, 3 = NW.
+    junctions
+}
+
+/// Every street segment between neighbouring junctions, with its lanes both ways.
+fn roads_of(grid: &Grid, junctions: &mut [Junction]) -> (Vec<Road>, Vec<Lane>) {
+    let mut roads: Vec<Road> = Vec::new();
+    let mut lanes: Vec<Lane> = Vec::new();
+    for (i, &n) in grid.lanes_v.iter().enumerate() {
+        for j in 0..grid.ny - 1 {
+            add_road(&mut roads, &mut lanes, junctions, true, [grid.node_id(i, j), grid.node_id(i, j + 1)], n, grid.w);
+        }
+    }
+    for (j, &n) in grid.lanes_h.iter().enumerate() {
+        for i in 0..grid.nx - 1 {
+            add_road(&mut roads, &mut lanes, junctions, false, [grid.node_id(i, j), grid.node_id(i + 1, j)], n, grid.w);
+        }
+    }
+    (roads, lanes)
+}
+
+/// A road from junction `a` to `b` (north- or eastwards) with `n` lanes of width `w` each way.
+fn add_road(roads: &mut Vec<Road>, lanes: &mut Vec<Lane>, junctions: &mut [Junction], vertical: bool, [a, b]: [NodeId; 2], n: usize, w: f64) {
+    let id = roads.len();
+    let (ja, jb) = (&junctions[a], &junctions[b]);
+    let (p0, p1) = if vertical {
+        (v2(ja.center.x, ja.area.max[1]), v2(jb.center.x, jb.area.min[1]))
+    } else {
+        (v2(ja.area.max[0], ja.center.y), v2(jb.area.min[0], jb.center.y))
+    };
+    let half = n as f64 * w;
+    let area = if vertical {
+        Rect::new(p0.x - half, p0.y, p0.x + half, p1.y)
+    } else {
+        Rect::new(p0.x, p0.y - half, p1.x, p0.y + half)
+    };
+    let up = if vertical { Dir::North } else { Dir::East };
+    let mut lanes_up = Vec::new();
+    let mut lanes_down = Vec::new();
+    for (heading, list) in [(up, &mut lanes_up), (up.opposite(), &mut lanes_down)] {
+        let right = heading.right().unit();
+        let (from, to) = if heading == up { (p0, p1) } else { (p1, p0) };
+        let end_node = if heading == up { b } else { a };
+        for k in 0..n {
+            let off = right * ((k as f64 + 0.5) * w);
+            let (s, e) = (from + off, to + off);
+            let lid = lanes.len();
+            let hw = right * (w / 2.0);
+            let area = Rect::new((s - hw).x, (s - hw).y, (e + hw).x, (e + hw).y);
+            lanes.push(Lane {
+                id: lid,
+                kind: LaneKind::Road { road: id, heading, index: k },
+                path: Path::new([s, e]),
+                next: Vec::new(),
+                prev: Vec::new(),
+                left: None,
+                right: None,
+                approach: Some(Approach { node: end_node, arm: heading.opposite(), control: Control::None }),
+                conflicts: Vec::new(),
+                crosswalks: Vec::new(),
+                area,
+            });
+            list.push(lid);
+        }
+        for k in 0..n {
+            lanes[list[k]].left = (k > 0).then(|| list[k - 1]);
+            lanes[list[k]].right = list.get(k + 1).copied();
+        }
+    }
+    junctions[a].arms[up.index()] = Some(id);
+    junctions[b].arms[up.opposite().index()] = Some(id);
+    roads.push(Road { id, vertical, nodes: [a, b], lanes_per_dir: n, center: [p0, p1], lanes_up, lanes_down, area });
+}
+
+/// Each junction's control (bend, priority, all-way stop, signal) and each approach's.
+fn assign_control(cfg: &MapConfig, junctions: &mut [Junction], lanes: &mut [Lane]) {
+    for jn in junctions.iter_mut() {
+        let priority = cfg.junctions.priority.iter().find(|p| p.at == jn.grid);
+        jn.kind = if jn.arm_count() <= 2 {
+            JunctionKind::Bend
+        } else if let Some(p) = priority {
+            JunctionKind::Priority { major_vertical: p.major == super::config::Axis::Vertical }
+        } else if cfg.junctions.stop.contains(&jn.grid) {
+            JunctionKind::AllWayStop
+        } else if cfg.junctions.signal.contains(&jn.grid) {
+            JunctionKind::Signal
+        } else {
+            match cfg.junctions.default {
+                ControlKind::Signal => JunctionKind::Signal,
+                ControlKind::Stop => JunctionKind::AllWayStop,
+            }
+        };
+    }
+    for lane in lanes.iter_mut() {
+        if let Some(a) = &mut lane.approach {
+            a.control = junctions[a.node].control_for(a.arm);
+        }
+    }
+}
+
+/// The blocks between the streets and the sidewalk ring around each (walk graph nodes and
+/// edges). Returns each block's ring corners: index 0 = SW, 1 = SE, 2 = NE, 3 = NW.
+fn add_blocks(map: &mut Map, cfg: &MapConfig, grid: &Grid) -> Vec<[usize; 4]> {
+    for cj in 0..grid.ny - 1 {
+        for ci in 0..grid.nx - 1 {
+            let area = Rect::new(
+                cfg.grid.xs[ci] + grid.half_v(ci),
+                cfg.grid.ys[cj] + grid.half_h(cj),
+                cfg.grid.xs[ci + 1] - grid.half_v(ci + 1),
+                cfg.grid.ys[cj + 1] - grid.half_h(cj + 1),
+            );
+            map.blocks.push(Block { area, ring: area.inflate(-grid.sw / 2.0) });
+        }
+    }
     let mut corner_nodes = Vec::with_capacity(map.blocks.len());
     for b in &map.blocks {
         let r = b.ring;
@@ -192,42 +244,26 @@ pub fn build_map(cfg: &MapConfig, doc: &ConfigDoc) -> Result<Map, ConfigError> {
         }
         corner_nodes.push(ids);
     }
+    corner_nodes
+}
+
+/// A crosswalk over every arm of every junction that has blocks on both sides, joining
+/// their sidewalk corners in the walk graph.
+fn add_crosswalks(map: &mut Map, grid: &Grid, corner_nodes: &[[usize; 4]]) {
+    let (nx, ny, sw) = (grid.nx, grid.ny, grid.sw);
     for jn in 0..map.junctions.len() {
         let [i, j] = map.junctions[jn].grid;
         let c = map.junctions[jn].center;
-        let (hv, hh) = (half_v(i), half_h(j));
+        let (hv, hh) = (grid.half_v(i), grid.half_h(j));
         // (arm, first block cell and its corner, second block cell and its corner, area)
         type Side = Option<(usize, usize)>;
         let mut arms: Vec<(Dir, Side, Side, Rect)> = Vec::new();
-        let ok = |ci: isize, cj: isize| {
-            (ci >= 0 && cj >= 0 && (ci as usize) < nx - 1 && (cj as usize) < ny - 1)
-                .then(|| cell(ci as usize, cj as usize))
-        };
+        let ok = |ci: isize, cj: isize| (ci >= 0 && cj >= 0 && (ci as usize) < nx - 1 && (cj as usize) < ny - 1).then(|| grid.cell(ci as usize, cj as usize));
         let (ii, jj) = (i as isize, j as isize);
-        arms.push((
-            Dir::North,
-            ok(ii - 1, jj).map(|b| (b, 1)),
-            ok(ii, jj).map(|b| (b, 0)),
-            Rect::new(c.x - hv, c.y + hh, c.x + hv, c.y + hh + sw),
-        ));
-        arms.push((
-            Dir::South,
-            ok(ii - 1, jj - 1).map(|b| (b, 2)),
-            ok(ii, jj - 1).map(|b| (b, 3)),
-            Rect::new(c.x - hv, c.y - hh - sw, c.x + hv, c.y - hh),
-        ));
-        arms.push((
-            Dir::East,
-            ok(ii, jj).map(|b| (b, 0)),
-            ok(ii, jj - 1).map(|b| (b, 3)),
-            Rect::new(c.x + hv, c.y - hh, c.x + hv + sw, c.y + hh),
-        ));
-        arms.push((
-            Dir::West,
-            ok(ii - 1, jj).map(|b| (b, 1)),
-            ok(ii - 1, jj - 1).map(|b| (b, 2)),
-            Rect::new(c.x - hv - sw, c.y - hh, c.x - hv, c.y + hh),
-        ));
+        arms.push((Dir::North, ok(ii - 1, jj).map(|b| (b, 1)), ok(ii, jj).map(|b| (b, 0)), Rect::new(c.x - hv, c.y + hh, c.x + hv, c.y + hh + sw)));
+        arms.push((Dir::South, ok(ii - 1, jj - 1).map(|b| (b, 2)), ok(ii, jj - 1).map(|b| (b, 3)), Rect::new(c.x - hv, c.y - hh - sw, c.x + hv, c.y - hh)));
+        arms.push((Dir::East, ok(ii, jj).map(|b| (b, 0)), ok(ii, jj - 1).map(|b| (b, 3)), Rect::new(c.x + hv, c.y - hh, c.x + hv + sw, c.y + hh)));
+        arms.push((Dir::West, ok(ii - 1, jj).map(|b| (b, 1)), ok(ii - 1, jj - 1).map(|b| (b, 2)), Rect::new(c.x - hv - sw, c.y - hh, c.x - hv, c.y + hh)));
         for (arm, a, b, area) in arms {
             let (Some((ba, ca)), Some((bb, cb))) = (a, b) else { continue };
             if map.junctions[jn].arms[arm.index()].is_none() {
@@ -239,6 +275,10 @@ pub fn build_map(cfg: &MapConfig, doc: &ConfigDoc) -> Result<Map, ConfigError> {
             map.crosswalks.push(Crosswalk { id, node: jn, arm, area, ends });
         }
     }
+}
+
+/// Where each connector first enters each crosswalk of its junction.
+fn mark_lane_crosswalks(map: &mut Map) {
     for lid in 0..map.lanes.len() {
         let Some(node) = map.lanes[lid].node() else { continue };
         let mut hits = Vec::new();
@@ -249,10 +289,13 @@ pub fn build_map(cfg: &MapConfig, doc: &ConfigDoc) -> Result<Map, ConfigError> {
         }
         map.lanes[lid].crosswalks = hits;
     }
+}
 
+/// Buildings on lots split from each block behind the sidewalk and setback (seeded).
+fn add_buildings(map: &mut Map, cfg: &MapConfig) {
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.buildings.seed);
     for b in 0..map.blocks.len() {
-        let area = map.blocks[b].area.inflate(-(sw + cfg.buildings.setback_m));
+        let area = map.blocks[b].area.inflate(-(cfg.sidewalk_width_m + cfg.buildings.setback_m));
         let xs = split_lots(area.min[0], area.max[0], &cfg.buildings, &mut rng);
         let ys = split_lots(area.min[1], area.max[1], &cfg.buildings, &mut rng);
         for &(x0, x1) in &xs {
@@ -261,6 +304,10 @@ pub fn build_map(cfg: &MapConfig, doc: &ConfigDoc) -> Result<Map, ConfigError> {
             }
         }
     }
+}
+
+/// The configured props, checked (positive size, inside the map).
+fn add_props(map: &mut Map, cfg: &MapConfig, doc: &ConfigDoc) -> Result<(), ConfigError> {
     for (k, p) in cfg.props.iter().enumerate() {
         let size = p.size.unwrap_or(p.kind.default_size());
         if size[0] <= 0.0 || size[1] <= 0.0 {
@@ -272,7 +319,7 @@ pub fn build_map(cfg: &MapConfig, doc: &ConfigDoc) -> Result<Map, ConfigError> {
         }
         map.props.push(Prop { kind: p.kind, center, heading: p.heading_deg.to_radians(), size });
     }
-    Ok(map)
+    Ok(())
 }
 
 fn lanes_or_default(v: &[usize], n: usize) -> Vec<usize> {
