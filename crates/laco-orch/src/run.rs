@@ -317,7 +317,7 @@ impl OrchPorts {
 /// Phase 2: the session every child reads (and, with `--record`, the route's recording
 /// folder with a copy of it).
 fn write_session(opts: &RunOptions, entry: &RouteEntry, run_id: &str, dir: &Path, held: usize) -> Result<(Session, PathBuf), RunError> {
-    let session = Session {
+    let mut session = Session {
         run_id: run_id.to_string(),
         map: opts.map.clone(),
         route: entry.clone(),
@@ -330,7 +330,9 @@ fn write_session(opts: &RunOptions, entry: &RouteEntry, run_id: &str, dir: &Path
         results: dir.join("sim_results.json"),
         model: opts.model.clone(),
         record: opts.record.as_ref().map(|d| d.join(&entry.name)),
+        signal_offsets_s: Vec::new(),
     };
+    session.signal_offsets_s = session.episode_signal_offsets()?;
     let path = dir.join("session.json");
     session.save(&path)?;
     if let Some(rd) = &session.record {

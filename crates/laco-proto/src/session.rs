@@ -44,6 +44,12 @@ pub struct Session {
     /// Where this route's recording goes (`laco run --record`; see `laco_sim::record`).
     #[serde(default)]
     pub record: Option<PathBuf>,
+    /// Every junction's signal offset, s, as the episode's world runs it (scenarios may
+    /// retime signals): with it an agent drives by the simulator's signals without building
+    /// a world ([`Session::driving_map`]). The orchestrator fills it
+    /// ([`Session::episode_signal_offsets`]).
+    #[serde(default)]
+    pub signal_offsets_s: Vec<f64>,
 }
 
 impl Session {
@@ -80,12 +86,29 @@ impl Session {
         Ok(Arc::new(map))
     }
 
-    /// The map as the episode's world uses it (scenarios may retime signals): what a driver
-    /// in another process must drive by to agree with the simulator.
+    /// The map as the episode's world uses it (its signals retimed as the session says):
+    /// what a driver in another process must drive by to agree with the simulator.
     pub fn driving_map(&self) -> Result<Arc<Map>, ProtoError> {
+        let mut map = self.load_map()?;
+        if self.signal_offsets_s.len() != map.junctions.len() {
+            return Err(ProtoError::Invalid(format!(
+                "the session gives {} signal offsets for a map of {} junctions",
+                self.signal_offsets_s.len(),
+                map.junctions.len()
+            )));
+        }
+        for (j, &offset) in Arc::make_mut(&mut map).junctions.iter_mut().zip(&self.signal_offsets_s) {
+            j.signal_offset_s = offset;
+        }
+        Ok(map)
+    }
+
+    /// Every junction's signal offset in the episode's world, its scenarios placed (they may
+    /// retime signals): what [`Session::signal_offsets_s`] carries to the agents.
+    pub fn episode_signal_offsets(&self) -> Result<Vec<f64>, ProtoError> {
         let world = laco_sim::episode::build_world(self.load_map()?, &self.route, &self.episode)
             .map_err(|e| ProtoError::Invalid(format!("route `{}`: {e}", self.route.name)))?;
-        Ok(world.map.clone())
+        Ok(world.map.junctions.iter().map(|j| j.signal_offset_s).collect())
     }
 
     /// The planned routes of every vehicle (the agents need their own).
@@ -114,6 +137,7 @@ mod tests {
             results: "sim_results.json".into(),
             model: None,
             record: None,
+            signal_offsets_s: Vec::new(),
         }
     }
 
@@ -130,6 +154,27 @@ mod tests {
         // No options: the defaults.
         session(CommMode::Language, None).save(&path).unwrap();
         assert_eq!(Session::load(&path).unwrap().options().unwrap(), CommOptions::default());
+    }
+
+    #[test]
+    fn the_driving_map_is_the_episode_worlds_map_without_building_a_world() {
+        // A route whose scenario retimes a signal (green on arrival at an occluded junction).
+        let map = Map::default_map().unwrap();
+        let suite = Suite::load("full", &map).unwrap();
+        let mut s = session(CommMode::Laco, None);
+        let retimed = suite.routes.iter().find_map(|r| {
+            s.route = r.clone();
+            let offsets = s.episode_signal_offsets().ok()?;
+            (offsets.iter().zip(&map.junctions).any(|(o, j)| *o != j.signal_offset_s)).then_some(offsets)
+        });
+        let offsets = retimed.expect("a route of the full suite retimes a signal");
+        s.signal_offsets_s = offsets.clone();
+        let world = laco_sim::episode::build_world(s.load_map().unwrap(), &s.route, &s.episode).unwrap();
+        // (Map has no PartialEq; its Debug form prints every field, floats exactly.)
+        assert_eq!(format!("{:?}", s.driving_map().unwrap()), format!("{:?}", world.map), "the agent's map is the simulator's");
+        // A session without the offsets (or with the wrong count) is refused.
+        s.signal_offsets_s.pop();
+        assert!(s.driving_map().unwrap_err().to_string().contains("signal offsets"));
     }
 
     #[test]
