@@ -51,6 +51,8 @@
 //! | v7–v11: 137, 138 | the kerb fields of v5 |
 //! | `laco-world-v12`: 137, 138 | 0 |
 //! | `laco-world-v12`: 139..145 | slot 0–5 in a description, one-hot, set only where the model describes; 143 and 144 also hold the kerb fields of v5 (see v12 below) |
+//! | `laco-world-v13`: 137, 138 | the kerb fields of v5, as in v7–v11 |
+//! | `laco-world-v13`: 139..145 | slot 0–5 in a description, as in v12, shared with nothing |
 //!
 //! # Layouts
 //! A model records the layout it was trained on (`features` in its config) and is fed that
@@ -137,8 +139,13 @@
 //!   v12 training relearnt it in the new floats; describing the fifth and sixth objects
 //!   sets their tokens' kerb fields to 1. Every v12 model, the shipped one included, is
 //!   trained on this, so it is v12's definition ([`Layout::obs_field_groups`] tells it;
-//!   [`Layout::describe_only_floats`] are the slots no driving frame writes); a layout
-//!   that keeps them apart would be a new one.
+//!   [`Layout::describe_only_floats`] are the slots no driving frame writes); v13 keeps
+//!   them apart.
+//! * `laco-world-v13`: v12 as it was meant: the kerb fields where v7–v11 have them, the
+//!   six description slots after them and shared with nothing, so describing never
+//!   changes a driving field and `laco train --train-only describe` may train all six. A
+//!   v11 model is widened to v13 (its kerb input kept); v12 and v13 have the same widths
+//!   and other meanings, so neither extends the other.
 //!
 //! Floats 0..74 mean the same in both kinds of token (what is at a point: its position,
 //! motion and class), so a patch whose nearest hit is a road user resembles that road
@@ -239,11 +246,15 @@ pub struct Layout {
     pub remembered_objects: bool,
     /// Whether observation tokens end in the description slots ([`describe_marks`]).
     pub describe_slots: bool,
+    /// Whether the kerb fields sit in the token's last two floats, shared with description
+    /// slots 5 and 6: `laco-world-v12` as built (module docs). Elsewhere they follow the
+    /// object's own (and observer) fields.
+    pub kerb_in_slots: bool,
 }
 
 impl Layout {
-    pub const V3: Layout = Layout { name: "laco-world-v3", object_tokens: 6, observer_fields: true, kerb_fields: false, lead_fields: false, root_fields: false, root_binding: false, lead_tracked: false, kerb_cap: false, remembered_objects: false, describe_slots: false };
-    pub const V4: Layout = Layout { name: "laco-world-v4", object_tokens: 12, observer_fields: false, kerb_fields: false, lead_fields: false, root_fields: false, root_binding: false, lead_tracked: false, kerb_cap: false, remembered_objects: false, describe_slots: false };
+    pub const V3: Layout = Layout { name: "laco-world-v3", object_tokens: 6, observer_fields: true, kerb_fields: false, lead_fields: false, root_fields: false, root_binding: false, lead_tracked: false, kerb_cap: false, remembered_objects: false, describe_slots: false, kerb_in_slots: false };
+    pub const V4: Layout = Layout { name: "laco-world-v4", object_tokens: 12, observer_fields: false, kerb_fields: false, lead_fields: false, root_fields: false, root_binding: false, lead_tracked: false, kerb_cap: false, remembered_objects: false, describe_slots: false, kerb_in_slots: false };
     pub const V5: Layout = Layout { kerb_fields: true, name: "laco-world-v5", ..Layout::V4 };
     pub const V6: Layout = Layout { lead_fields: true, name: "laco-world-v6", ..Layout::V5 };
     pub const V7: Layout = Layout { root_fields: true, name: "laco-world-v7", ..Layout::V6 };
@@ -251,8 +262,9 @@ impl Layout {
     pub const V9: Layout = Layout { lead_tracked: true, name: "laco-world-v9", ..Layout::V8 };
     pub const V10: Layout = Layout { kerb_cap: true, name: "laco-world-v10", ..Layout::V9 };
     pub const V11: Layout = Layout { remembered_objects: true, name: "laco-world-v11", ..Layout::V10 };
-    pub const V12: Layout = Layout { describe_slots: true, name: "laco-world-v12", ..Layout::V11 };
-    pub const ALL: [Layout; 10] = [Layout::V3, Layout::V4, Layout::V5, Layout::V6, Layout::V7, Layout::V8, Layout::V9, Layout::V10, Layout::V11, Layout::V12];
+    pub const V12: Layout = Layout { describe_slots: true, kerb_in_slots: true, name: "laco-world-v12", ..Layout::V11 };
+    pub const V13: Layout = Layout { kerb_in_slots: false, name: "laco-world-v13", ..Layout::V12 };
+    pub const ALL: [Layout; 11] = [Layout::V3, Layout::V4, Layout::V5, Layout::V6, Layout::V7, Layout::V8, Layout::V9, Layout::V10, Layout::V11, Layout::V12, Layout::V13];
     /// The layout `laco train` gives a new model.
     pub const TRAIN: Layout = Layout::V4;
 
@@ -276,6 +288,18 @@ impl Layout {
         let kerb = if self.kerb_fields { KERB_FIELDS } else { 0 };
         let slots = if self.describe_slots { DESCRIBE_SLOTS } else { 0 };
         PATCH_DIM + OBJECT_OWN + observer + kerb + slots
+    }
+
+    /// Where an observation token's two kerb fields start (`None` without them).
+    pub const fn kerb_at(self) -> Option<usize> {
+        if !self.kerb_fields {
+            return None;
+        }
+        if self.kerb_in_slots {
+            return Some(self.obs_dim() - KERB_FIELDS);
+        }
+        let observer = if self.observer_fields { 1 + self.object_tokens } else { 0 };
+        Some(PATCH_DIM + OBJECT_OWN + observer)
     }
 
     /// Floats of the state token.
@@ -348,7 +372,7 @@ impl Layout {
             v.push(("object: distance and rank from the observer", at..at + 1 + self.object_tokens));
             at += 1 + self.object_tokens;
         }
-        if self.kerb_fields && !self.describe_slots {
+        if self.kerb_fields && !self.kerb_in_slots {
             v.push(("object: kerb distance", at..at + 1));
             v.push(("object: on the carriageway", at + 1..at + KERB_FIELDS));
         }
@@ -356,7 +380,7 @@ impl Layout {
             at += KERB_FIELDS;
         }
         if self.describe_slots {
-            if self.kerb_fields {
+            if self.kerb_in_slots {
                 // v12 as built (module docs): the kerb fields moved to the last two floats,
                 // which the fifth and sixth description slots share.
                 v.push(("object: unused (0; v11's kerb fields)", at - KERB_FIELDS..at));
@@ -374,13 +398,13 @@ impl Layout {
 
     /// The floats of an observation token that only a frame the model describes from sets:
     /// the description slots that no driving field shares (v12: slots 1-4, its kerb fields
-    /// sharing 5 and 6; see the module docs). Empty without description slots.
+    /// sharing 5 and 6, see the module docs; v13: all six). Empty without description slots.
     pub fn describe_only_floats(self) -> std::ops::Range<usize> {
         if !self.describe_slots {
             return 0..0;
         }
         let d = self.obs_dim();
-        let shared = if self.kerb_fields { KERB_FIELDS } else { 0 };
+        let shared = if self.kerb_in_slots { KERB_FIELDS } else { 0 };
         d - DESCRIBE_SLOTS..d - shared
     }
 
@@ -574,10 +598,10 @@ fn push_object(out: &mut Vec<f32>, layout: Layout, rank: usize, o: Option<&Objec
         out.resize(before + PATCH_DIM + OBJECT_OWN + 1, 0.0);
         out.extend((0..layout.object_tokens).map(|k| if k == rank { 1.0 } else { 0.0 }));
     }
-    if layout.kerb_fields {
-        // The token's last two floats, in v12 too, where they share description slots 5
-        // and 6 (module docs).
-        out.resize(before + layout.obs_dim() - KERB_FIELDS, 0.0);
+    if let Some(at) = layout.kerb_at() {
+        // After the object's own fields; in v12 the token's last two floats, shared with
+        // description slots 5 and 6 (module docs).
+        out.resize(before + at, 0.0);
         let kerb = o.and_then(|o| o.kerb_m);
         out.push(kerb.map_or(0.0, |d| (d / KERB_SCALE_M).min(1.0) as f32));
         out.push(if kerb == Some(0.0) { 1.0 } else { 0.0 });
@@ -1059,8 +1083,9 @@ mod tests {
         assert_eq!((Layout::V11.obs_dim(), Layout::V11.state_dim()), (Layout::V10.obs_dim(), Layout::V10.state_dim()));
         for base in Layout::ALL {
             assert!(!Layout::V11.extends(base), "{}: v11's object tokens mean something else", base.name);
-            assert_eq!(base.extends(Layout::V11), base == Layout::V12, "{}", base.name);
+            assert_eq!(base.extends(Layout::V11), base == Layout::V12 || base == Layout::V13, "{}", base.name);
             assert_eq!(Layout::V12.extends(base), base == Layout::V11, "v12 appends the description slots to v11 only, not to {}", base.name);
+            assert_eq!(Layout::V13.extends(base), base == Layout::V11, "v13 appends the description slots to v11 only, not to {}", base.name);
         }
         assert!(Layout::V5.extends(Layout::V4), "v5 appends the kerb fields to v4");
         assert!(Layout::V6.extends(Layout::V5) && Layout::V6.extends(Layout::V4), "v6 appends the lead");
@@ -1124,9 +1149,9 @@ mod tests {
                 assert_eq!(wa[138], 1.0, "rank 0");
                 assert!((wa[137] - 0.4).abs() < 1e-6, "20 m from the ego / 50 m");
             }
-            if layout.kerb_fields {
-                assert_eq!((wa[d - 2], wa[d - 1]), (0.2, 0.0), "1 m from the carriageway / 5 m, not on it");
-                assert_eq!((ca[d - 2], ca[d - 1]), (0.0, 0.0), "vehicles have no kerb distance");
+            if let Some(k) = layout.kerb_at() {
+                assert_eq!((wa[k], wa[k + 1]), (0.2, 0.0), "1 m from the carriageway / 5 m, not on it");
+                assert_eq!((ca[k], ca[k + 1]), (0.0, 0.0), "vehicles have no kerb distance");
             }
             // Everything but the distance from the ego is the same from both viewpoints; in
             // v4, everything.
@@ -1299,6 +1324,40 @@ mod tests {
         let (f9, f10) = (frame(Layout::V9, &o, &rig(0), &EgoMemory::default()), frame(Layout::V10, &o, &rig(0), &EgoMemory::default()));
         assert_eq!(f10.state[..f9.state.len()], f9.state[..]);
         assert_eq!(f10.obs, f9.obs);
+    }
+
+    #[test]
+    fn v13_is_v11_with_description_slots_that_share_nothing() {
+        use laco_sim::actors::ActorClass;
+        let mut o = obs_with(Pose2::new(0.0, 0.0, 0.0), Vec::new());
+        o.sensor.detections = (0..8).map(|k| detected(ActorClass::Pedestrian, Vec2::new(5.0 + 3.0 * k as f64, 4.0), Vec2::zeros(), k)).collect();
+        for (k, d) in o.sensor.detections.iter_mut().enumerate() {
+            d.kerb_m = Some(0.5 * k as f64);
+        }
+        let mem = EgoMemory::default();
+        let (v11, v13) = (frame(Layout::V11, &o, &rig(0), &mem), frame(Layout::V13, &o, &rig(0), &mem));
+        let (d11, d13) = (Layout::V11.obs_dim(), Layout::V13.obs_dim());
+        assert_eq!((d13, Layout::V13.obs_dim()), (d11 + DESCRIBE_SLOTS, Layout::V12.obs_dim()));
+        assert_eq!((Layout::V13.kerb_at(), Layout::V11.kerb_at(), Layout::V12.kerb_at()), (Some(d11 - KERB_FIELDS), Some(d11 - KERB_FIELDS), Some(d13 - KERB_FIELDS)));
+        assert!(!Layout::V13.extends(Layout::V12) && !Layout::V12.extends(Layout::V13), "same widths, other meaning");
+        // Driving: v11's frame with six zeros appended to every observation token.
+        assert_eq!(v13.n_obs, v11.n_obs);
+        for (a, b) in v13.obs.chunks(d13).zip(v11.obs.chunks(d11)) {
+            assert_eq!(&a[..d11], b);
+            assert!(a[d11..].iter().all(|&x| x == 0.0));
+        }
+        assert!(v11.obs.chunks(d11).any(|t| t[d11 - KERB_FIELDS] != 0.0), "the scene has walkers with a kerb field");
+        assert_eq!(Layout::V13.describe_only_floats(), d11..d13, "all six slots are the description's alone");
+        let groups = Layout::V13.obs_field_groups();
+        assert_eq!(groups.iter().map(|g| g.1.len()).sum::<usize>(), d13);
+        assert!(groups.windows(2).all(|w| w[0].1.end == w[1].1.start), "{groups:?}");
+        assert!(groups.iter().any(|g| g.0 == "object: kerb distance" && g.1 == (d11 - 2..d11 - 1)), "{groups:?}");
+        // Describing sets six floats, all in the slots.
+        let marks = describe_marks(Layout::V13, &v13);
+        assert_eq!(marks.len(), DESCRIBE_SLOTS);
+        assert!(marks.iter().all(|&m| (m as usize % d13) >= d11), "{marks:?}");
+        let described = describing(&v13, &marks);
+        assert_eq!(described.obs.iter().zip(&v13.obs).filter(|(a, b)| a != b).count(), DESCRIBE_SLOTS);
     }
 
     #[test]

@@ -44,6 +44,7 @@ enum Command {
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     set_compute_threads(cli.threads);
+    keep_freed_memory();
     init_logging();
     let result = match cli.command {
         Command::Run(args) => cmd::run::run(args),
@@ -84,6 +85,22 @@ fn set_compute_threads(threads: Option<u16>) {
     // SAFETY: called first thing in main, before this process starts any thread, so no
     // other thread can be reading the environment.
     unsafe { std::env::set_var("RAYON_NUM_THREADS", n.to_string()) };
+}
+
+/// Keeps freed memory in the process for the next allocation. Training allocates and frees
+/// tensors of a few MB at every op of every step (attention scores, their gradients); with
+/// glibc's defaults those come from `mmap` and go back with `munmap`, and every step
+/// faults the pages in and zeroes them again. Serving allocations up to 32 MiB from the heap
+/// and never trimming it made `laco train`'s description steps about 25 % faster with
+/// bit-identical weights (docs/collaboration-log.md, 2026-12-23). A hint only: where the
+/// C library refuses it, nothing changes.
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters; called before any thread starts.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    }
 }
 
 /// Log lines on stderr, filtered by RUST_LOG (default: warnings and errors).

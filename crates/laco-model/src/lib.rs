@@ -23,6 +23,7 @@
 mod cache;
 mod config;
 mod error;
+mod grad_ops;
 mod io;
 mod model;
 mod rope;

@@ -11,10 +11,11 @@
 //! pruned cache (gaps in its positions) or a re-positioned one keeps working.
 //!
 //! # Execution paths
-//! [`Exec::Differentiable`] (the default) writes every op out (RMSNorm, RoPE, softmax via
-//! exp/sum) so that gradients reach every parameter; [`Exec::Fused`] uses candle's fused
-//! CPU kernels (rms_norm, rope, softmax_last_dim), which are faster but have no backward
-//! pass. Attention itself is always the written-out `softmax(QKᵀ/√d + mask) V`, so captured
+//! [`Exec::Differentiable`] (the default) runs RMSNorm, RoPE and the softmax through this
+//! crate's kernels with a backward pass (`grad_ops`; written-out ops for a dtype other
+//! than f32) so that gradients reach every parameter; [`Exec::Fused`] uses candle's fused
+//! CPU kernels (rms_norm, rope, softmax_last_dim), which have no backward pass. Attention
+//! itself is always `softmax(QKᵀ/√d + mask) V` over explicit scores, so captured
 //! attention weights ([`ForwardOptions::capture_attention`]) are the ones actually used.
 
 use std::collections::HashMap;
@@ -833,6 +834,7 @@ impl Model {
         let eps = self.cfg.rms_norm_eps;
         match exec {
             Exec::Fused => Ok(candle_nn::ops::rms_norm(&x.contiguous()?, w, eps as f32)?),
+            Exec::Differentiable if x.dtype() == DType::F32 && w.dtype() == DType::F32 => Ok(crate::grad_ops::rms_norm(x, w, eps as f32)?),
             Exec::Differentiable => {
                 let x32 = x.to_dtype(DType::F32)?;
                 let var = x32.sqr()?.mean_keepdim(D::Minus1)?;
@@ -1018,6 +1020,9 @@ fn causal_mask(t: usize, past: usize, device: &Device) -> Result<Tensor> {
 /// Softmax over the last axis with differentiable ops (the max is only a stabiliser, so
 /// it is detached).
 fn softmax_last_dim_diff(x: &Tensor) -> Result<Tensor> {
+    if x.dtype() == DType::F32 {
+        return Ok(crate::grad_ops::softmax_last_dim(x)?);
+    }
     let max = x.max_keepdim(D::Minus1)?.detach();
     let e = x.broadcast_sub(&max)?.exp()?;
     let sum = e.sum_keepdim(D::Minus1)?;

@@ -90,9 +90,13 @@ impl Rope {
 }
 
 impl RopeTables {
-    /// Rotates `x` (`[heads, T, head_dim]`) with differentiable ops:
-    /// `x * cos + rotate_half(x) * sin`, `rotate_half([a, b]) = [-b, a]`.
+    /// Rotates `x` (`[heads, T, head_dim]`) with a backward pass:
+    /// `x * cos + rotate_half(x) * sin`, `rotate_half([a, b]) = [-b, a]` (one kernel for
+    /// f32, written-out ops otherwise).
     pub fn apply_slow(&self, x: &Tensor) -> Result<Tensor> {
+        if x.dtype() == DType::F32 && x.rank() == 3 {
+            return Ok(crate::grad_ops::rope(x, &self.cos, &self.sin)?);
+        }
         let half = self.cos.dim(1)?;
         let x1 = x.narrow(2, 0, half)?;
         let x2 = x.narrow(2, half, half)?;

@@ -3,7 +3,8 @@
 //! exactly where it stopped), and a cosine learning-rate schedule.
 //!
 //! Everything goes through the differentiable path ([`crate::Exec::Differentiable`]):
-//! candle's fused softmax / rms_norm / rope have no backward pass.
+//! candle's fused softmax / rms_norm / rope have no backward pass, so that path uses this
+//! crate's own (`grad_ops`).
 
 use std::path::Path;
 
