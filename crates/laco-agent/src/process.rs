@@ -58,12 +58,31 @@ pub struct ReceiveCounts {
 /// How long an agent waits for its simulator before giving up.
 const SIM_SILENCE: Duration = Duration::from_secs(120);
 
-/// Who decides in this agent: a [`Driver`] (the sensor expert, or the model ego only
-/// through [`crate::drive::ModelDriver`]) or, in the model's communication modes, a
-/// [`CommAgent`] that fuses received payloads and produces its own.
-enum Brain {
-    Driver(Box<dyn Driver>),
-    Model(Box<CommAgent>),
+/// Who decides in this agent, and its side of the run's communication mode: it checks
+/// and decodes what a permit delivers, decides, and sends its own payload.
+/// [`Driving`]: a [`Driver`] (the sensor expert, or the model ego only through
+/// [`crate::drive::ModelDriver`]) that sends and fuses detections (late fusion,
+/// [`late_fusion`]); [`Modelled`]: the driving model in one of its communication modes
+/// (a [`CommAgent`]; one file per mode in [`crate::comm::modes`]).
+trait Brain {
+    /// Decodes a delivered body (checksum verified, mode the run's).
+    fn check(&self, mode: CommMode, lanes: usize, sender: u32, header: &PayloadHeader, body: &[u8]) -> Result<Fused, String>;
+    /// The tick's control from the observation and what was delivered. A model that fails
+    /// brakes.
+    fn decide(&mut self, o: &Observation, map: &Map, route: &Route, delivered: &Delivered, vehicle: u32) -> Control;
+    /// This vehicle's own payload of the tick, written straight into shared memory;
+    /// whether one was sent.
+    fn publish(&mut self, publisher: &laco_bus::SlicePublisher<PayloadHeader>, o: &Observation, vehicle: u32, seq: u64, mode: CommMode, decide_ns: u64) -> Result<bool, AgentError>;
+}
+
+/// A driver that shares and fuses detections (late fusion).
+struct Driving(Box<dyn Driver>);
+
+/// The driving model in one of its communication modes, with the tick's state from which
+/// its own payload is made.
+struct Modelled {
+    agent: CommAgent,
+    tick: Option<Tick>,
 }
 
 fn load_vla(session: &Session) -> Result<std::sync::Arc<laco_model::vla::Vla>, AgentError> {
@@ -76,17 +95,17 @@ fn load_vla(session: &Session) -> Result<std::sync::Arc<laco_model::vla::Vla>, A
 }
 
 /// The brain the session asks for.
-fn make_brain(session: &Session, mode: CommMode) -> Result<Brain, AgentError> {
+fn make_brain(session: &Session, mode: CommMode) -> Result<Box<dyn Brain>, AgentError> {
     let model_mode = mode.uses_model();
     match session.episode.driver {
         DriverKind::Sensor if model_mode => Err(AgentError::Setup(format!("--comm {mode} exchanges the driving model's payloads; the sensor expert cannot use them"))),
-        DriverKind::Sensor => Ok(Brain::Driver(Box::new(Expert::new(DriverKind::Sensor)))),
+        DriverKind::Sensor => Ok(Box::new(Driving(Box::new(Expert::new(DriverKind::Sensor))))),
         DriverKind::Model if model_mode => {
             let opts = session.options()?;
             let agent = CommAgent::new(load_vla(session)?, session.episode.rig.clone(), mode, opts).map_err(|e| AgentError::Setup(e.to_string()))?;
-            Ok(Brain::Model(Box::new(agent)))
+            Ok(Box::new(Modelled { agent, tick: None }))
         }
-        DriverKind::Model => Ok(Brain::Driver(Box::new(crate::drive::ModelDriver::new(load_vla(session)?, session.episode.rig.clone())))),
+        DriverKind::Model => Ok(Box::new(Driving(Box::new(crate::drive::ModelDriver::new(load_vla(session)?, session.episode.rig.clone()))))),
         DriverKind::Privileged => Err(AgentError::Setup("an agent cannot drive privileged: it sees only its own sensor".into())),
     }
 }
@@ -208,19 +227,17 @@ fn delivered_body<'s>(e: &laco_proto::wire::PermitEntry, sample: &'s SliceSample
 }
 
 /// Checks a delivered payload against the run's mode and this agent's brain, and decodes it.
-fn check_payload(brain: &Brain, mode: CommMode, lanes: usize, sender: u32, header: &PayloadHeader, body: &[u8]) -> Result<Fused, String> {
+fn check_payload(brain: &dyn Brain, mode: CommMode, lanes: usize, sender: u32, header: &PayloadHeader, body: &[u8]) -> Result<Fused, String> {
     let m = header.verify(body).map_err(|e| e.to_string())?;
-    match (brain, m) {
-        (_, m) if m != mode => Err(format!("mode {m} payload in a {mode} run")),
-        (Brain::Driver(_), CommMode::Perception) => late_fusion::decode(header, body, lanes).map(Fused::Objects).map_err(|e| e.to_string()),
-        (Brain::Model(agent), _) => agent.decode(header, body).map(|r| Fused::Model(sender, r)).map_err(|e| e.to_string()),
-        (Brain::Driver(_), m) => Err(format!("mode {m} payloads have no use here")),
+    if m != mode {
+        return Err(format!("mode {m} payload in a {mode} run"));
     }
+    brain.check(m, lanes, sender, header, body)
 }
 
 /// Takes the payloads `permit` delivers out of the held ones, checks and decodes them
 /// (counting accepted, rejected and missing ones).
-fn fuse_permitted(permit: &PermitHeader, inbox: &mut Inbox, brain: &Brain, mode: CommMode, lanes: usize, vehicle: u32, counts: &mut ReceiveCounts) -> Delivered {
+fn fuse_permitted(permit: &PermitHeader, inbox: &mut Inbox, brain: &dyn Brain, mode: CommMode, lanes: usize, vehicle: u32, counts: &mut ReceiveCounts) -> Delivered {
     let mut out = Delivered::default();
     for e in permit.entries.iter().take((permit.count as usize).min(MAX_PERMITS)) {
         let Some(sample) = inbox.held.remove(&(e.sender, e.seq)) else {
@@ -248,84 +265,90 @@ fn fuse_permitted(permit: &PermitHeader, inbox: &mut Inbox, brain: &Brain, mode:
     out
 }
 
-/// The tick's decision: the driver's control, or the model's (with the tick's state, from
-/// which its own payload is made). A model that fails brakes.
-fn decide(brain: &mut Brain, o: &Observation, map: &Map, route: &Route, delivered: &Delivered, vehicle: u32) -> (Control, Option<Tick>) {
-    match brain {
-        Brain::Driver(driver) => (driver.drive(&DriverInput { obs: o, map, route, truth: None, shared: &delivered.shared }), None),
-        Brain::Model(agent) => {
-            let mut tick = None;
-            let decided = agent.prefill(o).and_then(|mut t| {
-                let m = agent.decide(&mut t, &delivered.received)?;
-                tick = Some(t);
-                Ok(m)
-            });
-            match decided {
-                Ok(m) => (crate::drive::control_for(o, &m), tick),
-                Err(e) => {
-                    tracing::error!(vehicle, tick = o.tick, "driving model failed, braking: {e}");
-                    (Control::STOP, tick)
-                }
-            }
+impl Brain for Driving {
+    fn check(&self, mode: CommMode, lanes: usize, _sender: u32, header: &PayloadHeader, body: &[u8]) -> Result<Fused, String> {
+        match mode {
+            CommMode::Perception => late_fusion::decode(header, body, lanes).map(Fused::Objects).map_err(|e| e.to_string()),
+            m => Err(format!("mode {m} payloads have no use here")),
         }
+    }
+
+    fn decide(&mut self, o: &Observation, map: &Map, route: &Route, delivered: &Delivered, _vehicle: u32) -> Control {
+        self.0.drive(&DriverInput { obs: o, map, route, truth: None, shared: &delivered.shared })
+    }
+
+    fn publish(&mut self, publisher: &laco_bus::SlicePublisher<PayloadHeader>, o: &Observation, vehicle: u32, seq: u64, _mode: CommMode, decide_ns: u64) -> Result<bool, AgentError> {
+        let gen_start = monotonic_ns();
+        let dets = &o.sensor.detections;
+        let len = late_fusion::body_len(dets.len()).min(publisher.max_slice_len());
+        let keep = len / late_fusion::RECORD_BYTES;
+        let mut loan = publisher.loan(late_fusion::body_len(keep))?;
+        late_fusion::encode(&dets[..keep], loan.payload_mut());
+        let mut h = late_fusion::header(vehicle, o.tick, seq, &o.pose, keep);
+        h.generation_ns = monotonic_ns().saturating_sub(gen_start) + decide_ns;
+        h.seal(loan.payload_mut());
+        h.sent_ns = monotonic_ns();
+        *loan.header_mut() = h;
+        loan.send()?;
+        Ok(true)
     }
 }
 
-/// This vehicle's own payload of the tick, written straight into shared memory; whether
-/// one was sent.
-fn publish_payload(publisher: &laco_bus::SlicePublisher<PayloadHeader>, brain: &Brain, tick: Option<&mut Tick>, o: &Observation, vehicle: u32, seq: u64, mode: CommMode, decide_ns: u64) -> Result<bool, AgentError> {
-    let gen_start = monotonic_ns();
-    match (brain, tick) {
-        (Brain::Driver(_), _) => {
-            let dets = &o.sensor.detections;
-            let len = late_fusion::body_len(dets.len()).min(publisher.max_slice_len());
-            let keep = len / late_fusion::RECORD_BYTES;
-            let mut loan = publisher.loan(late_fusion::body_len(keep))?;
-            late_fusion::encode(&dets[..keep], loan.payload_mut());
-            let mut h = late_fusion::header(vehicle, o.tick, seq, &o.pose, keep);
-            h.generation_ns = monotonic_ns().saturating_sub(gen_start) + decide_ns;
-            h.seal(loan.payload_mut());
-            h.sent_ns = monotonic_ns();
-            *loan.header_mut() = h;
-            loan.send()?;
-            Ok(true)
-        }
-        (Brain::Model(agent), Some(t)) => {
-            let pose = [o.pose.x, o.pose.y, o.pose.yaw];
-            let made = agent.outgoing(t).map_err(|e| e.to_string()).and_then(|out| match out {
-                Some(out) => codec::header_for(&out, mode, agent.options().kv_dtype, vehicle, o.tick, seq, pose).map(|(h, len)| Some((out, h, len))).map_err(|e| e.to_string()),
-                None => Ok(None),
-            });
-            match made {
-                Ok(Some((_, _, len))) if len > publisher.max_slice_len() => {
-                    tracing::warn!(vehicle, tick = o.tick, "payload of {len} bytes exceeds --max-payload-bytes {}; not sent", publisher.max_slice_len());
-                    Ok(false)
-                }
-                Ok(Some((out, mut h, len))) => {
-                    let mut loan = publisher.loan(len)?;
-                    match codec::encode(&out, &h, loan.payload_mut()) {
-                        Ok(()) => {
-                            h.generation_ns = monotonic_ns().saturating_sub(gen_start);
-                            h.seal(loan.payload_mut());
-                            h.sent_ns = monotonic_ns();
-                            *loan.header_mut() = h;
-                            loan.send()?;
-                            Ok(true)
-                        }
-                        Err(e) => {
-                            tracing::error!(vehicle, tick = o.tick, "payload not encoded: {e}");
-                            Ok(false)
-                        }
-                    }
-                }
-                Ok(None) => Ok(false),
-                Err(e) => {
-                    tracing::error!(vehicle, tick = o.tick, "payload not generated: {e}");
-                    Ok(false)
-                }
+impl Brain for Modelled {
+    fn check(&self, _mode: CommMode, _lanes: usize, sender: u32, header: &PayloadHeader, body: &[u8]) -> Result<Fused, String> {
+        self.agent.decode(header, body).map(|r| Fused::Model(sender, r)).map_err(|e| e.to_string())
+    }
+
+    fn decide(&mut self, o: &Observation, _map: &Map, _route: &Route, delivered: &Delivered, vehicle: u32) -> Control {
+        let agent = &mut self.agent;
+        let mut tick = None;
+        let decided = agent.prefill(o).and_then(|mut t| {
+            let m = agent.decide(&mut t, &delivered.received)?;
+            tick = Some(t);
+            Ok(m)
+        });
+        self.tick = tick;
+        match decided {
+            Ok(m) => crate::drive::control_for(o, &m),
+            Err(e) => {
+                tracing::error!(vehicle, tick = o.tick, "driving model failed, braking: {e}");
+                Control::STOP
             }
         }
-        (Brain::Model(_), None) => Ok(false),
+    }
+
+    fn publish(&mut self, publisher: &laco_bus::SlicePublisher<PayloadHeader>, o: &Observation, vehicle: u32, seq: u64, mode: CommMode, _decide_ns: u64) -> Result<bool, AgentError> {
+        let Some(t) = self.tick.as_mut() else { return Ok(false) };
+        let agent = &self.agent;
+        let gen_start = monotonic_ns();
+        let pose = [o.pose.x, o.pose.y, o.pose.yaw];
+        let made = agent.outgoing(t).map_err(|e| e.to_string()).and_then(|out| match out {
+            Some(out) => codec::header_for(&out, mode, agent.options().kv_dtype, vehicle, o.tick, seq, pose).map(|(h, len)| Some((out, h, len))).map_err(|e| e.to_string()),
+            None => Ok(None),
+        });
+        let (out, mut h, len) = match made {
+            Ok(Some(made)) => made,
+            Ok(None) => return Ok(false),
+            Err(e) => {
+                tracing::error!(vehicle, tick = o.tick, "payload not generated: {e}");
+                return Ok(false);
+            }
+        };
+        if len > publisher.max_slice_len() {
+            tracing::warn!(vehicle, tick = o.tick, "payload of {len} bytes exceeds --max-payload-bytes {}; not sent", publisher.max_slice_len());
+            return Ok(false);
+        }
+        let mut loan = publisher.loan(len)?;
+        if let Err(e) = codec::encode(&out, &h, loan.payload_mut()) {
+            tracing::error!(vehicle, tick = o.tick, "payload not encoded: {e}");
+            return Ok(false);
+        }
+        h.generation_ns = monotonic_ns().saturating_sub(gen_start);
+        h.seal(loan.payload_mut());
+        h.sent_ns = monotonic_ns();
+        *loan.header_mut() = h;
+        loan.send()?;
+        Ok(true)
     }
 }
 
@@ -372,13 +395,13 @@ pub fn run_agent(session_path: &Path, run_id: &str, vehicle: u32) -> Result<Rece
         };
         last_heard = Instant::now();
         let t0 = Instant::now();
-        let delivered = fuse_permitted(&p, &mut inbox, &brain, mode, map.lanes.len(), vehicle, &mut counts);
+        let delivered = fuse_permitted(&p, &mut inbox, brain.as_ref(), mode, map.lanes.len(), vehicle, &mut counts);
         // Anything held past the channel's expiry will never be permitted.
         inbox.held.retain(|_, s| s.header().tick + session.max_held_payloads as u64 >= o.tick);
-        let (control, mut tick) = decide(&mut brain, &o, &map, &route, &delivered, vehicle);
+        let control = brain.decide(&o, &map, &route, &delivered, vehicle);
         let decide_ns = t0.elapsed().as_nanos() as u64;
         let sent = match &ports.v2v_pub {
-            Some(publisher) => publish_payload(publisher, &brain, tick.as_mut(), &o, vehicle, seq, mode, decide_ns)?,
+            Some(publisher) => brain.publish(publisher, &o, vehicle, seq, mode, decide_ns)?,
             None => false,
         };
         if sent {

@@ -191,8 +191,30 @@ fn get_floats(bytes: &[u8], dtype: WireType, what: &str) -> Result<Vec<f32>, Pay
     Ok(v)
 }
 
+/// A body whose header has been read: its mode is the run's, its dtype known and its
+/// length the header's. A mode's [`super::modes::ModelMode::decode`] checks the rest.
+pub struct Body<'a> {
+    pub header: &'a PayloadHeader,
+    pub bytes: &'a [u8],
+    pub dtype: WireType,
+    /// The header's token (or word) count.
+    pub tokens: usize,
+}
+
+impl Body<'_> {
+    /// Refuses a body whose length is not the `expected` one its counts give.
+    fn expect_len(&self, expected: Option<usize>) -> Result<(), PayloadError> {
+        match expected {
+            Some(e) if e == self.bytes.len() => Ok(()),
+            Some(e) => Err(PayloadError::Length { expected: e as u64, got: self.bytes.len() as u64 }),
+            None => Err(err("counts overflow")),
+        }
+    }
+}
+
 /// Checks `body` (already verified against `header`'s length and checksum by
-/// [`PayloadHeader::verify`]) against the receiver's model and decodes it.
+/// [`PayloadHeader::verify`]) against the receiver's model and decodes it: the header here,
+/// the rest by the run's mode ([`super::modes`]).
 pub fn decode(header: &PayloadHeader, body: &[u8], expect: CommMode, shape: &ModelShape, device: &Device) -> Result<Received, PayloadError> {
     let mode = header.mode().ok_or(PayloadError::Mode(header.mode))?;
     if mode != expect {
@@ -202,84 +224,87 @@ pub fn decode(header: &PayloadHeader, body: &[u8], expect: CommMode, shape: &Mod
     if header.body_len != body.len() as u64 {
         return Err(PayloadError::Length { expected: header.body_len, got: body.len() as u64 });
     }
-    let tokens = header.tokens as usize;
-    let length = |expected: Option<usize>| match expected {
-        Some(e) if e == body.len() => Ok(()),
-        Some(e) => Err(PayloadError::Length { expected: e as u64, got: body.len() as u64 }),
-        None => Err(err("counts overflow")),
-    };
-    match mode {
-        CommMode::NaiveKv | CommMode::Laco => {
-            if !matches!(dtype, WireType::F32 | WireType::F16) {
-                return Err(err(format!("KV payload in dtype {dtype:?}")));
-            }
-            let (layers, heads, dim) = (header.layers as usize, header.kv_heads as usize, header.head_dim as usize);
-            if header.first_layer != 0 {
-                return Err(err(format!("KV payload starts at layer {}, not 0", header.first_layer)));
-            }
-            if layers == 0 || layers > shape.layers {
-                return Err(err(format!("KV payload of {layers} layers for a model of {}", shape.layers)));
-            }
-            if heads != shape.kv_heads || dim != shape.head_dim {
-                return Err(err(format!("KV payload of {heads} heads × {dim} dims, the model has {} × {}", shape.kv_heads, shape.head_dim)));
-            }
-            if tokens == 0 || tokens > MAX_TOKENS {
-                return Err(err(format!("KV payload of {tokens} tokens (1 to {MAX_TOKENS})")));
-            }
-            length(kv_body_len(tokens, layers, heads, dim, dtype.size()))?;
-            let positions: Vec<u32> = body[..tokens * 4].chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-            if positions[0] != header.pos_base {
-                return Err(err(format!("first position {} but pos_base {}", positions[0], header.pos_base)));
-            }
-            if positions.windows(2).any(|w| w[1] <= w[0]) {
-                return Err(err("positions are not strictly increasing"));
-            }
-            if positions[tokens - 1] as usize >= shape.max_positions {
-                return Err(err(format!("position {} beyond the model's context of {}", positions[tokens - 1], shape.max_positions)));
-            }
-            let per = heads * tokens * dim * dtype.size();
-            let mut at = tokens * 4;
-            let mut out = Vec::with_capacity(layers);
-            let mut tensor = |what: String| -> Result<Tensor, PayloadError> {
-                let v = get_floats(&body[at..at + per], dtype, &what)?;
-                at += per;
-                Tensor::from_vec(v, (heads, tokens, dim), device).map_err(|e| err(e.to_string()))
-            };
-            for l in 0..layers {
-                let k = tensor(format!("layer {l} K"))?;
-                let v = tensor(format!("layer {l} V"))?;
-                out.push(LayerKv::new(k, v).map_err(model_err)?);
-            }
-            Ok(Received::Kv(KvCache::from_layers(0, out, positions, None).map_err(model_err)?))
-        }
-        CommMode::Visual => {
-            if !matches!(dtype, WireType::F32 | WireType::F16) {
-                return Err(err(format!("visual payload in dtype {dtype:?}")));
-            }
-            if header.head_dim as usize != shape.hidden {
-                return Err(err(format!("visual tokens of width {}, the model's is {}", header.head_dim, shape.hidden)));
-            }
-            if tokens == 0 || tokens > MAX_TOKENS {
-                return Err(err(format!("visual payload of {tokens} tokens (1 to {MAX_TOKENS})")));
-            }
-            length(tokens.checked_mul(shape.hidden).and_then(|n| n.checked_mul(dtype.size())))?;
-            let v = get_floats(body, dtype, "visual tokens")?;
-            Ok(Received::Visual(Tensor::from_vec(v, (tokens, shape.hidden), device).map_err(|e| err(e.to_string()))?))
-        }
-        CommMode::Language => {
-            if dtype != WireType::U32 {
-                return Err(err(format!("text payload in dtype {dtype:?}")));
-            }
-            if tokens > MAX_WORDS {
-                return Err(err(format!("text payload of {tokens} words (at most {MAX_WORDS})")));
-            }
-            length(tokens.checked_mul(4))?;
-            let ids: Vec<u32> = body.chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-            if let Some(&bad) = ids.iter().find(|&&id| (id as usize) < SPECIALS.len() || id as usize >= shape.vocab) {
-                return Err(err(format!("word id {bad} is not an ordinary word of the vocabulary")));
-            }
-            Ok(Received::Text(ids))
-        }
-        CommMode::Noncollab | CommMode::Perception => Err(err(format!("mode {mode} carries no model payload"))),
+    let kind = super::modes::for_mode(mode).ok_or_else(|| err(format!("mode {mode} carries no model payload")))?;
+    kind.decode(&Body { header, bytes: body, dtype, tokens: header.tokens as usize }, shape, device)
+}
+
+/// A KV body (`naive-kv`, `laco`): from layer 0, the model's KV heads and head dim, at
+/// most its depth, strictly increasing positions inside its context, finite floats.
+pub fn decode_kv(b: &Body, shape: &ModelShape, device: &Device) -> Result<Received, PayloadError> {
+    let (header, body, dtype, tokens) = (b.header, b.bytes, b.dtype, b.tokens);
+    if !matches!(dtype, WireType::F32 | WireType::F16) {
+        return Err(err(format!("KV payload in dtype {dtype:?}")));
     }
+    let (layers, heads, dim) = (header.layers as usize, header.kv_heads as usize, header.head_dim as usize);
+    if header.first_layer != 0 {
+        return Err(err(format!("KV payload starts at layer {}, not 0", header.first_layer)));
+    }
+    if layers == 0 || layers > shape.layers {
+        return Err(err(format!("KV payload of {layers} layers for a model of {}", shape.layers)));
+    }
+    if heads != shape.kv_heads || dim != shape.head_dim {
+        return Err(err(format!("KV payload of {heads} heads × {dim} dims, the model has {} × {}", shape.kv_heads, shape.head_dim)));
+    }
+    if tokens == 0 || tokens > MAX_TOKENS {
+        return Err(err(format!("KV payload of {tokens} tokens (1 to {MAX_TOKENS})")));
+    }
+    b.expect_len(kv_body_len(tokens, layers, heads, dim, dtype.size()))?;
+    let positions: Vec<u32> = body[..tokens * 4].chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    if positions[0] != header.pos_base {
+        return Err(err(format!("first position {} but pos_base {}", positions[0], header.pos_base)));
+    }
+    if positions.windows(2).any(|w| w[1] <= w[0]) {
+        return Err(err("positions are not strictly increasing"));
+    }
+    if positions[tokens - 1] as usize >= shape.max_positions {
+        return Err(err(format!("position {} beyond the model's context of {}", positions[tokens - 1], shape.max_positions)));
+    }
+    let per = heads * tokens * dim * dtype.size();
+    let mut at = tokens * 4;
+    let mut out = Vec::with_capacity(layers);
+    let mut tensor = |what: String| -> Result<Tensor, PayloadError> {
+        let v = get_floats(&body[at..at + per], dtype, &what)?;
+        at += per;
+        Tensor::from_vec(v, (heads, tokens, dim), device).map_err(|e| err(e.to_string()))
+    };
+    for l in 0..layers {
+        let k = tensor(format!("layer {l} K"))?;
+        let v = tensor(format!("layer {l} V"))?;
+        out.push(LayerKv::new(k, v).map_err(model_err)?);
+    }
+    Ok(Received::Kv(KvCache::from_layers(0, out, positions, None).map_err(model_err)?))
+}
+
+/// A visual body: tokens of the model's hidden width, finite floats.
+pub fn decode_visual(b: &Body, shape: &ModelShape, device: &Device) -> Result<Received, PayloadError> {
+    let (dtype, tokens) = (b.dtype, b.tokens);
+    if !matches!(dtype, WireType::F32 | WireType::F16) {
+        return Err(err(format!("visual payload in dtype {dtype:?}")));
+    }
+    if b.header.head_dim as usize != shape.hidden {
+        return Err(err(format!("visual tokens of width {}, the model's is {}", b.header.head_dim, shape.hidden)));
+    }
+    if tokens == 0 || tokens > MAX_TOKENS {
+        return Err(err(format!("visual payload of {tokens} tokens (1 to {MAX_TOKENS})")));
+    }
+    b.expect_len(tokens.checked_mul(shape.hidden).and_then(|n| n.checked_mul(dtype.size())))?;
+    let v = get_floats(b.bytes, dtype, "visual tokens")?;
+    Ok(Received::Visual(Tensor::from_vec(v, (tokens, shape.hidden), device).map_err(|e| err(e.to_string()))?))
+}
+
+/// A text body: ordinary words of the model's vocabulary, at most [`MAX_WORDS`].
+pub fn decode_text(b: &Body, shape: &ModelShape) -> Result<Received, PayloadError> {
+    let (dtype, tokens) = (b.dtype, b.tokens);
+    if dtype != WireType::U32 {
+        return Err(err(format!("text payload in dtype {dtype:?}")));
+    }
+    if tokens > MAX_WORDS {
+        return Err(err(format!("text payload of {tokens} words (at most {MAX_WORDS})")));
+    }
+    b.expect_len(tokens.checked_mul(4))?;
+    let ids: Vec<u32> = b.bytes.chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    if let Some(&bad) = ids.iter().find(|&&id| (id as usize) < SPECIALS.len() || id as usize >= shape.vocab) {
+        return Err(err(format!("word id {bad} is not an ordinary word of the vocabulary")));
+    }
+    Ok(Received::Text(ids))
 }

@@ -9,40 +9,38 @@
 //!    the `<act>` query (naive KV at every layer, LACO at layers `< L_comm` only, see
 //!    [`crate::laco::fusion`]). With nothing received (or `noncollab`) the decision is the
 //!    ego-only `<act>` step.
-//! 3. [`CommAgent::outgoing`]: what this vehicle sends:
+//! 3. [`CommAgent::outgoing`]: what this vehicle sends (one file per mode in [`modes`]):
 //!    * `language`: the reasoning text decoded after `<desc>` (objects, scene, intent,
 //!      action), word ids;
 //!    * `visual`: the projected observation tokens of the prefix;
 //!    * `naive-kv`: the whole cache after the prefix, the ego's `<act>` step and m ILD
 //!      latent steps, every layer;
-//!    * `laco`: ILD (m latent steps through W_a, starting from the hidden state of the
-//!      ego's `<act>` step, which the driving loss trains: the paper's `h^(0)`, Sec. 4.2)
-//!      → CHSA (the top ⌈ρ·N_obs⌉ of the N_obs observation tokens, patches and objects, by
-//!      the latent queries' attention: `[KV_salient ‖ KV_latent]`) → SSKD (layers
-//!      `0 .. L_comm`). `--no-ild`: no latent steps, CHSA scores the ego `<act>` query's
-//!      attention instead; `--no-chsa`: every prefix token; `--no-sskd`: every layer.
+//!    * `laco`: ILD → CHSA → SSKD (see `modes/laco.rs`).
 //!
 //!    The ego-only `<act>` step runs once per tick whatever was received (one token on
 //!    the prefix's cache); a vehicle that fused something for its own decision runs it in
 //!    addition, for its payload.
 //!
-//! [`codec`] puts these on the wire and checks what comes off it.
+//! [`codec`] puts these on the wire and checks what comes off it; each mode of [`modes`]
+//! says which body format it reads and how it fuses it.
 
 pub mod codec;
+pub mod modes;
 
 use std::sync::Arc;
 
 use laco_proto::{CommMode, CommOptions};
 use laco_model::candle_core::Tensor;
-use laco_model::vla::{Frame, Motion, Prompt, PromptLayout, VisualTokens, Vla, special};
+use laco_model::vla::{Frame, Motion, Prompt, PromptLayout, Vla, special};
 use laco_model::{Exec, ForwardOptions, KvCache, ModelError};
 use laco_sim::observation::Observation;
 use laco_sim::sensors::RigSpec;
 
 use crate::features::{self, EgoMemory};
-use crate::laco::{chsa, fusion, ild, sskd};
+use crate::laco::{fusion, ild};
 use crate::text;
 pub use codec::{ModelShape, Outgoing, Received};
+use modes::ModelMode;
 
 type Result<T> = std::result::Result<T, ModelError>;
 
@@ -89,7 +87,7 @@ impl Tick {
 pub struct CommAgent {
     vla: Arc<Vla>,
     rig: RigSpec,
-    mode: CommMode,
+    mode: &'static dyn ModelMode,
     opts: CommOptions,
     realign: Option<ild::Realignment>,
     shape: ModelShape,
@@ -102,10 +100,10 @@ impl CommAgent {
     /// An agent of `mode` (noncollab or a model mode). W_a is solved here, once.
     pub fn new(vla: Arc<Vla>, rig: RigSpec, mode: CommMode, opts: CommOptions) -> Result<CommAgent> {
         opts.check().map_err(|e| ModelError::Input(e.to_string()))?;
-        if mode == CommMode::Perception {
+        let Some(mode) = modes::for_mode(mode) else {
             return Err(ModelError::Input("perception sharing feeds the rule-based expert, not the model".into()));
-        }
-        let realign = if matches!(mode, CommMode::Laco | CommMode::NaiveKv) && opts.steps() > 0 {
+        };
+        let realign = if mode.uses_latent_steps() && opts.steps() > 0 {
             Some(ild::Realignment::compute(&vla.lm, ild::DEFAULT_RIDGE)?)
         } else {
             None
@@ -122,11 +120,11 @@ impl CommAgent {
         let opts = CommOptions::default();
         let l_comm = opts.sskd_depth.layers_of(shape.layers);
         let layout = features::Layout::of(&vla);
-        CommAgent { vla, rig, mode: CommMode::Noncollab, opts, realign: None, shape, l_comm, layout, memory: EgoMemory::default() }
+        CommAgent { vla, rig, mode: &modes::noncollab::Noncollab, opts, realign: None, shape, l_comm, layout, memory: EgoMemory::default() }
     }
 
     pub fn mode(&self) -> CommMode {
-        self.mode
+        self.mode.mode()
     }
 
     pub fn options(&self) -> &CommOptions {
@@ -151,6 +149,11 @@ impl CommAgent {
         self.layout
     }
 
+    /// ILD's realignment W_a, where the mode takes latent steps.
+    fn realignment(&self) -> Option<&ild::Realignment> {
+        self.realign.as_ref()
+    }
+
     /// Step 1: the ego prefix of `obs` (updates the ego's memory; call once per tick).
     pub fn prefill(&mut self, obs: &Observation) -> Result<Tick> {
         self.memory.update(obs);
@@ -172,7 +175,7 @@ impl CommAgent {
             return Ok(e.clone());
         }
         let mut cache = tick.prefix_cache.clone();
-        let capture = self.mode == CommMode::Laco && self.opts.chsa && self.opts.steps() == 0;
+        let capture = self.mode.ego_attention(&self.opts);
         let opts = ForwardOptions { exec: Exec::Fused, capture_attention: capture, ..Default::default() };
         let p = Prompt { frame: &tick.frame, instruction: &[], context: &[], visual: &[] };
         let (out, _) = self.vla.run_suffix(&p, special::ACT, &mut cache, &tick.prefix, &opts)?;
@@ -186,37 +189,19 @@ impl CommAgent {
 
     /// Step 2: the decision, fusing `received` (sender, payload) in that order.
     pub fn decide(&self, tick: &mut Tick, received: &[(u32, Received)]) -> Result<Motion> {
-        if received.is_empty() || self.mode == CommMode::Noncollab {
+        if received.is_empty() {
             return Ok(self.ego_step(tick)?.motion);
         }
-        let vocab = self.vla.vocab();
-        let agent_word = |s: u32| vocab.id(&s.to_string()).unwrap_or(special::UNK);
-        let mut context = Vec::new();
-        let mut visual = Vec::new();
-        let mut caches = Vec::new();
-        for (s, r) in received {
-            match (self.mode, r) {
-                (CommMode::Language, Received::Text(ids)) => {
-                    context.extend([special::AGENT, agent_word(*s), vocab.id(":").unwrap_or(special::UNK)]);
-                    context.extend(ids);
-                }
-                (CommMode::Visual, Received::Visual(t)) => visual.push(VisualTokens { agent_word: agent_word(*s), tokens: t.clone() }),
-                (CommMode::NaiveKv | CommMode::Laco, Received::Kv(c)) => caches.push(c.clone()),
-                (m, _) => return Err(ModelError::Input(format!("vehicle {s}'s payload does not belong to a {m} run"))),
-            }
-        }
-        let fused = match self.mode {
-            CommMode::Laco => Some(fusion::fuse(&self.vla.lm, &caches, self.opts.sskd.then_some(self.l_comm), tick.prefix.prefix as u32)?),
-            CommMode::NaiveKv => Some(fusion::fuse(&self.vla.lm, &caches, None, tick.prefix.prefix as u32)?),
-            _ => None,
+        let Some(suffix) = self.mode.fuse(self, tick, received)? else {
+            return Ok(self.ego_step(tick)?.motion);
         };
         let mut cache = tick.prefix_cache.clone();
-        if let Some(f) = &fused {
+        if let Some(f) = &suffix.fusion {
             // The query after the band of received tokens (see `fusion`).
             cache.set_next_position(f.query_pos);
         }
-        let opts = ForwardOptions { exec: Exec::Fused, foreign: fused.as_ref().map(|f| &f.foreign), ..Default::default() };
-        let p = Prompt { frame: &tick.frame, instruction: &[], context: &context, visual: &visual };
+        let opts = ForwardOptions { exec: Exec::Fused, foreign: suffix.fusion.as_ref().map(|f| &f.foreign), ..Default::default() };
+        let p = Prompt { frame: &tick.frame, instruction: &[], context: &suffix.context, visual: &suffix.visual };
         let (out, _) = self.vla.run_suffix(&p, special::ACT, &mut cache, &tick.prefix, &opts)?;
         self.vla.motion_at(&out.hidden, out.hidden.dims()[0] - 1)
     }
@@ -228,64 +213,12 @@ impl CommAgent {
 
     /// Step 3: what this vehicle sends this tick (`None` for noncollab).
     pub fn outgoing(&self, tick: &mut Tick) -> Result<Option<Outgoing>> {
-        match self.mode {
-            CommMode::Noncollab | CommMode::Perception => Ok(None),
-            CommMode::Visual => Ok(Some(Outgoing::Visual(tick.obs_tokens.clone()))),
-            CommMode::Language => {
-                let marks = features::describe_marks(self.layout, &tick.frame);
-                let ids = if marks.is_empty() {
-                    let mut cache = tick.prefix_cache.clone();
-                    self.vla.describe_after_prefix(&mut cache, &tick.prefix, &tick.frame, self.opts.max_words)?
-                } else {
-                    // The description slots are set only where the model describes, so the
-                    // driving prefix cannot be reused: a prefill of its own.
-                    let frame = features::describing(&tick.frame, &marks);
-                    self.vla.describe_ids(&Prompt { frame: &frame, instruction: &tick.instruction, context: &[], visual: &[] }, self.opts.max_words)?
-                };
-                Ok(Some(Outgoing::Text(ids)))
-            }
-            CommMode::NaiveKv => {
-                let ego = self.ego_step(tick)?;
-                let mut cache = ego.cache;
-                if let Some(r) = &self.realign {
-                    ild::latent_steps(&self.vla.lm, r, &mut cache, &ego.hidden, self.opts.steps(), false)?;
-                }
-                Ok(Some(Outgoing::Kv(cache)))
-            }
-            CommMode::Laco => {
-                // ILD continues the ego's `<act>` step (prefix, `<act>`, then the latent steps).
-                let ego = self.ego_step(tick)?;
-                let t = tick.prefix_cache.len();
-                let mut cache = ego.cache;
-                let m = self.opts.steps();
-                let trace = match &self.realign {
-                    Some(r) if m > 0 => Some(ild::latent_steps(&self.vla.lm, r, &mut cache, &ego.hidden, m, self.opts.chsa)?),
-                    _ => None,
-                };
-                // CHSA picks among the observation tokens (patches and objects), as the
-                // paper's visual tokens; --no-chsa sends the whole prefix.
-                let kept: Vec<usize> = if self.opts.chsa {
-                    let saliency = match (&trace, &ego.attention) {
-                        (Some(tr), _) => chsa::saliency(&tr.attention, t)?,
-                        (None, Some(a)) => chsa::saliency(std::slice::from_ref(a), t)?,
-                        (None, None) => return Err(ModelError::Input("CHSA without latent steps needs the <act> step's attention".into())),
-                    };
-                    chsa::select_among(&saliency, tick.prefix.obs.clone(), self.opts.chsa_ratio)?
-                } else {
-                    (0..t).collect()
-                };
-                // The payload: [KV_salient ‖ KV_latent] (the ego's `<act>` entry stays home:
-                // its layer-0 key is the same in every scene).
-                let p = chsa::compress(&cache, t + 1, &kept)?;
-                let p = if self.opts.sskd { sskd::distill(&p, self.l_comm)? } else { p };
-                Ok(Some(Outgoing::Kv(p)))
-            }
-        }
+        self.mode.produce(self, tick)
     }
 
     /// Checks and decodes a received body against this agent's model (see [`codec`]).
     pub fn decode(&self, header: &laco_proto::payload::PayloadHeader, body: &[u8]) -> std::result::Result<Received, laco_proto::payload::PayloadError> {
-        codec::decode(header, body, self.mode, &self.shape, self.vla.lm.device())
+        codec::decode(header, body, self.mode.mode(), &self.shape, self.vla.lm.device())
     }
 }
 
