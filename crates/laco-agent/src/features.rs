@@ -193,8 +193,9 @@ const OBJECT_OWN: usize = 7;
 const KERB_FIELDS: usize = 2;
 /// Beyond this distance from the carriageway a walker's kerb field reads 1.
 const KERB_SCALE_M: f64 = 5.0;
-/// The description slots of `laco-world-v12`: one per object a description mentions.
-pub const DESCRIBE_SLOTS: usize = crate::text::MAX_OBJECTS;
+/// The description slots of `laco-world-v12` and `-v13`: one per object a description
+/// mentions (`text::MAX_OBJECTS` is this).
+pub const DESCRIBE_SLOTS: usize = 6;
 /// Floats of [`Layout::lead_fields`]: a lead is seen, its gap, its speed.
 const LEAD_FIELDS: usize = 3;
 /// Floats of [`Layout::root_fields`]: the light's line, the stop sign's line, the lead's gap.

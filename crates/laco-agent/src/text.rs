@@ -20,8 +20,9 @@ use laco_sim::observation::{Command, Observation};
 
 use crate::features::{EgoMemory, Layout, route_world};
 
-/// At most this many objects are described (the nearest ones).
-pub const MAX_OBJECTS: usize = 6;
+/// At most this many objects are described (the nearest ones): one per description slot
+/// of the layouts that have them.
+pub const MAX_OBJECTS: usize = crate::features::DESCRIBE_SLOTS;
 /// Coordinates and distances are rounded to this many metres.
 const GRID_M: f64 = 2.0;
 /// The coordinate range the vocabulary covers, m.

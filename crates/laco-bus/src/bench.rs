@@ -33,9 +33,9 @@ use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use crate::channel::{SliceChannel, SliceChannelConfig, Waiter, WaitOutcome};
+use crate::shm::{SliceChannel, SliceChannelConfig, Waiter, WaitOutcome};
 use crate::error::BusError;
-use crate::run::{Run, RunGuard, RunId, RunNode, monotonic_ns};
+use crate::isolation::{Run, RunGuard, RunId, RunNode, monotonic_ns};
 use crate::ZeroCopySend;
 
 /// The sizes the benchmark uses unless told otherwise: 1 KiB, 64 KiB, 1 MiB, 8 MiB, 16 MiB.

@@ -1,9 +1,9 @@
 //! The LACO runtime's message bus on iceoryx2 `ipc` services.
 //!
-//! - [`run`]: run isolation. A [`Run`] has its own iceoryx2 prefix, derived from a [`RunId`]
+//! - [`isolation`]: run isolation. A [`Run`] has its own iceoryx2 prefix, derived from a [`RunId`]
 //!   that children get on their command line; [`Run::cleanup`] and [`RunGuard`] remove
 //!   every file the run left in `/dev/shm` and `/tmp/iceoryx2`.
-//! - [`channel`]: zero-copy `[u8]` slice channels with a `#[repr(C)]` header
+//! - [`shm`]: zero-copy shared-memory `[u8]` slice channels with a `#[repr(C)]` header
 //!   ([`SliceChannel`]), event wake-ups ([`Wakeup`]) and wait sets ([`Waiter`]).
 //! - [`bench`](mod@bench): payload delivery latency between two processes, iceoryx2 against a Unix
 //!   domain socket and TCP loopback.
@@ -24,16 +24,16 @@
 //! ```
 
 pub mod bench;
-pub mod channel;
 pub mod error;
-pub mod run;
+pub mod isolation;
+pub mod shm;
 
-pub use channel::{
+pub use shm::{
     Attachment, SliceChannel, SliceChannelConfig, SliceHeader, SliceLoan, SlicePublisher, SliceSample, SliceSubscriber, WaitOutcome,
     Waiter, Wakeable, Wakeup, WakeupListener, WakeupNotifier,
 };
 pub use error::{BusError, IpcOp};
-pub use run::{CleanupReport, Run, RunGuard, RunId, RunNode, monotonic_ns};
+pub use isolation::{CleanupReport, Run, RunGuard, RunId, RunNode, monotonic_ns};
 
 /// The derive macro and trait for channel headers (the derive expects the trait in scope).
 pub use iceoryx2::prelude::ZeroCopySend;

@@ -15,7 +15,7 @@ use serde::Serialize;
 
 use crate::actors::{ActorClass, ActorRef};
 use crate::geom::Vec2;
-use crate::map::{Control, LaneId, LightState, Map};
+use crate::map::{JunctionControl, LaneId, LightState, Map};
 use crate::route::Route;
 use crate::scoring::{EpisodeSummary, InfractionKind, Infractions, ScoringProtocol, Termination};
 
@@ -143,13 +143,13 @@ impl Criteria {
         let s_now = l.path.project(pos).s;
         let crossed = s_prev < len && s_now >= len;
         match app.control {
-            Control::Signal => {
+            JunctionControl::Signal => {
                 if crossed && map.light_for(lane, t) == Some(LightState::Red) && !self.lights_run.contains(&lane) {
                     self.lights_run.push(lane);
                     self.add(InfractionKind::RedLight, t, pos, None);
                 }
             }
-            Control::Stop => {
+            JunctionControl::Stop => {
                 let in_zone = s_now >= len - STOP_ZONE_M && s_now < len;
                 if in_zone || (s_prev >= len - STOP_ZONE_M && s_prev < len) {
                     let m = self.stop_zone.filter(|z| z.0 == lane).map_or(f64::INFINITY, |z| z.1);
@@ -164,7 +164,7 @@ impl Criteria {
                     self.stop_zone = None;
                 }
             }
-            Control::None => {}
+            JunctionControl::None => {}
         }
     }
 

@@ -1,9 +1,8 @@
 //! What drives a connected vehicle: anything that turns an observation into a control
-//! each tick. The experts ([`crate::expert`]) are drivers; so is the trained driving model
-//! (in `laco-agent`, which knows the model).
+//! each tick. The experts ([`crate::expert`], their factory `expert::experts`) are
+//! drivers; so is the trained driving model (in `laco-agent`, which knows the model).
 
 use crate::actors::{Control, ObjectState};
-use crate::expert::{DriverKind, Expert};
 use crate::map::Map;
 use crate::observation::Observation;
 use crate::route::Route;
@@ -31,12 +30,3 @@ pub trait Driver: Send {
 
 /// Makes the driver of connected vehicle `i` of an episode.
 pub type DriverFactory<'a> = dyn Fn(usize) -> Result<Box<dyn Driver>, crate::error::DriverError> + Sync + 'a;
-
-/// The expert of `kind` for every vehicle. `DriverKind::Model` is not an expert: its
-/// factory comes from the crate that holds the model.
-pub fn experts(kind: DriverKind) -> impl Fn(usize) -> Result<Box<dyn Driver>, crate::error::DriverError> + Sync {
-    move |_| match kind {
-        DriverKind::Privileged | DriverKind::Sensor => Ok(Box::new(Expert::new(kind)) as Box<dyn Driver>),
-        DriverKind::Model => Err(crate::error::DriverError("the model driver needs a model: build it with laco-agent's driver factory".into())),
-    }
-}

@@ -21,7 +21,7 @@ pub use crate::driver::{Driver, DriverInput};
 use crate::actors::vehicle::{lookahead, pedals_for, pure_pursuit};
 use crate::actors::{ActorClass, ActorRef, Control, ObjectState, VehicleParams, VehicleState};
 use crate::geom::{Vec2, dir};
-use crate::map::{Control as JunctionControl, LaneKind, LightState, Map, Turn};
+use crate::map::{JunctionControl, LaneKind, LightState, Map, Turn};
 use crate::observation::Observation;
 use crate::route::Route;
 use crate::rules::{self, Idm, LaneIndex, arrival_time};
@@ -839,4 +839,13 @@ fn predicted_path<'a>(o: &ObjectState, map: &'a Map, know_intent: bool) -> Box<d
         }
         straight(d)
     })
+}
+
+/// The expert of `kind` for every vehicle. `DriverKind::Model` is not an expert: its
+/// factory comes from the crate that holds the model.
+pub fn experts(kind: DriverKind) -> impl Fn(usize) -> Result<Box<dyn Driver>, crate::error::DriverError> + Sync {
+    move |_| match kind {
+        DriverKind::Privileged | DriverKind::Sensor => Ok(Box::new(Expert::new(kind)) as Box<dyn Driver>),
+        DriverKind::Model => Err(crate::error::DriverError("the model driver needs a model: build it with laco-agent's driver factory".into())),
+    }
 }

@@ -4,7 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::geom::Pose2;
-use crate::map::{Control as JunctionControl, Turn};
+use crate::map::{JunctionControl, Turn};
 use crate::sensors::{self, LightObs, RigSpec, SensorFrame};
 use crate::world::World;
 

@@ -11,7 +11,7 @@ use tiny_skia::{Color, FillRule, Paint, PathBuilder, Pixmap, Rect as SkRect, Str
 
 use crate::actors::ActorClass;
 use crate::geom::{Pose2, Rect, Vec2, dir};
-use crate::map::{Control, LightState, Map, PropKind};
+use crate::map::{JunctionControl, LightState, Map, PropKind};
 use crate::sensors::SensorFrame;
 use crate::world::World;
 
@@ -184,7 +184,7 @@ impl Canvas {
         for l in &map.lanes {
             let Some(app) = l.approach else { continue };
             match app.control {
-                Control::Signal => {
+                JunctionControl::Signal => {
                     if let (Some(pos), Some(state)) = (map.light_position(l.id), map.light_for(l.id, world.time)) {
                         let p = match state {
                             LightState::Green => paint(0, 230, 0, 255),
@@ -198,14 +198,14 @@ impl Canvas {
                         self.line(&[e - n, e + n], 0.3, &p);
                     }
                 }
-                Control::Stop => {
+                JunctionControl::Stop => {
                     let heading = l.heading().map_or(0.0, |h| h.yaw());
                     let e = l.path.end();
                     let n = dir(heading + std::f64::consts::FRAC_PI_2) * (0.5 * map.lane_width);
                     self.line(&[e - n, e + n], 0.4, &paint(250, 250, 250, 255));
                     self.disc(e - n * 2.3, 0.6, &paint(200, 0, 0, 255));
                 }
-                Control::None => {}
+                JunctionControl::None => {}
             }
         }
     }

@@ -5,7 +5,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::geom::{Path, Vec2};
-use crate::map::{Control, Dir, LaneId, LaneKind, Map, NodeId, Turn};
+use crate::map::{JunctionControl, Dir, LaneId, LaneKind, Map, NodeId, Turn};
 
 /// Where a route starts: on the road entering `junction` from `arm`, `distance_m`
 /// before the stop line, in lane `lane` (0 = next to the centre line).
@@ -59,7 +59,7 @@ pub struct RouteStop {
     pub node: NodeId,
     /// The road lane ending at the stop line.
     pub lane: LaneId,
-    pub control: Control,
+    pub control: JunctionControl,
 }
 
 /// A junction the route passes through.
@@ -130,7 +130,7 @@ impl Route {
             }
             b.road(map, lane, lane_s, llen);
             let approach = map.lanes[lane].approach.ok_or_else(|| err(&field, "lane does not end at a junction"))?;
-            if approach.control != Control::None {
+            if approach.control != JunctionControl::None {
                 b.stops.push(RouteStop { s: b.s, node: approach.node, lane, control: approach.control });
             }
             let s_in = b.s;

@@ -5,7 +5,7 @@
 //! passes the ground truth and a sensor driver passes what it perceives.
 
 use crate::actors::{ActorClass, ActorRef, ObjectState};
-use crate::map::{Control, JunctionKind, LaneId, LaneKind, LightState, Map, Turn};
+use crate::map::{JunctionControl, JunctionKind, LaneId, LaneKind, LightState, Map, Turn};
 
 /// A vehicle whose front is this close to a stop-sign line (and stopped) queues there.
 pub const AT_STOP_LINE_M: f64 = 3.0;
@@ -209,7 +209,7 @@ pub fn stop_turn(map: &Map, index: &LaneIndex, objects: &[ObjectState], node: us
 pub fn major_traffic_coming(map: &Map, index: &LaneIndex, objects: &[ObjectState], connector: LaneId, me: ActorRef) -> bool {
     for &c in &map.lanes[connector].conflicts {
         let LaneKind::Junction { from, .. } = map.lanes[c].kind else { continue };
-        if control_at(map, from) != Control::None {
+        if control_at(map, from) != JunctionControl::None {
             continue;
         }
         let flen = map.lanes[from].path.len();
@@ -261,8 +261,8 @@ pub fn signal_rule(map: &Map, lane: LaneId, t: f64, speed: f64, stop_dist: f64, 
 }
 
 /// The control of the junction at the end of a road lane.
-pub fn control_at(map: &Map, lane: LaneId) -> Control {
-    map.lanes[lane].approach.map_or(Control::None, |a| a.control)
+pub fn control_at(map: &Map, lane: LaneId) -> JunctionControl {
+    map.lanes[lane].approach.map_or(JunctionControl::None, |a| a.control)
 }
 
 #[cfg(test)]

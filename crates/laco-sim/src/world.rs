@@ -11,15 +11,15 @@ use std::sync::Arc;
 
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rapier2d::prelude::ColliderHandle;
 use serde::{Deserialize, Serialize};
 
 use crate::actors::traffic::{Behavior, TrafficVehicle, TrafficView};
 use crate::actors::walker::{WalkMode, Walker, WalkerView};
+use crate::actors::cav::Cav;
 use crate::actors::{ActorClass, ActorRef, Control, ObjectState, VehicleParams, VehicleState};
 use crate::criteria::Criteria;
 use crate::geom::{Pose2, Rect, Vec2};
-use crate::map::{Control as JunctionControl, LaneId, Map, PropKind, WalkEdgeKind};
+use crate::map::{JunctionControl, LaneId, Map, PropKind, WalkEdgeKind};
 use crate::physics::{Physics, Shape};
 use crate::route::Route;
 use crate::rules::LaneIndex;
@@ -76,36 +76,6 @@ pub struct WorldSetup {
     pub timing: Timing,
     pub seed: u64,
     pub protocol: ScoringProtocol,
-}
-
-/// A connected vehicle driven from outside (expert, agent process).
-#[derive(Clone, Debug)]
-pub struct Cav {
-    pub id: u32,
-    pub state: VehicleState,
-    pub params: VehicleParams,
-    pub route: Route,
-    pub control: Control,
-    pub criteria: Criteria,
-    pub collider: ColliderHandle,
-    /// Route arc length of the start of the lane tracking window.
-    waiting_since: Option<f64>,
-}
-
-impl Cav {
-    pub fn active(&self) -> bool {
-        !self.criteria.is_done()
-    }
-    pub fn actor(&self) -> ActorRef {
-        ActorRef::Cav(self.id)
-    }
-    pub fn summary(&self) -> EpisodeSummary {
-        self.criteria.summary(&self.route, self.state.pose.pos())
-    }
-    /// Route arc length reached.
-    pub fn progress(&self) -> f64 {
-        self.criteria.traversed
-    }
 }
 
 /// A building, prop or scenario obstacle.
@@ -694,5 +664,52 @@ fn shuffle<T>(v: &mut [T], rng: &mut ChaCha8Rng) {
     for i in (1..v.len()).rev() {
         let j = rng.random_range(0..=i);
         v.swap(i, j);
+    }
+}
+
+/// What scenarios need of the world (`scenario` knows the trait, not the world).
+impl crate::scenario::Stage for World {
+    fn map(&self) -> &Map {
+        &self.map
+    }
+
+    fn time(&self) -> f64 {
+        self.time
+    }
+
+    fn cavs(&self) -> &[Cav] {
+        &self.cavs
+    }
+
+    fn cav_mut(&mut self, v: usize) -> Option<&mut Cav> {
+        self.cavs.get_mut(v)
+    }
+
+    fn vehicle_mut(&mut self, i: usize) -> Option<&mut TrafficVehicle> {
+        self.vehicles.get_mut(i)
+    }
+
+    fn walker_mut(&mut self, i: usize) -> Option<&mut Walker> {
+        self.walkers.get_mut(i)
+    }
+
+    fn add_vehicle(&mut self, lane: LaneId, s: f64, speed: f64, desired: f64, behavior: Behavior) -> ActorRef {
+        World::add_vehicle(self, lane, s, speed, desired, behavior)
+    }
+
+    fn add_static(&mut self, prop: Option<PropKind>, center: Vec2, heading: f64, size: [f64; 2]) -> ActorRef {
+        World::add_static(self, prop, center, heading, size)
+    }
+
+    fn add_walker(&mut self, class: ActorClass, pos: Vec2, heading: f64, speed: f64, mode: WalkMode) -> ActorRef {
+        World::add_walker(self, class, pos, heading, speed, mode)
+    }
+
+    fn keep_clear(&mut self, p: Vec2, radius: f64) {
+        World::keep_clear(self, p, radius)
+    }
+
+    fn set_signal_offset(&mut self, node: usize, offset_s: f64) {
+        std::sync::Arc::make_mut(&mut self.map).junctions[node].signal_offset_s = offset_s;
     }
 }

@@ -171,7 +171,7 @@ pub fn run(args: SimArgs) -> Result<ExitCode> {
         DriverKind::Model => Some(std::sync::Arc::new(load_vla(args.model.as_deref())?)),
         _ => None,
     };
-    let experts = laco_sim::driver::experts(args.driver);
+    let experts = laco_sim::expert::experts(args.driver);
     let model_drivers = model.map(|m| laco_agent::drive::model_drivers(m, cfg.rig.clone()));
     let drivers: &laco_sim::driver::DriverFactory = match &model_drivers {
         Some(f) => f,

@@ -1,6 +1,7 @@
 //! Everything that moves: connected vehicles, background traffic, pedestrians
 //! and cyclists; plus the per-tick [`ObjectState`] snapshot drivers perceive.
 
+pub mod cav;
 pub mod traffic;
 pub mod vehicle;
 pub mod walker;

@@ -8,7 +8,7 @@ use rapier2d::prelude::ColliderHandle;
 use super::vehicle::{Control, VehicleParams, VehicleState, lookahead, pedals_for, pure_pursuit};
 use super::{ActorClass, ActorRef, ObjectState};
 use crate::geom::Vec2;
-use crate::map::{Control as JunctionControl, LaneId, LaneKind, Map, Turn};
+use crate::map::{JunctionControl, LaneId, LaneKind, Map, Turn};
 use crate::rules::{self, Idm, LaneIndex, Mobil, StopRule};
 
 /// Lateral acceleration allowed in turns, m/s².

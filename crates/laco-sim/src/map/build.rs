@@ -173,7 +173,7 @@ fn add_road(roads: &mut Vec<Road>, lanes: &mut Vec<Lane>, junctions: &mut [Junct
                 prev: Vec::new(),
                 left: None,
                 right: None,
-                approach: Some(Approach { node: end_node, arm: heading.opposite(), control: Control::None }),
+                approach: Some(Approach { node: end_node, arm: heading.opposite(), control: JunctionControl::None }),
                 conflicts: Vec::new(),
                 crosswalks: Vec::new(),
                 area,

@@ -92,7 +92,7 @@ impl Turn {
 /// How an approach (or a junction) is controlled.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
-pub enum Control {
+pub enum JunctionControl {
     /// Nothing to obey: a bend, or the major road of a two-way stop.
     None,
     /// Traffic lights, two phases (north–south, east–west).
@@ -134,13 +134,13 @@ impl Junction {
     }
 
     /// The control an approach coming in on `arm` obeys.
-    pub fn control_for(&self, arm: Dir) -> Control {
+    pub fn control_for(&self, arm: Dir) -> JunctionControl {
         match self.kind {
-            JunctionKind::Bend => Control::None,
-            JunctionKind::Signal => Control::Signal,
-            JunctionKind::AllWayStop => Control::Stop,
+            JunctionKind::Bend => JunctionControl::None,
+            JunctionKind::Signal => JunctionControl::Signal,
+            JunctionKind::AllWayStop => JunctionControl::Stop,
             JunctionKind::Priority { major_vertical } => {
-                if arm.is_vertical() == major_vertical { Control::None } else { Control::Stop }
+                if arm.is_vertical() == major_vertical { JunctionControl::None } else { JunctionControl::Stop }
             }
         }
     }
@@ -170,7 +170,7 @@ pub struct Approach {
     pub node: NodeId,
     /// The arm of the junction the lane comes in on.
     pub arm: Dir,
-    pub control: Control,
+    pub control: JunctionControl,
 }
 
 #[derive(Clone, Debug)]
@@ -363,7 +363,7 @@ impl Map {
     pub fn light_for(&self, lane: LaneId, t: f64) -> Option<LightState> {
         // Only signalised approaches have lights.
         let a = self.lanes[lane].approach?;
-        (a.control == Control::Signal)
+        (a.control == JunctionControl::Signal)
             .then(|| self.signals.state(a.arm.is_vertical(), self.junctions[a.node].signal_offset_s, t))
     }
 
@@ -373,7 +373,7 @@ impl Map {
         let l = &self.lanes[lane];
         let a = l.approach?;
         let LaneKind::Road { road, heading, index } = l.kind else { return None };
-        if a.control != Control::Signal {
+        if a.control != JunctionControl::Signal {
             return None;
         }
         let n = self.roads[road].lanes_per_dir as f64;

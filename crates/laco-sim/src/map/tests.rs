@@ -20,10 +20,10 @@ fn default_map_has_the_grid_structure() {
     // A two-way stop: the major road has no control, the minor road stops.
     let p = m.junction_at([2, 1]).unwrap();
     assert_eq!(p.kind, JunctionKind::Priority { major_vertical: false });
-    assert_eq!(p.control_for(Dir::East), Control::None);
-    assert_eq!(p.control_for(Dir::North), Control::Stop);
+    assert_eq!(p.control_for(Dir::East), JunctionControl::None);
+    assert_eq!(p.control_for(Dir::North), JunctionControl::Stop);
     let minor = m.approach_lane(p.id, Dir::North, 0).unwrap();
-    assert_eq!(m.lanes[minor].approach.map(|a| a.control), Some(Control::Stop));
+    assert_eq!(m.lanes[minor].approach.map(|a| a.control), Some(JunctionControl::Stop));
     assert_eq!(m.crosswalks.len(), 4 * 4 + 8);
     assert_eq!(m.blocks.len(), 9);
     assert!(m.buildings.len() >= 9 * 4, "blocks are split into lots");
@@ -90,7 +90,7 @@ fn signals_follow_the_plan() {
     let stop = m.junction_at([0, 1]).unwrap();
     let l = m.approach_lane(stop.id, Dir::South, 0).unwrap();
     assert_eq!(m.light_for(l, 0.0), None);
-    assert_eq!(m.lanes[l].approach.map(|a| a.control), Some(Control::Stop));
+    assert_eq!(m.lanes[l].approach.map(|a| a.control), Some(JunctionControl::Stop));
     assert!(m.light_position(ns).is_some());
 }
 

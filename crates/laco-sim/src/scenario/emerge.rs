@@ -8,7 +8,7 @@ use super::{DEFAULT_TIMEOUT_S, ScenarioInstance, ScenarioSpec, Side, Trigger, si
 use crate::actors::ActorClass;
 use crate::actors::walker::WalkMode;
 use crate::map::PropKind;
-use crate::world::World;
+use super::Stage;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -45,7 +45,7 @@ const DESIGN_SPEED: f64 = 8.0;
 /// Half a car length: the trigger aims at the car's front, not its centre.
 const HALF_CAR: f64 = 2.3;
 
-pub(crate) fn spawn(world: &mut World, spec: &ScenarioSpec, s: &EmergeSpec, class: ActorClass) -> Result<ScenarioInstance, String> {
+pub(crate) fn spawn(world: &mut dyn Stage, spec: &ScenarioSpec, s: &EmergeSpec, class: ActorClass) -> Result<ScenarioInstance, String> {
     let site = site(world, s.vehicle, s.at_m)?;
     let speed = s.speed_mps.unwrap_or(if class == ActorClass::Cyclist { 5.0 } else { 2.6 });
     if !(speed.is_finite() && speed > 0.2 && speed < 15.0) {
@@ -68,7 +68,7 @@ pub(crate) fn spawn(world: &mut World, spec: &ScenarioSpec, s: &EmergeSpec, clas
             kerb_pt + out * (0.45 + half_len),
         ),
         PropKind::Truck | PropKind::Bus => {
-            if kerb < world.map.lane_width * 1.2 {
+            if kerb < world.map().lane_width * 1.2 {
                 return Err("a parked truck needs the route to keep off the kerb lane here (use a kiosk)".into());
             }
             (kerb_pt - out * (0.5 * size[1] + 0.25) - fwd * (0.5 * size[0] + 0.8), kerb_pt - out * 0.6)
@@ -78,8 +78,10 @@ pub(crate) fn spawn(world: &mut World, spec: &ScenarioSpec, s: &EmergeSpec, clas
     let target = site.pos - out * (far_kerb + 2.0);
     let to_heading = (target - start).y.atan2((target - start).x);
     let walker = world.add_walker(class, start, to_heading, speed, WalkMode::Idle);
-    if let crate::actors::ActorRef::Walker(w) = walker {
-        world.walkers[w as usize].threat = Some([site.pos.x, site.pos.y]);
+    if let crate::actors::ActorRef::Walker(w) = walker
+        && let Some(w) = world.walker_mut(w as usize)
+    {
+        w.threat = Some([site.pos.x, site.pos.y]);
     }
     world.keep_clear(site.pos, 25.0);
 
@@ -97,9 +99,9 @@ pub(crate) fn spawn(world: &mut World, spec: &ScenarioSpec, s: &EmergeSpec, clas
     Ok(inst)
 }
 
-pub fn fire(inst: &mut ScenarioInstance, world: &mut World) {
+pub fn fire(inst: &mut ScenarioInstance, world: &mut dyn Stage) {
     let (crate::actors::ActorRef::Walker(w), Some(to)) = (inst.actors[0], inst.target) else { return };
-    let Some(walker) = world.walkers.get_mut(w as usize) else { return };
+    let Some(walker) = world.walker_mut(w as usize) else { return };
     if walker.mode == WalkMode::Idle {
         walker.mode = WalkMode::Crossing { from: walker.pos, to, s: 0.0, resume: None };
     }

@@ -9,7 +9,7 @@ use crate::actors::ActorRef;
 use crate::actors::traffic::Behavior;
 use crate::map::{LaneId, LaneKind, Turn};
 use crate::rules::Idm;
-use crate::world::World;
+use super::Stage;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -101,9 +101,9 @@ fn time_to_cover(dist: f64, v0: f64) -> f64 {
 }
 
 /// Route arc length where the route's connector `ours` meets `theirs`, and how far along `theirs`.
-fn conflict(world: &World, ours: LaneId, s_in: f64, theirs: LaneId) -> Option<(f64, f64)> {
-    let a = &world.map.lanes[ours].path;
-    let b = &world.map.lanes[theirs].path;
+fn conflict(world: &dyn Stage, ours: LaneId, s_in: f64, theirs: LaneId) -> Option<(f64, f64)> {
+    let a = &world.map().lanes[ours].path;
+    let b = &world.map().lanes[theirs].path;
     let mut best: Option<(f64, f64, f64)> = None;
     let n = (a.len() / 0.25) as usize;
     for k in 0..=n {
@@ -126,13 +126,13 @@ struct Placed {
     conflict_point: crate::geom::Vec2,
 }
 
-fn place(world: &World, vehicle: usize, junction: usize, arm_of: impl Fn(crate::map::Dir) -> crate::map::Dir, lane_index: impl Fn(usize) -> usize, turn: Turn) -> Result<Placed, String> {
-    let route = &world.cavs[vehicle].route;
+fn place(world: &dyn Stage, vehicle: usize, junction: usize, arm_of: impl Fn(crate::map::Dir) -> crate::map::Dir, lane_index: impl Fn(usize) -> usize, turn: Turn) -> Result<Placed, String> {
+    let route = &world.cavs()[vehicle].route;
     let rj = *route
         .junctions
         .get(junction)
         .ok_or_else(|| format!("junction = {junction}, but the route passes {} junctions", route.junctions.len()))?;
-    let map = &world.map;
+    let map = &world.map();
     let LaneKind::Junction { from, .. } = map.lanes[rj.connector].kind else {
         return Err("internal: route junction without connector".into());
     };
@@ -152,8 +152,8 @@ fn place(world: &World, vehicle: usize, junction: usize, arm_of: impl Fn(crate::
     }
     let (conflict_s, along) = conflict(world, rj.connector, rj.s_in, connector).ok_or("paths do not meet")?;
     let light = match map.lanes[from].approach.map(|a| a.control) {
-        Some(crate::map::Control::Signal) => Some(from),
-        Some(crate::map::Control::Stop) => {
+        Some(crate::map::JunctionControl::Signal) => Some(from),
+        Some(crate::map::JunctionControl::Stop) => {
             return Err("the route stops at this junction, so cross traffic cannot surprise it; use a signal or the major road of a two-way stop".into());
         }
         _ => None,
@@ -162,8 +162,8 @@ fn place(world: &World, vehicle: usize, junction: usize, arm_of: impl Fn(crate::
     Ok(Placed { lane, connector, conflict_s, along, light, conflict_point })
 }
 
-fn hazard_vehicle(world: &mut World, p: &Placed, start_m: f64, speed: f64, turn: Turn) -> Result<ActorRef, String> {
-    let len = world.map.lanes[p.lane].path.len();
+fn hazard_vehicle(world: &mut dyn Stage, p: &Placed, start_m: f64, speed: f64, turn: Turn) -> Result<ActorRef, String> {
+    let len = world.map().lanes[p.lane].path.len();
     if !(start_m.is_finite() && start_m > 3.0 && start_m < len - 3.0) {
         return Err(format!("start_m = {start_m} must lie on the approach (3 to {:.0} m)", len - 3.0));
     }
@@ -173,20 +173,22 @@ fn hazard_vehicle(world: &mut World, p: &Placed, start_m: f64, speed: f64, turn:
     // It ignores lights, signs and right of way, but does not drive into the back of anyone.
     let behavior = Behavior { obey_rules: false, hold: true, speed: Some(speed), turn: Some(turn), ..Behavior::BACKGROUND };
     let s = len - start_m;
-    let start = world.map.lanes[p.lane].path.point_at(s);
-    let conflict_pt = world.map.lanes[p.connector].path.point_at(p.along);
+    let start = world.map().lanes[p.lane].path.point_at(s);
+    let conflict_pt = world.map().lanes[p.connector].path.point_at(p.along);
     world.keep_clear(start, 30.0);
     world.keep_clear(conflict_pt, 20.0);
     let v = world.add_vehicle(p.lane, s, 0.0, speed, behavior);
-    if let ActorRef::Vehicle(i) = v {
-        world.vehicles[i as usize].params.top_speed = 20.0;
-        world.vehicles[i as usize].next = Some(p.connector);
-        world.vehicles[i as usize].threat = Some([conflict_pt.x, conflict_pt.y]);
+    if let ActorRef::Vehicle(i) = v
+        && let Some(hazard) = world.vehicle_mut(i as usize)
+    {
+        hazard.params.top_speed = 20.0;
+        hazard.next = Some(p.connector);
+        hazard.threat = Some([conflict_pt.x, conflict_pt.y]);
     }
     Ok(v)
 }
 
-pub(crate) fn spawn_cross(world: &mut World, spec: &ScenarioSpec, s: &CrossSpec) -> Result<ScenarioInstance, String> {
+pub(crate) fn spawn_cross(world: &mut dyn Stage, spec: &ScenarioSpec, s: &CrossSpec) -> Result<ScenarioInstance, String> {
     let from = s.from;
     // Traffic from the left uses the arm to the left of our heading; its kerb lane is crossed first.
     let arm_of = |h: crate::map::Dir| match from {
@@ -217,7 +219,7 @@ pub(crate) fn spawn_cross(world: &mut World, spec: &ScenarioSpec, s: &CrossSpec)
     Ok(instance(spec, s.vehicle, &p, within, s.trigger_m, s.timeout_s, v))
 }
 
-pub(crate) fn spawn_turn(world: &mut World, spec: &ScenarioSpec, s: &TurnSpec) -> Result<ScenarioInstance, String> {
+pub(crate) fn spawn_turn(world: &mut dyn Stage, spec: &ScenarioSpec, s: &TurnSpec) -> Result<ScenarioInstance, String> {
     // Oncoming traffic comes in on the arm ahead of us and turns left from its inner lane.
     let p = place(world, s.vehicle, s.junction, |h| h, |_| 0, Turn::Left)?;
     let v = hazard_vehicle(world, &p, s.start_m, s.speed_mps, Turn::Left)?;
@@ -236,18 +238,18 @@ fn expected_arrival_s(d: f64) -> f64 {
 
 /// Retimes the signal of the route's junction so its approach turns green about 4 s before
 /// the first connected vehicle on it is expected there (before it would start to brake).
-fn green_on_arrival(world: &mut World, vehicle: usize, junction: usize) {
-    let route = &world.cavs[vehicle].route;
+fn green_on_arrival(world: &mut dyn Stage, vehicle: usize, junction: usize) {
+    let route = &world.cavs()[vehicle].route;
     let Some(rj) = route.junctions.get(junction).copied() else { return };
     let Some(stop) = route.stops.iter().find(|st| st.node == rj.node).copied() else { return };
-    if stop.control != crate::map::Control::Signal {
+    if stop.control != crate::map::JunctionControl::Signal {
         return;
     }
-    let Some(heading) = world.map.lanes[stop.lane].heading() else { return };
-    let plan = world.map.signals;
+    let Some(heading) = world.map().lanes[stop.lane].heading() else { return };
+    let plan = world.map().signals;
     // Green for the first connected vehicle on this approach (the others follow it).
     let first = world
-        .cavs
+        .cavs()
         .iter()
         .filter_map(|c| c.route.stops.iter().find(|st| st.lane == stop.lane).map(|st| expected_arrival_s(st.s)))
         .fold(expected_arrival_s(stop.s), f64::min);
@@ -255,14 +257,14 @@ fn green_on_arrival(world: &mut World, vehicle: usize, junction: usize) {
     let half = plan.green_s + plan.yellow_s + plan.all_red_s;
     let shift = if heading.is_vertical() { 0.0 } else { half };
     let offset = (-t - shift).rem_euclid(plan.cycle_s());
-    std::sync::Arc::make_mut(&mut world.map).junctions[rj.node].signal_offset_s = offset;
+    world.set_signal_offset(rj.node, offset);
 }
 
 /// A hedge filling the sidewalk corner between the route's approach and the arm on `side`.
-fn corner_hedge(world: &mut World, vehicle: usize, junction: usize, side: Side) {
-    let route = &world.cavs[vehicle].route;
+fn corner_hedge(world: &mut dyn Stage, vehicle: usize, junction: usize, side: Side) {
+    let route = &world.cavs()[vehicle].route;
     let Some(rj) = route.junctions.get(junction).copied() else { return };
-    let map = world.map.clone();
+    let map = world.map().clone();
     let LaneKind::Junction { from, .. } = map.lanes[rj.connector].kind else { return };
     let Some(heading) = map.lanes[from].heading() else { return };
     let arm = match side {
@@ -289,11 +291,11 @@ fn instance(spec: &ScenarioSpec, vehicle: usize, p: &Placed, within_s: f64, trig
     inst
 }
 
-pub fn fire(inst: &mut ScenarioInstance, world: &mut World) {
+pub fn fire(inst: &mut ScenarioInstance, world: &mut dyn Stage) {
     let launch = matches!(inst.spec, ScenarioSpec::OccludedJunction(_));
     sync(inst, world);
     if let Some(&ActorRef::Vehicle(i)) = inst.actors.first() {
-        if let Some(v) = world.vehicles.get_mut(i as usize) {
+        if let Some(v) = world.vehicle_mut(i as usize) {
             v.behavior.hold = false;
             if launch {
                 v.state.speed = v.behavior.speed.unwrap_or(v.desired_speed);
@@ -304,13 +306,13 @@ pub fn fire(inst: &mut ScenarioInstance, world: &mut World) {
 
 /// Paces the hazard so it reaches the conflict point when the vehicle does (CARLA's
 /// SyncArrival), until it is close enough to be seen; then it keeps its speed.
-pub fn sync(inst: &mut ScenarioInstance, world: &mut World) {
+pub fn sync(inst: &mut ScenarioInstance, world: &mut dyn Stage) {
     let (Some(&ActorRef::Vehicle(i)), Some(conflict)) = (inst.actors.first(), inst.target) else { return };
-    let Some(cav) = world.cavs.get(inst.vehicle) else { return };
+    let Some(cav) = world.cavs().get(inst.vehicle) else { return };
     let d_ego = inst.hazard_s - cav.progress();
     let eta = crate::rules::arrival_time(d_ego, cav.state.speed);
-    let exit = inst.lane.and_then(|c| world.map.lanes[c].next.first().copied());
-    let Some(v) = world.vehicles.get_mut(i as usize) else { return };
+    let exit = inst.lane.and_then(|c| world.map().lanes[c].next.first().copied());
+    let Some(v) = world.vehicle_mut(i as usize) else { return };
     // Once through the junction it is ordinary traffic again.
     if exit == Some(v.lane) {
         v.behavior = Behavior::BACKGROUND;

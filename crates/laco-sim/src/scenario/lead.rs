@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 use super::{DEFAULT_TIMEOUT_S, ScenarioInstance, ScenarioSpec, Trigger};
 use crate::actors::ActorRef;
 use crate::actors::traffic::Behavior;
-use crate::world::World;
+use super::Stage;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -42,8 +42,8 @@ fn timeout() -> f64 {
     DEFAULT_TIMEOUT_S
 }
 
-pub(crate) fn spawn(world: &mut World, spec: &ScenarioSpec, s: &LeadBrakeSpec) -> Result<ScenarioInstance, String> {
-    let route = &world.cavs[s.vehicle].route;
+pub(crate) fn spawn(world: &mut dyn Stage, spec: &ScenarioSpec, s: &LeadBrakeSpec) -> Result<ScenarioInstance, String> {
+    let route = &world.cavs()[s.vehicle].route;
     if !(s.gap_m.is_finite() && s.gap_m >= 8.0) {
         return Err(format!("gap_m = {} must be at least 8", s.gap_m));
     }
@@ -54,7 +54,7 @@ pub(crate) fn spawn(world: &mut World, spec: &ScenarioSpec, s: &LeadBrakeSpec) -
         return Err(format!("at_m = {} is not on the route", s.at_m));
     }
     let piece = *route.piece_at(s.gap_m);
-    if world.map.lanes[piece.lane].is_junction() {
+    if world.map().lanes[piece.lane].is_junction() {
         return Err("gap_m places the vehicle inside a junction".into());
     }
     let lane_s = piece.lane_s0 + (s.gap_m - piece.s0);
@@ -66,24 +66,25 @@ pub(crate) fn spawn(world: &mut World, spec: &ScenarioSpec, s: &LeadBrakeSpec) -
     Ok(ScenarioInstance::new(spec, s.vehicle, Trigger::Progress(s.at_m), s.at_m + s.gap_m + 10.0, s.timeout_s, vec![v]))
 }
 
-pub fn fire(inst: &mut ScenarioInstance, world: &mut World) {
+pub fn fire(inst: &mut ScenarioInstance, world: &mut dyn Stage) {
     let ScenarioSpec::LeadBrake(spec) = &inst.spec else { return };
     if let Some(&ActorRef::Vehicle(i)) = inst.actors.first() {
-        if let Some(v) = world.vehicles.get_mut(i as usize) {
+        let now = world.time();
+        if let Some(v) = world.vehicle_mut(i as usize) {
             v.behavior.emergency_brake = true;
-            inst.release_at = Some(world.time + v.state.speed / v.params.max_brake + spec.stand_s);
+            inst.release_at = Some(now + v.state.speed / v.params.max_brake + spec.stand_s);
         }
     }
 }
 
-pub fn tick(inst: &mut ScenarioInstance, world: &mut World) {
+pub fn tick(inst: &mut ScenarioInstance, world: &mut dyn Stage) {
     let Some(at) = inst.release_at else { return };
-    if world.time < at {
+    if world.time() < at {
         return;
     }
     inst.release_at = None;
     if let Some(&ActorRef::Vehicle(i)) = inst.actors.first() {
-        if let Some(v) = world.vehicles.get_mut(i as usize) {
+        if let Some(v) = world.vehicle_mut(i as usize) {
             v.behavior.emergency_brake = false;
         }
     }

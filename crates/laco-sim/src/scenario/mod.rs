@@ -15,11 +15,37 @@ pub mod obstacle;
 
 use serde::{Deserialize, Serialize};
 
-use crate::actors::ActorRef;
+use crate::actors::cav::Cav;
+use crate::actors::traffic::{Behavior, TrafficVehicle};
+use crate::actors::walker::{WalkMode, Walker};
+use crate::actors::{ActorClass, ActorRef};
 use crate::geom::Vec2;
-use crate::map::{LaneId, LaneKind};
+use crate::map::{LaneId, LaneKind, Map, PropKind};
 use crate::scoring::InfractionKind;
-use crate::world::World;
+
+/// What a scenario needs of the world it is placed in and updates: the map, the clock,
+/// the connected vehicles, and the road users it spawns and steers.
+/// [`crate::world::World`] implements it, so this module never names the world.
+pub trait Stage {
+    fn map(&self) -> &Map;
+    /// Simulated seconds since the start.
+    fn time(&self) -> f64;
+    fn cavs(&self) -> &[Cav];
+    fn cav_mut(&mut self, v: usize) -> Option<&mut Cav>;
+    /// Background vehicle `i` (a scenario's hazard vehicles among them).
+    fn vehicle_mut(&mut self, i: usize) -> Option<&mut TrafficVehicle>;
+    /// Pedestrian or cyclist `i`.
+    fn walker_mut(&mut self, i: usize) -> Option<&mut Walker>;
+    /// Adds a lane-following vehicle at arc length `s` of `lane`.
+    fn add_vehicle(&mut self, lane: LaneId, s: f64, speed: f64, desired: f64, behavior: Behavior) -> ActorRef;
+    /// Adds a building, prop or obstacle.
+    fn add_static(&mut self, prop: Option<PropKind>, center: Vec2, heading: f64, size: [f64; 2]) -> ActorRef;
+    fn add_walker(&mut self, class: ActorClass, pos: Vec2, heading: f64, speed: f64, mode: WalkMode) -> ActorRef;
+    /// Keeps background traffic from spawning within `radius` of `p`.
+    fn keep_clear(&mut self, p: Vec2, radius: f64);
+    /// Retimes junction `node`'s signal plan: its offset, s.
+    fn set_signal_offset(&mut self, node: usize, offset_s: f64);
+}
 
 /// One scenario as written in a route suite.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -150,10 +176,10 @@ impl ScenarioInstance {
 pub const DEFAULT_TIMEOUT_S: f64 = 60.0;
 
 /// Places a scenario's actors in the world.
-pub(crate) fn spawn(world: &mut World, spec: &ScenarioSpec) -> Result<ScenarioInstance, String> {
+pub(crate) fn spawn(world: &mut dyn Stage, spec: &ScenarioSpec) -> Result<ScenarioInstance, String> {
     let v = spec.vehicle();
-    if v >= world.cavs.len() {
-        return Err(format!("refers to vehicle {v}, but the episode has {} connected vehicles", world.cavs.len()));
+    if v >= world.cavs().len() {
+        return Err(format!("refers to vehicle {v}, but the episode has {} connected vehicles", world.cavs().len()));
     }
     match spec {
         ScenarioSpec::PedestrianEmerge(s) => emerge::spawn(world, spec, s, crate::actors::ActorClass::Pedestrian),
@@ -166,8 +192,8 @@ pub(crate) fn spawn(world: &mut World, spec: &ScenarioSpec) -> Result<ScenarioIn
 }
 
 /// Checks the trigger, fires, and judges the scenario timeout.
-pub fn update(inst: &mut ScenarioInstance, world: &mut World) {
-    let Some(cav) = world.cavs.get(inst.vehicle) else { return };
+pub fn update(inst: &mut ScenarioInstance, world: &mut dyn Stage) {
+    let Some(cav) = world.cavs().get(inst.vehicle) else { return };
     let progress = cav.progress();
     let active = cav.active();
     let speed = cav.state.speed;
@@ -180,7 +206,7 @@ pub fn update(inst: &mut ScenarioInstance, world: &mut World) {
                 Trigger::Progress(s) => progress >= s,
                 Trigger::Arrival { s, within_s, distance, light } => {
                     let d = s - progress;
-                    let green = light.is_none_or(|l| world.map.light_for(l, world.time) == Some(crate::map::LightState::Green));
+                    let green = light.is_none_or(|l| world.map().light_for(l, world.time()) == Some(crate::map::LightState::Green));
                     let near = match distance {
                         Some(limit) => d <= limit,
                         None => d > 0.0 && crate::rules::arrival_time(d, speed) <= within_s,
@@ -189,8 +215,8 @@ pub fn update(inst: &mut ScenarioInstance, world: &mut World) {
                 }
             };
             if fire {
-                inst.phase = Phase::Triggered { at: world.time };
-                inst.triggered_at = Some(world.time);
+                inst.phase = Phase::Triggered { at: world.time() };
+                inst.triggered_at = Some(world.time());
                 fire_kind(inst, world);
             }
         }
@@ -199,10 +225,12 @@ pub fn update(inst: &mut ScenarioInstance, world: &mut World) {
             if progress > inst.hazard_s + 5.0 || !active {
                 inst.phase = Phase::Done;
                 finish_kind(inst, world);
-            } else if world.time - at > inst.timeout_s {
-                let pos = world.cavs[inst.vehicle].state.pose.pos();
-                let t = world.time;
-                world.cavs[inst.vehicle].criteria.add(InfractionKind::ScenarioTimeout, t, pos, None);
+            } else if world.time() - at > inst.timeout_s {
+                let pos = world.cavs()[inst.vehicle].state.pose.pos();
+                let t = world.time();
+                if let Some(cav) = world.cav_mut(inst.vehicle) {
+                    cav.criteria.add(InfractionKind::ScenarioTimeout, t, pos, None);
+                }
                 inst.phase = Phase::Done;
                 finish_kind(inst, world);
             }
@@ -211,7 +239,7 @@ pub fn update(inst: &mut ScenarioInstance, world: &mut World) {
     }
 }
 
-fn fire_kind(inst: &mut ScenarioInstance, world: &mut World) {
+fn fire_kind(inst: &mut ScenarioInstance, world: &mut dyn Stage) {
     match inst.spec {
         ScenarioSpec::PedestrianEmerge(_) | ScenarioSpec::CyclistEmerge(_) => emerge::fire(inst, world),
         ScenarioSpec::OccludedJunction(_) | ScenarioSpec::TurningVehicle(_) => junction::fire(inst, world),
@@ -220,7 +248,7 @@ fn fire_kind(inst: &mut ScenarioInstance, world: &mut World) {
     }
 }
 
-fn tick_kind(inst: &mut ScenarioInstance, world: &mut World) {
+fn tick_kind(inst: &mut ScenarioInstance, world: &mut dyn Stage) {
     match inst.spec {
         ScenarioSpec::LeadBrake(_) => lead::tick(inst, world),
         ScenarioSpec::OccludedJunction(_) | ScenarioSpec::TurningVehicle(_) if inst.phase != Phase::Done => {
@@ -230,17 +258,17 @@ fn tick_kind(inst: &mut ScenarioInstance, world: &mut World) {
     }
 }
 
-fn finish_kind(inst: &mut ScenarioInstance, world: &mut World) {
+fn finish_kind(inst: &mut ScenarioInstance, world: &mut dyn Stage) {
     // Hazards that are over are no longer threats a privileged driver must anticipate.
     for &a in &inst.actors {
         match a {
             ActorRef::Walker(w) => {
-                if let Some(w) = world.walkers.get_mut(w as usize) {
+                if let Some(w) = world.walker_mut(w as usize) {
                     w.threat = None;
                 }
             }
             ActorRef::Vehicle(v) => {
-                if let Some(v) = world.vehicles.get_mut(v as usize) {
+                if let Some(v) = world.vehicle_mut(v as usize) {
                     v.threat = None;
                 }
             }
@@ -264,12 +292,12 @@ pub struct Site {
 }
 
 /// The site at route arc length `at_m` of vehicle `v`'s route; it must lie on a road, clear of junctions.
-pub(crate) fn site(world: &World, v: usize, at_m: f64) -> Result<Site, String> {
-    let route = &world.cavs[v].route;
+pub(crate) fn site(world: &dyn Stage, v: usize, at_m: f64) -> Result<Site, String> {
+    let route = &world.cavs()[v].route;
     if !(at_m.is_finite() && at_m > 0.0 && at_m < route.len()) {
         return Err(format!("at_m = {at_m} is not on the route (0 to {:.1} m)", route.len()));
     }
-    let map = &world.map;
+    let map = &world.map();
     let piece = route.piece_at(at_m);
     let lane = &map.lanes[piece.lane];
     let LaneKind::Road { road, .. } = lane.kind else {

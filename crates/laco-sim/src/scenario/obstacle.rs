@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{DEFAULT_TIMEOUT_S, ScenarioInstance, ScenarioSpec, Trigger, site};
 use crate::actors::traffic::Behavior;
-use crate::world::World;
+use super::Stage;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -23,13 +23,13 @@ fn timeout() -> f64 {
     DEFAULT_TIMEOUT_S
 }
 
-pub(crate) fn spawn(world: &mut World, spec: &ScenarioSpec, s: &ObstacleSpec) -> Result<ScenarioInstance, String> {
+pub(crate) fn spawn(world: &mut dyn Stage, spec: &ScenarioSpec, s: &ObstacleSpec) -> Result<ScenarioInstance, String> {
     let site = site(world, s.vehicle, s.at_m)?;
-    let route = &world.cavs[s.vehicle].route;
+    let route = &world.cavs()[s.vehicle].route;
     if route.piece_at(s.at_m - 15.0).lane != route.piece_at(s.at_m + 15.0).lane {
         return Err("the route changes lanes within 15 m of at_m; place the obstacle where it keeps its lane".into());
     }
-    let lane = &world.map.lanes[site.lane];
+    let lane = &world.map().lanes[site.lane];
     if lane.left.is_none() && lane.right.is_none() {
         return Err("the route's lane there has no neighbouring lane to pass in".into());
     }

@@ -33,7 +33,7 @@ use iceoryx2::service::port_factory::{event, publish_subscribe};
 use iceoryx2::waitset::WaitSetRunResult;
 
 use crate::error::{BusError, IpcOp};
-use crate::run::RunNode;
+use crate::isolation::RunNode;
 
 /// What a slice channel's user header must be: `#[derive(Debug, Default, ZeroCopySend)]`,
 /// `#[repr(C)]`, with a fixed `#[type_name("...")]` so every process agrees on it.
@@ -264,7 +264,7 @@ pub enum WaitOutcome {
 /// at once as well (see `run::TERMINATION_SEEN`).
 fn interrupted(signals: SignalHandlingMode) -> WaitOutcome {
     if signals == SignalHandlingMode::HandleTerminationRequests {
-        crate::run::record_termination();
+        crate::isolation::record_termination();
     }
     WaitOutcome::Interrupted
 }
@@ -306,7 +306,7 @@ impl Waiter {
     /// Sleeps until an attachment is signalled or `timeout` passes. After `Ready`, drain every
     /// attached subscriber ([`SliceSubscriber::drain`] also consumes its wake-ups).
     pub fn wait(&self, timeout: Duration) -> Result<WaitOutcome, BusError> {
-        if crate::run::termination_seen(self.signals) {
+        if crate::isolation::termination_seen(self.signals) {
             return Ok(WaitOutcome::Interrupted);
         }
         let mut fired = false;
@@ -590,7 +590,7 @@ impl<H: SliceHeader> SliceSubscriber<H> {
     pub fn wait(&self, timeout: Duration) -> Result<WaitOutcome, BusError> {
         let start = std::time::Instant::now();
         loop {
-            if crate::run::termination_seen(self.signals) {
+            if crate::isolation::termination_seen(self.signals) {
                 return Ok(WaitOutcome::Interrupted);
             }
             // Wake-ups first, then the queue: a sample sent in between leaves its wake-up
