@@ -35,6 +35,14 @@ fn last_dim(op: &str, layout: &Layout) -> CResult<usize> {
     }
 }
 
+/// Refuses two inputs of `op` that must have the same number of elements and do not.
+fn same_len(op: &str, a: &[f32], la: &Layout, b: &[f32], lb: &Layout) -> CResult<()> {
+    if a.len() != b.len() {
+        return Err(candle_core::Error::Msg(format!("{op}: shapes {:?} and {:?}", la.dims(), lb.dims())));
+    }
+    Ok(())
+}
+
 /// Rows per parallel task: large enough that a task outweighs its scheduling.
 fn chunk_rows(d: usize) -> usize {
     (16_384 / d).max(1)
@@ -88,9 +96,7 @@ impl CustomOp2 for SoftmaxGrad {
     fn cpu_fwd(&self, sy: &CpuStorage, ly: &Layout, sg: &CpuStorage, lg: &Layout) -> CResult<(CpuStorage, Shape)> {
         let (y, g) = (rows(self.name(), sy, ly)?, rows(self.name(), sg, lg)?);
         let d = last_dim(self.name(), ly)?;
-        if y.len() != g.len() {
-            return Err(candle_core::Error::Msg(format!("{}: shapes {:?} and {:?}", self.name(), ly.dims(), lg.dims())));
-        }
+        same_len(self.name(), y, ly, g, lg)?;
         let mut dx = vec![0f32; y.len()];
         let c = chunk_rows(d) * d;
         dx.par_chunks_mut(c).zip(y.par_chunks(c).zip(g.par_chunks(c))).for_each(|(dx, (y, g))| {
@@ -174,9 +180,7 @@ impl CustomOp3 for RmsNormGradX {
         let (x, g) = (rows(self.name(), sx, lx)?, rows(self.name(), sg, lg)?);
         let d = last_dim(self.name(), lx)?;
         let w = norm_weights(self.name(), sw, lw, d)?;
-        if x.len() != g.len() {
-            return Err(candle_core::Error::Msg(format!("{}: shapes {:?} and {:?}", self.name(), lx.dims(), lg.dims())));
-        }
+        same_len(self.name(), x, lx, g, lg)?;
         let mut dx = vec![0f32; x.len()];
         let c = chunk_rows(d) * d;
         dx.par_chunks_mut(c).zip(x.par_chunks(c).zip(g.par_chunks(c))).for_each(|(dx, (x, g))| {
@@ -206,9 +210,7 @@ impl CustomOp2 for RmsNormGradW {
     fn cpu_fwd(&self, sx: &CpuStorage, lx: &Layout, sg: &CpuStorage, lg: &Layout) -> CResult<(CpuStorage, Shape)> {
         let (x, g) = (rows(self.name(), sx, lx)?, rows(self.name(), sg, lg)?);
         let d = last_dim(self.name(), lx)?;
-        if x.len() != g.len() {
-            return Err(candle_core::Error::Msg(format!("{}: shapes {:?} and {:?}", self.name(), lx.dims(), lg.dims())));
-        }
+        same_len(self.name(), x, lx, g, lg)?;
         let mut dw = vec![0f32; d];
         for (x, g) in x.chunks(d).zip(g.chunks(d)) {
             let r = inv_rms(x, self.eps);

@@ -189,10 +189,8 @@ impl CommAgent {
 
     /// Step 2: the decision, fusing `received` (sender, payload) in that order.
     pub fn decide(&self, tick: &mut Tick, received: &[(u32, Received)]) -> Result<Motion> {
-        if received.is_empty() {
-            return Ok(self.ego_step(tick)?.motion);
-        }
-        let Some(suffix) = self.mode.fuse(self, tick, received)? else {
+        let suffix = if received.is_empty() { None } else { self.mode.fuse(self, tick, received)? };
+        let Some(suffix) = suffix else {
             return Ok(self.ego_step(tick)?.motion);
         };
         let mut cache = tick.prefix_cache.clone();
