@@ -1,15 +1,10 @@
-//! laco-agent: the vehicle agent process. It receives its observation and the delivered
-//! V2V payloads, fuses what arrived, decides, and publishes its control and its own payload.
+//! laco-agent: what drives a connected vehicle and what it says: features and descriptions
+//! of an observation, the model driver, the communication modes (comm/, laco/), late fusion
+//! of detections. The agent process that runs them is `laco_runtime::agent`.
 
-pub mod analysis;
-pub mod bench;
-pub mod collab_bench;
 pub mod comm;
-pub mod dataset;
 pub mod drive;
-pub mod eval;
 pub mod features;
 pub mod laco;
 pub mod late_fusion;
-pub mod process;
 pub mod text;

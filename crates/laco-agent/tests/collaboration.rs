@@ -22,7 +22,7 @@ use std::sync::Arc;
 
 use laco_agent::comm::{CommAgent, Outgoing, Received};
 use laco_proto::CommOptions;
-use laco_agent::dataset::{CollectConfig, rollout};
+use laco_lab::dataset::{CollectConfig, rollout};
 use laco_agent::drive::control_for;
 use laco_agent::features;
 use laco_proto::Depth;

@@ -7,7 +7,7 @@ use std::sync::Arc;
 use laco_agent::comm::codec::{self, ModelShape, Outgoing, Received};
 use laco_agent::comm::CommAgent;
 use laco_proto::{CommOptions, WireDType};
-use laco_agent::dataset::{CollectConfig, rollout};
+use laco_lab::dataset::{CollectConfig, rollout};
 use laco_agent::laco::ild::ridge_map;
 use laco_agent::laco::{fusion, sskd};
 use laco_proto::CommMode;

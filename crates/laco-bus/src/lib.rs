@@ -5,8 +5,6 @@
 //!   every file the run left in `/dev/shm` and `/tmp/iceoryx2`.
 //! - [`shm`]: zero-copy shared-memory `[u8]` slice channels with a `#[repr(C)]` header
 //!   ([`SliceChannel`]), event wake-ups ([`Wakeup`]) and wait sets ([`Waiter`]).
-//! - [`bench`](mod@bench): payload delivery latency between two processes, iceoryx2 against a Unix
-//!   domain socket and TCP loopback.
 //!
 //! A header type for a channel:
 //!
@@ -23,7 +21,6 @@
 //! }
 //! ```
 
-pub mod bench;
 pub mod error;
 pub mod isolation;
 pub mod shm;

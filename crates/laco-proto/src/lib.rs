@@ -7,6 +7,8 @@
 //!   ([`CommOptions`]: LACO's knobs and ablation switches).
 //! - [`wire`]: the messages of the tick protocol, the services that carry them, and the
 //!   limits of their fixed-size headers.
+//! - [`ports`]: the catalogue of a route's channels: how each is sized, who creates,
+//!   publishes and subscribes, and each process's ends of them.
 //! - [`payload`]: the versioned header of every V2V payload ([`PayloadHeader`]) and its checks.
 //!
 //! The transport (iceoryx2 services, run isolation) is `laco-bus`; what goes over it is here.
@@ -14,6 +16,7 @@
 pub mod mode;
 pub mod options;
 pub mod payload;
+pub mod ports;
 pub mod session;
 pub mod wire;
 

@@ -14,9 +14,11 @@
 //!
 //! ## The tick protocol
 //!
-//! A route has three kinds of process: the orchestrator (`laco run`: `laco_orch::run`), the
-//! simulator (`laco sim --serve`: `laco_orch::sim_server`) and one agent per connected
-//! vehicle (`laco agent`: `laco_agent::process`).
+//! A route has three kinds of process, side by side in `laco-runtime`: the orchestrator
+//! (`laco run`: `laco_runtime::orchestrator`), the simulator (`laco process simulator`:
+//! `laco_runtime::simulator`) and one agent per connected vehicle (`laco process agent`:
+//! `laco_runtime::agent`). The services, who creates, publishes and subscribes to each:
+//! [`crate::ports`].
 //!
 //! Start-up:
 //! 1. the orchestrator creates every service above, writes the [`Session`](crate::Session)

@@ -170,9 +170,10 @@ impl TickObserver for () {
     fn on_tick(&mut self, _: &World, _: &[Box<dyn Driver>]) {}
 }
 
-/// Runs one route until every vehicle has finished, each driven by what `drivers` makes
-/// for it (privileged drivers get the ground truth, the others their sensor frame).
-pub fn run_route(
+/// Runs one route in this process until every vehicle has finished, each driven by what
+/// `drivers` makes for it (privileged drivers get the ground truth, the others their sensor
+/// frame). The multi-process run of a route is `laco_runtime::orchestrator::run_route`.
+pub fn simulate_route(
     map: Arc<Map>,
     entry: &RouteEntry,
     cfg: &EpisodeConfig,
@@ -244,7 +245,7 @@ pub fn result_of(world: &World, entry: &RouteEntry, protocol: &ScoringProtocol) 
 }
 
 /// Runs a suite's routes on up to `jobs` threads; results come back in suite order.
-pub fn run_suite(
+pub fn simulate_suite(
     map: Arc<Map>,
     suite: &Suite,
     cfg: &EpisodeConfig,
@@ -264,7 +265,7 @@ pub fn run_suite(
                     if i >= n {
                         break;
                     }
-                    let r = run_route(map.clone(), &suite.routes[i], cfg, drivers, &mut ());
+                    let r = simulate_route(map.clone(), &suite.routes[i], cfg, drivers, &mut ());
                     if let Ok(mut slot) = results[i].lock() {
                         *slot = Some(r);
                     }

@@ -6,7 +6,6 @@
 //! an episode summary, which [`scoring`] turns into RC / IS / DS.
 
 pub mod actors;
-pub mod bench;
 pub mod config;
 pub mod criteria;
 pub mod driver;
@@ -18,7 +17,6 @@ pub mod map;
 pub mod observation;
 pub mod physics;
 pub mod record;
-pub mod render;
 pub mod route;
 pub mod rules;
 pub mod scenario;

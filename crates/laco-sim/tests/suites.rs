@@ -5,7 +5,7 @@
 
 use std::sync::Arc;
 
-use laco_sim::episode::{EpisodeConfig, run_suite};
+use laco_sim::episode::{EpisodeConfig, simulate_suite};
 use laco_sim::expert::DriverKind;
 use laco_sim::map::Map;
 use laco_sim::suite::Suite;
@@ -56,7 +56,7 @@ fn privileged_drives_well_and_sensor_suffers_from_hidden_hazards() {
     let quick = Suite::load("quick", &m).expect("quick");
     let run = |driver, share_perception| {
         let cfg = EpisodeConfig { driver, seed: 0, share_perception, ..EpisodeConfig::default() };
-        run_suite(m.clone(), &quick, &cfg, &laco_sim::expert::experts(cfg.driver), 2, &|_, _| {}).expect("suite runs")
+        simulate_suite(m.clone(), &quick, &cfg, &laco_sim::expert::experts(cfg.driver), 2, &|_, _| {}).expect("suite runs")
     };
     let privileged = run(DriverKind::Privileged, false);
     let sensor = run(DriverKind::Sensor, false);
@@ -81,7 +81,7 @@ fn the_same_seed_gives_the_same_results_and_another_seed_other_traffic() {
     let smoke = Suite::load("quick", &m).expect("quick");
     let run = |seed| {
         let cfg = EpisodeConfig { driver: DriverKind::Sensor, seed, ..EpisodeConfig::default() };
-        let r = run_suite(m.clone(), &smoke, &cfg, &laco_sim::expert::experts(cfg.driver), 2, &|_, _| {}).expect("suite runs");
+        let r = simulate_suite(m.clone(), &smoke, &cfg, &laco_sim::expert::experts(cfg.driver), 2, &|_, _| {}).expect("suite runs");
         serde_json::to_string(&r).expect("serialises")
     };
     assert_eq!(run(3), run(3));

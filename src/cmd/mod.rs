@@ -1,0 +1,11 @@
+//! One module per subcommand.
+
+pub mod bench;
+pub mod model;
+pub mod process;
+pub mod render;
+pub mod run;
+pub mod score;
+pub mod sim;
+pub mod suite;
+pub mod train;

@@ -1,0 +1,45 @@
+//! `laco process`: one process of a route, as `laco run` starts it. The orchestrator
+//! (`laco run`) spawns a simulator and one agent per connected vehicle from this same
+//! binary; started by hand (with the run id and the session the orchestrator wrote) they
+//! join that run.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Result;
+
+#[derive(clap::Subcommand, Debug)]
+pub enum ProcessCommand {
+    /// The simulator: steps the world in lock-step with the agents (`laco_runtime::simulator`).
+    Simulator(RunRef),
+    /// One connected vehicle's agent (`laco_runtime::agent`).
+    Agent {
+        /// Which connected vehicle (0-based).
+        #[arg(long)]
+        vehicle: u32,
+        #[command(flatten)]
+        run: RunRef,
+    },
+}
+
+/// The run a process joins.
+#[derive(clap::Args, Debug)]
+pub struct RunRef {
+    /// The run's id (its iceoryx2 prefix).
+    #[arg(long)]
+    pub run_id: String,
+    /// The session file the orchestrator wrote for the route.
+    #[arg(long)]
+    pub session: PathBuf,
+}
+
+pub fn run(cmd: ProcessCommand) -> Result<ExitCode> {
+    match cmd {
+        ProcessCommand::Simulator(r) => laco_runtime::simulator::serve(&r.session, &r.run_id)?,
+        ProcessCommand::Agent { vehicle, run } => {
+            let counts = laco_runtime::agent::run_agent(&run.session, &run.run_id, vehicle)?;
+            tracing::info!(vehicle, ?counts, "route ended");
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
