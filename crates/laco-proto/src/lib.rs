@@ -10,6 +10,8 @@
 //! - [`ports`]: the catalogue of a route's channels: how each is sized, who creates,
 //!   publishes and subscribes, and each process's ends of them.
 //! - [`payload`]: the versioned header of every V2V payload ([`PayloadHeader`]) and its checks.
+//! - [`record`]: what `laco run --record` writes per route (the session, every tick, every
+//!   V2V message's fate) and reads back.
 //!
 //! The transport (iceoryx2 services, run isolation) is `laco-bus`; what goes over it is here.
 
@@ -17,6 +19,7 @@ pub mod mode;
 pub mod options;
 pub mod payload;
 pub mod ports;
+pub mod record;
 pub mod session;
 pub mod wire;
 

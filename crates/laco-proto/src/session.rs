@@ -41,7 +41,7 @@ pub struct Session {
     /// built-in model).
     #[serde(default)]
     pub model: Option<PathBuf>,
-    /// Where this route's recording goes (`laco run --record`; see `laco_sim::record`).
+    /// Where this route's recording goes (`laco run --record`; see `laco_proto::record`).
     #[serde(default)]
     pub record: Option<PathBuf>,
     /// Every junction's signal offset, s, as the episode's world runs it (scenarios may

@@ -140,7 +140,7 @@ pub fn serve(session_path: &Path, run_id: &str) -> Result<(), RunError> {
     let rig = session.episode.rig.clone();
     let mut controls = vec![Control::STOP; n];
     let mut recorder = match &session.record {
-        Some(dir) => Some(laco_sim::record::LineWriter::create(&dir.join(laco_sim::record::TICKS))?),
+        Some(dir) => Some(laco_proto::record::LineWriter::create(&dir.join(laco_proto::record::TICKS))?),
         None => None,
     };
     let mut detections: Vec<Vec<ObjectState>> = vec![Vec::new(); n];
@@ -151,7 +151,7 @@ pub fn serve(session_path: &Path, run_id: &str) -> Result<(), RunError> {
         }
         collect_controls(&mut world, &ports, &waiter, timeout, &mut controls)?;
         if let Some(r) = recorder.as_mut() {
-            r.write(&laco_sim::record::tick_record(&world, &detections, &controls))?;
+            r.write(&laco_proto::record::tick_record(&world, &detections, &controls))?;
         }
         world.step(&controls);
     }

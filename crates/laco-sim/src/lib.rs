@@ -16,7 +16,6 @@ pub mod geom;
 pub mod map;
 pub mod observation;
 pub mod physics;
-pub mod record;
 pub mod route;
 pub mod rules;
 pub mod scenario;

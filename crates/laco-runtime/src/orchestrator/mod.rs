@@ -52,7 +52,7 @@ pub struct RunOptions {
     /// it stays when a vehicle's agent crashed or timed out (for its log; a warning names
     /// the folder) and when the route fails, except when it was interrupted (Ctrl-C).
     pub keep_work_dir: bool,
-    /// Record every route into `record/<route>/` (see `laco_sim::record`).
+    /// Record every route into `record/<route>/` (see `laco_proto::record`).
     pub record: Option<PathBuf>,
     /// Leave wall-clock measurements (payload generation times, wall time, the run's process
     /// id) out of the results, so the same seed and configuration give byte-identical output.
@@ -283,7 +283,7 @@ fn write_session(opts: &RunOptions, entry: &RouteEntry, run_id: &str, dir: &Path
     session.save(&path)?;
     if let Some(rd) = &session.record {
         std::fs::create_dir_all(rd).map_err(|e| RunError::Setup(format!("--record: cannot create {}: {e}", rd.display())))?;
-        session.save(&rd.join(laco_sim::record::SESSION))?;
+        session.save(&rd.join(laco_proto::record::SESSION))?;
     }
     Ok((session, path))
 }
@@ -354,11 +354,11 @@ struct Enforcer<'o> {
     active: Vec<bool>,
     faults_done: Vec<bool>,
     last_tick: u64,
-    v2v_log: Option<laco_sim::record::LineWriter>,
+    v2v_log: Option<laco_proto::record::LineWriter>,
 }
 
 impl<'o> Enforcer<'o> {
-    fn new(opts: &'o RunOptions, held: usize, v2v_log: Option<laco_sim::record::LineWriter>) -> Self {
+    fn new(opts: &'o RunOptions, held: usize, v2v_log: Option<laco_proto::record::LineWriter>) -> Self {
         let n = opts.episode.vehicles;
         Enforcer {
             opts,
@@ -576,14 +576,14 @@ impl<'o> Enforcer<'o> {
 }
 
 /// The recording line of one message's fate at one receiver.
-fn v2v_record(m: &MessageInfo, receiver: u32, fate: &Fate, latency_ms: f64) -> laco_sim::record::V2vRecord {
+fn v2v_record(m: &MessageInfo, receiver: u32, fate: &Fate, latency_ms: f64) -> laco_proto::record::V2vRecord {
     let (name, at_tick) = match fate {
         Fate::Deliver { at_tick, .. } => ("deliver", Some(*at_tick)),
         Fate::OutOfRange => ("out_of_range", None),
         Fate::Lost => ("lost", None),
         Fate::Expired => ("expired", None),
     };
-    laco_sim::record::V2vRecord { tick: m.tick, sender: m.sender, receiver, seq: m.seq, bytes: m.bytes as u64, fate: name.into(), at_tick, latency_ms }
+    laco_proto::record::V2vRecord { tick: m.tick, sender: m.sender, receiver, seq: m.seq, bytes: m.bytes as u64, fate: name.into(), at_tick, latency_ms }
 }
 
 /// The permit entry of a message's fate, and the tick from which the receiver may use it
@@ -637,7 +637,7 @@ fn drive_route(opts: &RunOptions, entry: &RouteEntry, started: Instant, guard: R
     let (session, session_path) = write_session(opts, entry, &run_id, dir, held)?;
     let ports = OrchestratorEnds::create(&node, &Sizing::of(&session))?;
     let v2v_log = match &session.record {
-        Some(rd) => Some(laco_sim::record::LineWriter::create(&rd.join(laco_sim::record::V2V))?),
+        Some(rd) => Some(laco_proto::record::LineWriter::create(&rd.join(laco_proto::record::V2V))?),
         None => None,
     };
     let mut children = spawn_children(opts, &run_id, &session_path, dir)?;

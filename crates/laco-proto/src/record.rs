@@ -17,9 +17,9 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::actors::{ActorClass, Control};
-use crate::error::FileError;
-use crate::world::World;
+use laco_sim::actors::{ActorClass, Control};
+use laco_sim::error::FileError;
+use laco_sim::world::World;
 
 pub const SESSION: &str = "session.json";
 pub const TICKS: &str = "ticks.jsonl";
@@ -68,7 +68,7 @@ pub struct V2vRecord {
 }
 
 /// A tick's record from the world (before it steps) and the controls about to be applied.
-pub fn tick_record(world: &World, detections: &[Vec<crate::actors::ObjectState>], controls: &[Control]) -> TickRecord {
+pub fn tick_record(world: &World, detections: &[Vec<laco_sim::actors::ObjectState>], controls: &[Control]) -> TickRecord {
     let cavs = world
         .cavs
         .iter()
