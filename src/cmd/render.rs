@@ -1,5 +1,5 @@
 //! `laco render DIR`: draws a route recorded by `laco run --record` (see
-//! `laco_sim::record`). The world is rebuilt from the recorded session and replayed with the
+//! `laco_proto::record`). The world is rebuilt from the recorded session and replayed with the
 //! recorded controls; every replayed pose is checked against the record, so a frame shows
 //! what happened in the run. Each frame shows the vehicles, their routes and sensor
 //! coverage, and the V2V messages that became readable at that tick (sender → receiver).
@@ -10,7 +10,7 @@ use std::process::ExitCode;
 use anyhow::{Context, Result, bail};
 use laco_sim::actors::Control;
 use laco_sim::geom::Vec2;
-use laco_sim::record::{self, TickRecord, V2vRecord};
+use laco_proto::record::{self, TickRecord, V2vRecord};
 use laco_lab::render::{self, View};
 use laco_proto::Session;
 

@@ -317,11 +317,11 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
     Ok(BenchReport { results, run_id: run.id().to_string(), payload_write, latency: LATENCY_DOC, throughput: THROUGHPUT_DOC })
 }
 
-/// Header of a benchmark payload.
+/// Header of a benchmark payload (a probe: not the runtime's `laco_proto::PayloadHeader`).
 #[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
 #[repr(C)]
-#[type_name("laco::bench::PayloadHeader/1")]
-pub struct PayloadHeader {
+#[type_name("laco::bench::ProbeHeader/1")]
+pub struct ProbeHeader {
     pub seq: u64,
     pub len: u64,
     pub send_ns: u64,
@@ -552,7 +552,7 @@ fn parent_iceoryx2(node: &RunNode, opts: &BenchOptions) -> Result<Vec<BenchResul
     let t = Transport::Iceoryx2;
     let max = opts.sizes.iter().copied().max().unwrap_or(1);
     let (pcfg, acfg) = iceoryx2_configs(max);
-    let payload = SliceChannel::<PayloadHeader>::create(node, PAYLOAD_CHANNEL, &pcfg)?;
+    let payload = SliceChannel::<ProbeHeader>::create(node, PAYLOAD_CHANNEL, &pcfg)?;
     let ack = SliceChannel::<AckHeader>::create(node, ACK_CHANNEL, &acfg)?;
     let publisher = payload.publisher()?;
     let acks = ack.subscriber()?;
@@ -595,7 +595,7 @@ fn parent_iceoryx2(node: &RunNode, opts: &BenchOptions) -> Result<Vec<BenchResul
         produce(payload, seq, opts.write_payload || *have < size);
         *have = (*have).max(size);
         let t0 = monotonic_ns();
-        *loan.header_mut() = PayloadHeader { seq, len: size as u64, send_ns: t0 };
+        *loan.header_mut() = ProbeHeader { seq, len: size as u64, send_ns: t0 };
         loan.send()?;
         let a = wait_ack(seq, &mut peer)?;
         let t1 = monotonic_ns();
@@ -605,7 +605,7 @@ fn parent_iceoryx2(node: &RunNode, opts: &BenchOptions) -> Result<Vec<BenchResul
         Ok((a.one_way_ns, t1.saturating_sub(t0)))
     })?;
     let mut stop = publisher.loan(0)?;
-    *stop.header_mut() = PayloadHeader { seq: SEQ_STOP, len: 0, send_ns: 0 };
+    *stop.header_mut() = ProbeHeader { seq: SEQ_STOP, len: 0, send_ns: 0 };
     stop.send()?;
     peer.finish()?;
     Ok(results)
@@ -613,7 +613,7 @@ fn parent_iceoryx2(node: &RunNode, opts: &BenchOptions) -> Result<Vec<BenchResul
 
 fn peer_iceoryx2(node: &RunNode) -> Result<(), BenchError> {
     let t = Transport::Iceoryx2;
-    let payload = SliceChannel::<PayloadHeader>::open(node, PAYLOAD_CHANNEL)?;
+    let payload = SliceChannel::<ProbeHeader>::open(node, PAYLOAD_CHANNEL)?;
     let ack = SliceChannel::<AckHeader>::open(node, ACK_CHANNEL)?;
     let samples = payload.subscriber()?;
     let acks = ack.publisher()?;
