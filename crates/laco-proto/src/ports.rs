@@ -17,7 +17,7 @@
 
 use laco_bus::{BusError, RunNode, SliceChannel, SliceChannelConfig, SlicePublisher, SliceSubscriber};
 
-use crate::wire::{ControlMsg, ObsHeader, PermitHeader, TruthHeader, VehicleEndHeader, service};
+use crate::wire::{ControlMsg, ObsHeader, PermitHeader, TruthHeader, OrchToSimHeader, service};
 use crate::{CommMode, PayloadHeader, Session};
 
 /// Largest encoded observation.
@@ -79,7 +79,7 @@ pub struct OrchestratorEnds {
     /// The simulator's ground truth.
     pub truth_sub: SliceSubscriber<TruthHeader>,
     /// Start and vehicles ended, to the simulator.
-    pub to_sim_pub: SlicePublisher<VehicleEndHeader>,
+    pub to_sim_pub: SlicePublisher<OrchToSimHeader>,
 }
 
 /// Every service of a route, held by its creator.
@@ -89,7 +89,7 @@ struct Services {
     _permits: Vec<SliceChannel<PermitHeader>>,
     _v2v: Vec<SliceChannel<PayloadHeader>>,
     _truth: SliceChannel<TruthHeader>,
-    _to_sim: SliceChannel<VehicleEndHeader>,
+    _to_sim: SliceChannel<OrchToSimHeader>,
 }
 
 impl OrchestratorEnds {
@@ -113,7 +113,7 @@ impl OrchestratorEnds {
         }
         let truth = SliceChannel::<TruthHeader>::create(node, service::TRUTH, &header_only(1))?;
         let truth_sub = truth.subscriber()?;
-        let to_sim = SliceChannel::<VehicleEndHeader>::create(node, service::ORCH_TO_SIM, &header_only(1))?;
+        let to_sim = SliceChannel::<OrchToSimHeader>::create(node, service::ORCH_TO_SIM, &header_only(1))?;
         let to_sim_pub = to_sim.publisher()?;
         let services = Services { _obs: obs, _ctrl: ctrl, _permits: permits, _v2v: v2v, _truth: truth, _to_sim: to_sim };
         Ok(OrchestratorEnds { _services: services, ctrl_subs, permit_pubs, v2v_subs, truth_sub, to_sim_pub })
@@ -130,7 +130,7 @@ pub struct SimulatorEnds {
     /// The ground truth, to the orchestrator.
     pub truth_pub: SlicePublisher<TruthHeader>,
     /// Start and vehicles ended, from the orchestrator.
-    pub end_sub: SliceSubscriber<VehicleEndHeader>,
+    pub end_sub: SliceSubscriber<OrchToSimHeader>,
 }
 
 impl SimulatorEnds {
@@ -140,7 +140,7 @@ impl SimulatorEnds {
         let ctrl: Vec<_> = (0..vehicles).map(|v| SliceChannel::<ControlMsg>::open(node, &service::ctrl(v as u32))).collect::<Result<_, _>>()?;
         let ctrl_subs: Vec<_> = ctrl.iter().map(|c| c.subscriber()).collect::<Result<_, _>>()?;
         let truth_pub = SliceChannel::<TruthHeader>::open(node, service::TRUTH)?.publisher()?;
-        let end_sub = SliceChannel::<VehicleEndHeader>::open(node, service::ORCH_TO_SIM)?.subscriber()?;
+        let end_sub = SliceChannel::<OrchToSimHeader>::open(node, service::ORCH_TO_SIM)?.subscriber()?;
         Ok(SimulatorEnds { obs_pubs, _ctrl: ctrl, ctrl_subs, truth_pub, end_sub })
     }
 }

@@ -6,11 +6,13 @@
 //! | `agent/ctrl/<v>` | agent v → sim | [`ControlMsg`] | empty |
 //! | `sim/truth` | sim → orchestrator | [`TruthHeader`] | empty |
 //! | `orch/deliver/<v>` | orchestrator → agent v | [`PermitHeader`] | empty |
-//! | `orch/sim` | orchestrator → sim | [`VehicleEndHeader`] | empty |
+//! | `orch/sim` | orchestrator → sim | [`OrchToSimHeader`] | empty |
 //! | `v2v/out/<v>` | agent v → other agents, orchestrator | [`PayloadHeader`] | the payload |
 //!
-//! Every header is `#[repr(C)]` with a fixed type name; every field that came from another
-//! process is checked by its reader before use.
+//! The headers are grouped by direction, one module each ([`sim_to_agent`], [`agent_to_sim`],
+//! [`sim_to_orch`], [`orch_to_agent`], [`orch_to_sim`]; agent to agent is
+//! [`crate::payload`]) and re-exported here. Every header is `#[repr(C)]` with a fixed type
+//! name; every field that came from another process is checked by its reader before use.
 //!
 //! ## The tick protocol
 //!
@@ -77,152 +79,223 @@ pub mod service {
     }
 }
 
-/// An observation for one vehicle and tick.
-#[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
-#[repr(C)]
-#[type_name("laco::ObsHeader/1")]
-pub struct ObsHeader {
-    pub tick: u64,
-    pub time_s: f64,
-    pub vehicle: u32,
-    /// 1 while the vehicle drives its route, 0 once its route has ended.
-    pub active: u32,
-    pub body_len: u64,
-}
+pub mod sim_to_agent {
+    //! The simulator to agent v, on `sim/obs/<v>`.
+    use super::*;
 
-/// A control decision (CARLA convention: steer in [-1, 1], positive right).
-#[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
-#[repr(C)]
-#[type_name("laco::ControlMsg/1")]
-pub struct ControlMsg {
-    pub tick: u64,
-    pub vehicle: u32,
-    /// 1 if a V2V payload was published for this tick.
-    pub sent_payload: u32,
-    pub steer: f64,
-    pub throttle: f64,
-    pub brake: f64,
-    /// Time the agent took to decide, nanoseconds.
-    pub decide_ns: u64,
-    /// Payloads addressed to this vehicle so far: accepted, rejected as corrupt, permitted but
-    /// missing (never held: its buffer overflowed).
-    pub accepted: u64,
-    pub rejected: u64,
-    pub missing: u64,
-}
-
-/// One connected vehicle in the ground truth of a tick.
-#[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
-#[repr(C)]
-pub struct TruthEntry {
-    pub x: f64,
-    pub y: f64,
-    pub yaw: f64,
-    pub speed: f64,
-    /// 1 while driving its route.
-    pub active: u32,
-    pub _pad: u32,
-}
-
-/// The ground truth the orchestrator needs: where every connected vehicle is.
-#[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[repr(C)]
-#[type_name("laco::TruthHeader/1")]
-pub struct TruthHeader {
-    pub tick: u64,
-    pub time_s: f64,
-    /// 1 once every vehicle has finished (the run is over).
-    pub done: u32,
-    pub vehicles: u32,
-    pub entries: [TruthEntry; MAX_VEHICLES],
-}
-
-impl Default for TruthHeader {
-    fn default() -> Self {
-        Self { tick: 0, time_s: 0.0, done: 0, vehicles: 0, entries: [TruthEntry::default(); MAX_VEHICLES] }
+    /// An observation for one vehicle and tick.
+    #[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+    #[repr(C)]
+    #[type_name("laco::ObsHeader/1")]
+    pub struct ObsHeader {
+        pub tick: u64,
+        pub time_s: f64,
+        pub vehicle: u32,
+        /// 1 while the vehicle drives its route, 0 once its route has ended.
+        pub active: u32,
+        pub body_len: u64,
     }
 }
+pub use sim_to_agent::*;
 
-/// What a receiver does with one message.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u32)]
-pub enum PermitKind {
-    /// Consume it this tick.
-    Deliver = 0,
-    /// It will never be delivered (lost, out of range, expired): release it.
-    Discard = 1,
-    /// Consume it with `flips` bytes flipped (corrupted in transit).
-    DeliverFlipped = 2,
-    /// Consume only its first `param` bytes (truncated in transit).
-    DeliverTruncated = 3,
+pub mod agent_to_sim {
+    //! Agent v to the simulator (and the orchestrator, for the counters), on `agent/ctrl/<v>`.
+    use super::*;
+
+    /// A control decision (CARLA convention: steer in [-1, 1], positive right).
+    #[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+    #[repr(C)]
+    #[type_name("laco::ControlMsg/2")]
+    pub struct ControlMsg {
+        pub tick: u64,
+        pub vehicle: u32,
+        /// 1 if a V2V payload was published for this tick.
+        pub sent_payload: u32,
+        pub steer: f64,
+        pub throttle: f64,
+        pub brake: f64,
+        /// Time the agent took to decide, nanoseconds.
+        pub decide_ns: u64,
+        /// The agent's receive counters, reported with every control so that the orchestrator
+        /// has them however the agent ends (the simulator ignores them).
+        pub counts: ReceiveCounts,
+    }
+
+    /// Payloads addressed to one vehicle so far.
+    #[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+    #[repr(C)]
+    #[type_name("laco::ReceiveCounts/1")]
+    pub struct ReceiveCounts {
+        /// Checked and fused.
+        pub accepted: u64,
+        /// Rejected as corrupt.
+        pub rejected: u64,
+        /// Permitted but missing (never held: its buffer overflowed).
+        pub missing: u64,
+    }
 }
+pub use agent_to_sim::*;
 
-impl PermitKind {
-    pub fn from_u32(v: u32) -> Option<PermitKind> {
-        match v {
-            0 => Some(PermitKind::Deliver),
-            1 => Some(PermitKind::Discard),
-            2 => Some(PermitKind::DeliverFlipped),
-            3 => Some(PermitKind::DeliverTruncated),
-            _ => None,
+pub mod sim_to_orch {
+    //! The simulator to the orchestrator, on `sim/truth`.
+    use super::*;
+
+    /// One connected vehicle in the ground truth of a tick.
+    #[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+    #[repr(C)]
+    pub struct TruthEntry {
+        pub x: f64,
+        pub y: f64,
+        pub yaw: f64,
+        pub speed: f64,
+        /// 1 while driving its route.
+        pub active: u32,
+        pub _pad: u32,
+    }
+
+    /// The ground truth the orchestrator needs: where every connected vehicle is.
+    #[derive(Debug, Clone, Copy, ZeroCopySend)]
+    #[repr(C)]
+    #[type_name("laco::TruthHeader/1")]
+    pub struct TruthHeader {
+        pub tick: u64,
+        pub time_s: f64,
+        /// 1 once every vehicle has finished (the run is over).
+        pub done: u32,
+        pub vehicles: u32,
+        pub entries: [TruthEntry; MAX_VEHICLES],
+    }
+
+    impl Default for TruthHeader {
+        fn default() -> Self {
+            Self { tick: 0, time_s: 0.0, done: 0, vehicles: 0, entries: [TruthEntry::default(); MAX_VEHICLES] }
         }
     }
 }
+pub use sim_to_orch::*;
 
-/// The orchestrator's decision on one message for one receiver.
-#[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
-#[repr(C)]
-pub struct PermitEntry {
-    pub sender: u32,
-    /// A [`PermitKind`].
-    pub kind: u32,
-    pub seq: u64,
-    /// Truncated length, or the number of flips used.
-    pub param: u64,
-    /// Simulated delay of the delivery, nanoseconds.
-    pub delay_ns: u64,
-    pub flips: [u64; MAX_FLIPS],
-}
+pub mod orch_to_agent {
+    //! The orchestrator to agent v, on `orch/deliver/<v>`.
+    use super::*;
 
-/// Which messages a receiver may consume at a tick.
-#[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[repr(C)]
-#[type_name("laco::PermitHeader/1")]
-pub struct PermitHeader {
-    pub tick: u64,
-    pub vehicle: u32,
-    pub count: u32,
-    pub entries: [PermitEntry; MAX_PERMITS],
-}
+    /// What a receiver does with one message.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    #[repr(u32)]
+    pub enum PermitKind {
+        /// Consume it this tick.
+        Deliver = 0,
+        /// It will never be delivered (lost, out of range, expired): release it.
+        Discard = 1,
+        /// Consume it with `flips` bytes flipped (corrupted in transit).
+        DeliverFlipped = 2,
+        /// Consume only its first `param` bytes (truncated in transit).
+        DeliverTruncated = 3,
+    }
 
-impl Default for PermitHeader {
-    fn default() -> Self {
-        Self { tick: 0, vehicle: 0, count: 0, entries: [PermitEntry::default(); MAX_PERMITS] }
+    impl PermitKind {
+        pub fn from_u32(v: u32) -> Option<PermitKind> {
+            match v {
+                0 => Some(PermitKind::Deliver),
+                1 => Some(PermitKind::Discard),
+                2 => Some(PermitKind::DeliverFlipped),
+                3 => Some(PermitKind::DeliverTruncated),
+                _ => None,
+            }
+        }
+    }
+
+    /// The orchestrator's decision on one message for one receiver.
+    #[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+    #[repr(C)]
+    pub struct PermitEntry {
+        pub sender: u32,
+        /// A [`PermitKind`].
+        pub kind: u32,
+        pub seq: u64,
+        /// Truncated length, or the number of flips used.
+        pub param: u64,
+        /// Simulated delay of the delivery, nanoseconds.
+        pub delay_ns: u64,
+        pub flips: [u64; MAX_FLIPS],
+    }
+
+    /// Which messages a receiver may consume at a tick.
+    #[derive(Debug, Clone, Copy, ZeroCopySend)]
+    #[repr(C)]
+    #[type_name("laco::PermitHeader/1")]
+    pub struct PermitHeader {
+        pub tick: u64,
+        pub vehicle: u32,
+        pub count: u32,
+        pub entries: [PermitEntry; MAX_PERMITS],
+    }
+
+    impl Default for PermitHeader {
+        fn default() -> Self {
+            Self { tick: 0, vehicle: 0, count: 0, entries: [PermitEntry::default(); MAX_PERMITS] }
+        }
     }
 }
+pub use orch_to_agent::*;
 
-/// Why the orchestrator ended a vehicle's route.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u32)]
-pub enum VehicleEnd {
-    AgentCrashed = 1,
-    CommTimeout = 2,
-}
+pub mod orch_to_sim {
+    //! The orchestrator to the simulator, on `orch/sim`.
+    use super::*;
 
-/// Orchestrator → sim: start (once everyone is ready), and vehicles whose agents are gone.
-#[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[repr(C)]
-#[type_name("laco::VehicleEndHeader/2")]
-pub struct VehicleEndHeader {
-    /// 1: every process is ready, start ticking.
-    pub start: u32,
-    pub count: u32,
-    /// (vehicle, reason as [`VehicleEnd`]) pairs.
-    pub ended: [[u32; 2]; MAX_VEHICLES],
-}
+    /// Why the orchestrator ended a vehicle's route.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    #[repr(u32)]
+    pub enum VehicleEnd {
+        AgentCrashed = 1,
+        CommTimeout = 2,
+    }
 
-impl Default for VehicleEndHeader {
-    fn default() -> Self {
-        Self { start: 0, count: 0, ended: [[0; 2]; MAX_VEHICLES] }
+    /// Orchestrator → sim, one of two messages ([`OrchToSimHeader::kind`]): **start** (once every
+    /// process is ready), or **vehicles ended** (the vehicles whose agents are gone, with why).
+    #[derive(Debug, Clone, Copy, ZeroCopySend)]
+    #[repr(C)]
+    #[type_name("laco::OrchToSimHeader/1")]
+    pub struct OrchToSimHeader {
+        /// [`OrchToSimHeader::START`] or [`OrchToSimHeader::VEHICLES_ENDED`].
+        pub kind: u32,
+        /// Entries of `ended` in use (vehicles ended).
+        pub count: u32,
+        /// (vehicle, reason as [`VehicleEnd`]) pairs (vehicles ended).
+        pub ended: [[u32; 2]; MAX_VEHICLES],
+    }
+
+    impl OrchToSimHeader {
+        pub const START: u32 = 1;
+        pub const VEHICLES_ENDED: u32 = 2;
+
+        /// Every process is ready: start ticking.
+        pub fn start() -> Self {
+            Self { kind: Self::START, ..Self::default() }
+        }
+
+        /// No vehicle yet; [`OrchToSimHeader::push`] adds them.
+        pub fn vehicles_ended() -> Self {
+            Self { kind: Self::VEHICLES_ENDED, ..Self::default() }
+        }
+
+        /// Adds vehicle `v`, ended for `reason` (at most [`MAX_VEHICLES`]; more are dropped).
+        pub fn push(&mut self, v: u32, reason: VehicleEnd) {
+            if (self.count as usize) < MAX_VEHICLES {
+                self.ended[self.count as usize] = [v, reason as u32];
+                self.count += 1;
+            }
+        }
+
+        /// The ended vehicles this message carries (none for a start).
+        pub fn ended(&self) -> &[[u32; 2]] {
+            if self.kind == Self::VEHICLES_ENDED { &self.ended[..(self.count as usize).min(MAX_VEHICLES)] } else { &[] }
+        }
+    }
+
+    impl Default for OrchToSimHeader {
+        fn default() -> Self {
+            Self { kind: 0, count: 0, ended: [[0; 2]; MAX_VEHICLES] }
+        }
     }
 }
+pub use orch_to_sim::*;

@@ -35,14 +35,8 @@ enum Fused {
     Model(u32, Received),
 }
 
-/// What the agent counted about the payloads addressed to it.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct ReceiveCounts {
-    pub accepted: u64,
-    pub rejected_corrupt: u64,
-    /// Permitted but not held (its buffer overflowed, or it never arrived): counted as lost.
-    pub missing: u64,
-}
+/// What the agent counted about the payloads addressed to it (reported with every control).
+pub use laco_proto::wire::ReceiveCounts;
 
 /// How long an agent waits for its simulator before giving up.
 const SIM_SILENCE: Duration = Duration::from_secs(120);
@@ -217,7 +211,7 @@ fn fuse_permitted(permit: &PermitHeader, inbox: &mut Inbox, brain: &dyn Brain, m
                 out.received.push((s, r));
             }
             Err(why) => {
-                counts.rejected_corrupt += 1;
+                counts.rejected += 1;
                 tracing::debug!(vehicle, sender = e.sender, seq = e.seq, "payload rejected: {why}");
             }
         }
@@ -375,9 +369,7 @@ pub fn run_agent(session_path: &Path, run_id: &str, vehicle: u32) -> Result<Rece
             throttle: control.throttle,
             brake: control.brake,
             decide_ns,
-            accepted: counts.accepted,
-            rejected: counts.rejected_corrupt,
-            missing: counts.missing,
+            counts,
         };
         ports.ctrl_pub.publish(msg, &[])?;
     }

@@ -11,7 +11,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use laco_proto::ports::SimulatorEnds;
-use laco_proto::wire::{MAX_VEHICLES, ObsHeader, READY_TICK, TruthEntry, TruthHeader, VehicleEnd};
+use laco_proto::wire::{MAX_VEHICLES, ObsHeader, OrchToSimHeader, READY_TICK, TruthEntry, TruthHeader, VehicleEnd};
 use laco_bus::{Run, RunId, Waiter, WaitOutcome};
 use laco_sim::actors::{Control, ObjectState};
 use laco_sim::episode::{build_world, result_of};
@@ -28,7 +28,7 @@ fn handshake(ports: &SimulatorEnds, waiter: &Waiter) -> Result<(), RunError> {
     let start = Instant::now();
     loop {
         let mut go = false;
-        ports.end_sub.drain(|s| go |= s.header().start == 1)?;
+        ports.end_sub.drain(|s| go |= s.header().kind == OrchToSimHeader::START)?;
         if go {
             return Ok(());
         }
@@ -88,8 +88,7 @@ fn collect_controls(world: &mut World, ports: &SimulatorEnds, waiter: &Waiter, t
         }
         let mut ended = Vec::new();
         ports.end_sub.drain(|s| {
-            let h = s.header();
-            for [v, reason] in h.ended.iter().take((h.count as usize).min(MAX_VEHICLES)) {
+            for [v, reason] in s.header().ended() {
                 ended.push((*v as usize, *reason));
             }
         })?;

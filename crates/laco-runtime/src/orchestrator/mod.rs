@@ -18,7 +18,7 @@ use serde::Serialize;
 
 use laco_proto::CommMode;
 use laco_proto::ports::{OrchestratorEnds, Sizing};
-use laco_proto::wire::{MAX_FLIPS, MAX_PERMITS, MAX_VEHICLES, PermitEntry, PermitHeader, PermitKind, READY_TICK, TruthEntry, TruthHeader, VehicleEnd, VehicleEndHeader};
+use laco_proto::wire::{MAX_FLIPS, MAX_PERMITS, MAX_VEHICLES, PermitEntry, PermitHeader, PermitKind, READY_TICK, TruthEntry, TruthHeader, VehicleEnd, OrchToSimHeader};
 use laco_bus::{Run, RunGuard, RunNode, WaitOutcome, Waiter};
 use laco_sim::episode::{EpisodeConfig, RouteResult, VehicleMean};
 use laco_sim::scoring::{MeanScore, RouteScore, Termination, mean_scores};
@@ -254,7 +254,7 @@ fn read_counts(ports: &OrchestratorEnds, counts: &mut [(u64, u64, u64)]) -> Resu
     for (v, sub) in ports.ctrl_subs.iter().enumerate() {
         sub.drain(|s| {
             let c = s.header();
-            counts[v] = (c.accepted, c.rejected, c.missing);
+            counts[v] = (c.counts.accepted, c.counts.rejected, c.counts.missing);
         })?;
     }
     Ok(())
@@ -326,7 +326,7 @@ fn handshake(ports: &OrchestratorEnds, waiter: &Waiter, children: &mut Children,
             return Err(RunError::Interrupted);
         }
     }
-    ports.to_sim_pub.publish(VehicleEndHeader { start: 1, ..VehicleEndHeader::default() }, &[])?;
+    ports.to_sim_pub.publish(OrchToSimHeader::start(), &[])?;
     Ok(())
 }
 
@@ -424,7 +424,7 @@ impl<'o> Enforcer<'o> {
     /// simulator is told). One that exits successfully has read its vehicle's end from the
     /// simulator, whose truth saying so may simply not have been read here yet: not a crash.
     fn reap_agents(&mut self, ports: &OrchestratorEnds, children: &mut Children) -> Result<(), RunError> {
-        let mut ended = VehicleEndHeader::default();
+        let mut ended = OrchToSimHeader::vehicles_ended();
         for (v, slot) in children.agents.iter_mut().enumerate() {
             let Some(c) = slot else { continue };
             if let Ok(Some(status)) = c.try_wait() {
@@ -435,8 +435,7 @@ impl<'o> Enforcer<'o> {
                     tracing::warn!(vehicle = v, "agent exited while driving ({status})");
                     self.dead[v] = true;
                     self.crashed[v] = true;
-                    ended.ended[ended.count as usize] = [v as u32, VehicleEnd::AgentCrashed as u32];
-                    ended.count += 1;
+                    ended.push(v as u32, VehicleEnd::AgentCrashed);
                 }
             }
         }
