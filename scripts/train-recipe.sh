@@ -42,4 +42,4 @@ stage 3 "${data[@]}" --init "$out/2/model" --mix 0.3,0.6,0.1 --collab-mix 0.15,0
 stage 4 --seed 4 --routes 100 --overtake-routes 30 --shift-repeat 3 --init "$out/3/model" \
   --mix 0,1,0 --collab-mix 0,0 --steps 600 --lr 0.001 --no-dagger --checkpoint-every 200 \
   --train-only describe
-echo "recipe done: $(awk '{s += $3} END {print s}' "$out/recipe.log") s; model in $out/4/model" | tee -a "$out/recipe.log"
+echo "recipe done: $(awk '/^stage/ {s += $3} END {print s}' "$out/recipe.log") s; model in $out/4/model" | tee -a "$out/recipe.log"
