@@ -5,6 +5,8 @@
 //!   [`analysis`]: the paper's attention study;
 //! - [`bench`]: the benchmarks (`laco bench`): the agent's model and payload costs, the
 //!   open-loop collaboration check, payload transport between processes, the world's speed;
+//! - [`suite`]: the paper's experiments as sweeps of `laco run` over seeds (`laco bench
+//!   suite`), with their tables and figures;
 //! - [`render`]: top-down pictures of a world; [`plot`]: curves as PNG.
 
 pub mod analysis;
@@ -13,3 +15,4 @@ pub mod dataset;
 pub mod eval;
 pub mod plot;
 pub mod render;
+pub mod suite;

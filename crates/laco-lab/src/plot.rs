@@ -25,7 +25,6 @@ enum YAxis {
     Linear,
 }
 
-/// A round step (1, 2 or 5 × 10^k) that cuts `range` into about `n` parts.
 /// Why a plot was not drawn.
 #[derive(Debug, thiserror::Error)]
 pub enum PlotError {
@@ -37,6 +36,7 @@ pub enum PlotError {
     Write { path: std::path::PathBuf, message: String },
 }
 
+/// A round step (1, 2 or 5 × 10^k) that cuts `range` into about `n` parts.
 fn nice_step(range: f64, n: f64) -> f64 {
     let raw = (range / n).max(1e-12);
     let mag = 10f64.powf(raw.log10().floor());
