@@ -4,20 +4,17 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use laco_sim::map::Map;
 use laco_sim::suite::Suite;
 
 /// The driving model in `dir`, checked against this build's features.
 pub fn load_vla(dir: Option<&std::path::Path>) -> Result<laco_model::vla::Vla> {
-    let Some(dir) = dir else {
-        let vla = laco_model::vla::builtin()?;
-        laco_agent::drive::check_model(&vla).map_err(|e| anyhow::anyhow!("built-in model: {e}"))?;
-        return Ok(vla);
-    };
-    let vla = laco_model::vla::Vla::load(dir).with_context(|| format!("--model {}", dir.display()))?;
-    laco_agent::drive::check_model(&vla).map_err(|e| anyhow::anyhow!("--model {}: {e}", dir.display()))?;
-    Ok(vla)
+    // Named as the user gave it: `--model DIR`.
+    laco_agent::drive::load_model(dir).map_err(|e| match dir {
+        Some(d) => anyhow::anyhow!("--model {}: {}", d.display(), e.source),
+        None => e.into(),
+    })
 }
 
 /// A route suite by name (`full`, `quick`, `smoke`), file, or `generated:N:SEED`: `N`

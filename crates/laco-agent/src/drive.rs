@@ -20,6 +20,29 @@ use laco_sim::sensors::RigSpec;
 use crate::comm::CommAgent;
 use crate::features;
 
+/// Why a driving model could not be loaded: which model, and what is wrong with it.
+#[derive(Debug, thiserror::Error)]
+#[error("{}: {source}", origin(.dir.as_deref()))]
+pub struct LoadModelError {
+    /// The model's folder (`None`: the built-in model).
+    pub dir: Option<std::path::PathBuf>,
+    pub source: Box<laco_model::ModelError>,
+}
+
+fn origin(dir: Option<&std::path::Path>) -> String {
+    dir.map_or_else(|| "built-in model".to_string(), |d| format!("model {}", d.display()))
+}
+
+/// The driving model in `dir` (`None`: the one built into the binary), checked to fit this
+/// build's feature layouts ([`check_model`]): what every process and tool that drives loads.
+pub fn load_model(dir: Option<&std::path::Path>) -> Result<Vla, LoadModelError> {
+    let vla = match dir {
+        Some(d) => Vla::load(d),
+        None => laco_model::vla::builtin(),
+    };
+    vla.and_then(|v| check_model(&v).map(|()| v)).map_err(|e| LoadModelError { dir: dir.map(std::path::Path::to_path_buf), source: Box::new(e) })
+}
+
 /// Checks that `vla` was trained on one of this crate's feature layouts, with its widths.
 pub fn check_model(vla: &Vla) -> Result<(), laco_model::ModelError> {
     layout_fits(vla).map_err(laco_model::ModelError::Input)

@@ -245,12 +245,7 @@ fn run(a: Args) -> Result<(), String> {
     } else {
         a.route.split(',').map(|name| routes.iter().find(|r| r.name == name).ok_or_else(|| format!("suite {} has no route {name}", a.suite))).collect::<Result<_, _>>()?
     };
-    let vla = match &a.model {
-        Some(dir) => laco_model::vla::Vla::load(dir).map_err(|e| format!("model {dir}: {e}"))?,
-        None => laco_model::vla::builtin().map_err(|e| format!("built-in model: {e}"))?,
-    };
-    laco_agent::drive::check_model(&vla).map_err(|e| e.to_string())?;
-    let vla = Arc::new(vla);
+    let vla = Arc::new(laco_agent::drive::load_model(a.model.as_deref().map(std::path::Path::new)).map_err(|e| e.to_string())?);
     let mut tally: BTreeMap<String, Tally> = BTreeMap::new();
     let mut infractions: BTreeMap<String, usize> = BTreeMap::new();
     let mut standing = Standing::default();

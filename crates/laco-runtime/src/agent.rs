@@ -69,11 +69,7 @@ struct Modelled {
 }
 
 fn load_vla(session: &Session) -> Result<std::sync::Arc<laco_model::vla::Vla>, RunError> {
-    let vla = match &session.model {
-        Some(dir) => laco_model::vla::Vla::load(dir).map_err(|e| RunError::Setup(format!("model {}: {e}", dir.display())))?,
-        None => laco_model::vla::builtin().map_err(|e| RunError::Setup(e.to_string()))?,
-    };
-    laco_agent::drive::check_model(&vla).map_err(|e| RunError::Setup(e.to_string()))?;
+    let vla = laco_agent::drive::load_model(session.model.as_deref()).map_err(|e| RunError::Setup(e.to_string()))?;
     Ok(std::sync::Arc::new(vla))
 }
 
