@@ -1,5 +1,6 @@
 //! `laco run --record` and `laco render`: a recorded route replays exactly into frames and a
-//! GIF showing the V2V deliveries; a damaged recording is named, not drawn.
+//! GIF showing the V2V deliveries; a damaged recording is named, not drawn; every route is
+//! also one MCAP file with Foxglove's schemas.
 
 mod common;
 use common::laco;
@@ -52,4 +53,70 @@ fn a_recorded_route_renders_to_frames_and_a_gif() {
     std::fs::write(route.join("ticks.jsonl"), "{not json\n").unwrap();
     let out = laco().arg("render").arg(&route).arg("--frames").arg(&frames).output().unwrap();
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("line 1"));
+}
+
+#[test]
+fn a_recorded_route_is_one_mcap_file_with_foxglove_schemas() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("rec");
+    let out = laco().args(["run", "--scenario", "r09", "--comm", "perception", "--json", "--deterministic", "--record"]).arg(&rec).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let ticks: Vec<serde_json::Value> = std::fs::read_to_string(rec.join("r09/ticks.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let v2v_lines = std::fs::read_to_string(rec.join("r09/v2v.jsonl")).unwrap().lines().count();
+    let bytes = std::fs::read(rec.join("r09.mcap")).unwrap();
+
+    let mut counts = std::collections::BTreeMap::<String, usize>::new();
+    let mut schemas = std::collections::BTreeMap::<String, (String, String, String)>::new();
+    let mut poses: std::collections::BTreeMap<String, Vec<serde_json::Value>> = Default::default();
+    let mut score = None;
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        let schema = m.channel.schema.as_ref().expect("every channel has a schema");
+        schemas.insert(m.channel.topic.clone(), (schema.name.clone(), schema.encoding.clone(), m.channel.message_encoding.clone()));
+        *counts.entry(m.channel.topic.clone()).or_default() += 1;
+        let body: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+        if m.channel.topic.ends_with("/pose") {
+            poses.entry(m.channel.topic.clone()).or_default().push(body);
+        } else if m.channel.topic == "/score" {
+            score = Some(body);
+        }
+    }
+    let expect = [
+        ("/tf", "foxglove.FrameTransforms", ticks.len()),
+        ("/cav0/pose", "foxglove.PoseInFrame", ticks.len()),
+        ("/cav1/pose", "foxglove.PoseInFrame", ticks.len()),
+        ("/cav0/state", "laco.CavState", ticks.len()),
+        ("/cav1/state", "laco.CavState", ticks.len()),
+        ("/v2v", "laco.V2vEvent", v2v_lines),
+        ("/score", "laco.RouteScore", 1),
+    ];
+    assert_eq!(schemas.len(), expect.len(), "{schemas:?}");
+    for (topic, schema, n) in expect {
+        assert_eq!(schemas[topic], (schema.to_string(), "jsonschema".to_string(), "json".to_string()), "{topic}");
+        assert_eq!(counts[topic], n, "{topic}: messages");
+    }
+    assert!(v2v_lines > 0);
+    // The first and the last pose of each vehicle are the run's.
+    for v in 0..2 {
+        let recorded = &poses[&format!("/cav{v}/pose")];
+        for (pose, tick) in [(&recorded[0], &ticks[0]), (recorded.last().unwrap(), ticks.last().unwrap())] {
+            let p = &tick["cavs"][v]["pose"];
+            assert_eq!(pose["frame_id"], "map");
+            assert_eq!(pose["pose"]["position"]["x"].as_f64(), p[0].as_f64());
+            assert_eq!(pose["pose"]["position"]["y"].as_f64(), p[1].as_f64());
+            let yaw = 2.0 * pose["pose"]["orientation"]["z"].as_f64().unwrap().atan2(pose["pose"]["orientation"]["w"].as_f64().unwrap());
+            let d = (yaw - p[2].as_f64().unwrap()).rem_euclid(std::f64::consts::TAU);
+            assert!(d.min(std::f64::consts::TAU - d) < 1e-9, "vehicle {v}: yaw {yaw} against {p}");
+        }
+    }
+    // The score is the route's, as the run reported it.
+    let score = score.unwrap();
+    for v in 0..2 {
+        assert_eq!(score["vehicles"][v]["ds"], report["routes"][0]["vehicles"][v]["ds"], "vehicle {v}");
+    }
+    // The session rides along, and the route is named in the file's metadata.
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    assert_eq!(summary.attachment_indexes.iter().map(|a| a.name.as_str()).collect::<Vec<_>>(), ["session.json"]);
+    assert_eq!(summary.metadata_indexes.iter().map(|m| m.name.as_str()).collect::<Vec<_>>(), ["laco"]);
 }

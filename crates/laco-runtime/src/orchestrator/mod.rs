@@ -671,7 +671,7 @@ fn drive_route(opts: &RunOptions, entry: &RouteEntry, started: Instant, guard: R
             tracing::warn!(dir = %dir.display(), "could not remove the route's process folder: {e}");
         }
     }
-    Ok(RouteRun {
+    let run = RouteRun {
         route: result.route,
         hidden_hazard: result.hidden_hazard,
         vehicles,
@@ -679,5 +679,19 @@ fn drive_route(opts: &RunOptions, entry: &RouteEntry, started: Instant, guard: R
         run_id,
         wall_s: started.elapsed().as_secs_f64(),
         ticks: last_tick,
-    })
+    };
+    if let Some(rd) = &session.record {
+        write_mcap(rd, &run)?;
+    }
+    Ok(run)
+}
+
+/// The route's recording folder `rd` and its score as one MCAP file beside the folder,
+/// `<route>.mcap` (`laco_proto::record::mcap`). The score leaves out what differs between
+/// runs of the same seed (the run's id, its wall time).
+fn write_mcap(rd: &Path, run: &RouteRun) -> Result<(), RunError> {
+    let score = serde_json::json!({"route": run.route, "hidden_hazard": run.hidden_hazard, "ticks": run.ticks, "vehicles": run.vehicles, "scenarios": run.scenarios});
+    let out = rd.parent().unwrap_or(rd).join(format!("{}.mcap", run.route));
+    laco_proto::record::mcap::write_route(rd, &score, &out)?;
+    Ok(())
 }

@@ -11,6 +11,11 @@
 //!
 //! `laco render DIR` replays `session.json` with the recorded controls (checking every pose
 //! against the record) and draws frames with the V2V deliveries of each tick.
+//!
+//! When the route is scored, the orchestrator also writes the three into one MCAP file
+//! beside the folder, `DIR/<route>.mcap`, for Foxglove ([`mcap`]).
+
+pub mod mcap;
 
 use std::io::{BufRead, Write};
 use std::path::Path;

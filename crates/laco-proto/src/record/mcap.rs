@@ -1,0 +1,194 @@
+//! A route's recording as one MCAP file (`DIR/<route>.mcap`), which Foxglove opens without
+//! plugins: every channel is JSON with a JSON Schema, and the poses use Foxglove's own
+//! schema names, so its 3D, plot and raw-message panels read them.
+//!
+//! | topic | schema | one message per |
+//! |---|---|---|
+//! | `/tf` | `foxglove.FrameTransforms` | tick: every vehicle's frame `cav<id>` in `map` |
+//! | `/cav<id>/pose` | `foxglove.PoseInFrame` | tick: the vehicle's pose in `map` |
+//! | `/cav<id>/state` | `laco.CavState` | tick: speed, driving, detections, applied control |
+//! | `/v2v` | `laco.V2vEvent` | message and receiver, at its send tick: size, fate, readable tick, latency |
+//! | `/score` | `laco.RouteScore` | once, at the last tick: the route's result |
+//!
+//! The session every process ran is attached as `session.json` (and the route's name and
+//! mode are the file's `laco` metadata). Log times are simulation time (tick × tick
+//! length) in nanoseconds, so a replay in Foxglove runs at the simulation's pace.
+
+use std::collections::BTreeMap;
+use std::io::{BufWriter, Seek, Write};
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+use serde_json::{Value, json};
+
+use laco_sim::error::FileError;
+
+use super::{CavRecord, SESSION, TICKS, TickRecord, V2V, V2vRecord, read_lines};
+use crate::session::Session;
+
+/// The topics of a route's MCAP file for `vehicles` connected vehicles, in file order.
+pub fn topics(vehicles: usize) -> Vec<String> {
+    let mut t = vec!["/tf".to_string()];
+    for v in 0..vehicles {
+        t.push(format!("/cav{v}/pose"));
+        t.push(format!("/cav{v}/state"));
+    }
+    t.extend(["/v2v".to_string(), "/score".to_string()]);
+    t
+}
+
+/// What was written.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Written {
+    pub path: PathBuf,
+    /// Messages per topic.
+    pub messages: BTreeMap<String, u64>,
+}
+
+/// Writes the recording in `dir` (`session.json`, `ticks.jsonl`, `v2v.jsonl`) and the
+/// route's `score` to `out`. A recording that cannot be read is named by file and line.
+pub fn write_route(dir: &Path, score: &impl Serialize, out: &Path) -> Result<Written, FileError> {
+    let session_path = dir.join(SESSION);
+    let session = Session::load(&session_path).map_err(|e| FileError::new(&session_path, e.to_string()))?;
+    let session_text = std::fs::read(&session_path).map_err(|e| FileError::new(&session_path, e.to_string()))?;
+    let ticks: Vec<TickRecord> = read_lines(&dir.join(TICKS))?;
+    let v2v: Vec<V2vRecord> = read_lines(&dir.join(V2V))?;
+    let score = serde_json::to_value(score).map_err(|e| FileError::new(out, format!("the route's score: {e}")))?;
+    let file = std::fs::File::create(out).map_err(|e| FileError::new(out, format!("cannot create: {e}")))?;
+    let fail = |e: ::mcap::McapError| FileError::new(out, e.to_string());
+    let mut w = RouteWriter::new(BufWriter::new(file), session.episode.vehicles).map_err(fail)?;
+    let tick_s = session.episode.timing.tick_s();
+    let ns = |tick: u64| (tick as f64 * tick_s * 1e9).round() as u64;
+    for t in &ticks {
+        w.tick(t, ns(t.tick)).map_err(fail)?;
+    }
+    for m in &v2v {
+        w.v2v(m, ns(m.tick)).map_err(fail)?;
+    }
+    w.score(&score, ns(ticks.last().map_or(0, |t| t.tick))).map_err(fail)?;
+    let meta = BTreeMap::from([
+        ("route".to_string(), session.route.name.clone()),
+        ("comm".to_string(), session.comm.name().to_string()),
+        ("seed".to_string(), session.episode.seed.to_string()),
+        ("run_id".to_string(), session.run_id.clone()),
+    ]);
+    w.out.write_metadata(&::mcap::records::Metadata { name: "laco".into(), metadata: meta }).map_err(fail)?;
+    w.out
+        .attach(&::mcap::Attachment { log_time: 0, create_time: 0, name: SESSION.into(), media_type: "application/json".into(), data: session_text.into() })
+        .map_err(fail)?;
+    w.out.finish().map_err(fail)?;
+    Ok(Written { path: out.to_path_buf(), messages: w.counts })
+}
+
+/// The channels of one file and a sequence number per channel.
+struct RouteWriter<W: Write + Seek> {
+    out: ::mcap::Writer<W>,
+    channels: BTreeMap<String, u16>,
+    counts: BTreeMap<String, u64>,
+}
+
+impl<W: Write + Seek> RouteWriter<W> {
+    fn new(out: W, vehicles: usize) -> ::mcap::McapResult<Self> {
+        let mut out = ::mcap::Writer::new(out)?;
+        let mut schemas = BTreeMap::new();
+        for (name, schema) in schemas_json() {
+            let text = serde_json::to_vec(&schema).unwrap_or_default();
+            schemas.insert(name, out.add_schema(name, "jsonschema", &text)?);
+        }
+        let mut channels = BTreeMap::new();
+        for topic in topics(vehicles) {
+            let schema = match topic.as_str() {
+                "/tf" => "foxglove.FrameTransforms",
+                "/v2v" => "laco.V2vEvent",
+                "/score" => "laco.RouteScore",
+                t if t.ends_with("/pose") => "foxglove.PoseInFrame",
+                _ => "laco.CavState",
+            };
+            channels.insert(topic.clone(), out.add_channel(schemas[schema], &topic, "json", &BTreeMap::new())?);
+        }
+        Ok(RouteWriter { out, channels, counts: BTreeMap::new() })
+    }
+
+    fn put(&mut self, topic: &str, log_time: u64, msg: &Value) -> ::mcap::McapResult<()> {
+        let Some(&channel_id) = self.channels.get(topic) else { return Ok(()) };
+        let n = self.counts.entry(topic.to_string()).or_insert(0);
+        let header = ::mcap::records::MessageHeader { channel_id, sequence: *n as u32, log_time, publish_time: log_time };
+        *n += 1;
+        self.out.write_to_known_channel(&header, msg.to_string().as_bytes())
+    }
+
+    fn tick(&mut self, t: &TickRecord, ns: u64) -> ::mcap::McapResult<()> {
+        let stamp = timestamp(ns);
+        let transforms: Vec<Value> = t
+            .cavs
+            .iter()
+            .map(|c| json!({"timestamp": stamp, "parent_frame_id": "map", "child_frame_id": format!("cav{}", c.id), "translation": position(c), "rotation": orientation(c)}))
+            .collect();
+        self.put("/tf", ns, &json!({ "transforms": transforms }))?;
+        for c in &t.cavs {
+            self.put(&format!("/cav{}/pose", c.id), ns, &json!({"timestamp": stamp, "frame_id": "map", "pose": {"position": position(c), "orientation": orientation(c)}}))?;
+            let state = json!({
+                "tick": t.tick, "time_s": t.time_s, "speed": c.speed, "active": c.active,
+                "detected": {"vehicles": c.detected[0], "pedestrians": c.detected[1], "cyclists": c.detected[2]},
+                "nearest_m": c.nearest_m, "hazards": c.hazards,
+                "control": c.control.map(|[steer, throttle, brake]| json!({"steer": steer, "throttle": throttle, "brake": brake})),
+            });
+            self.put(&format!("/cav{}/state", c.id), ns, &state)?;
+        }
+        Ok(())
+    }
+
+    fn v2v(&mut self, m: &V2vRecord, ns: u64) -> ::mcap::McapResult<()> {
+        let v = serde_json::to_value(m).unwrap_or(Value::Null);
+        self.put("/v2v", ns, &v)
+    }
+
+    fn score(&mut self, score: &Value, ns: u64) -> ::mcap::McapResult<()> {
+        self.put("/score", ns, score)
+    }
+}
+
+fn timestamp(ns: u64) -> Value {
+    json!({"sec": ns / 1_000_000_000, "nsec": ns % 1_000_000_000})
+}
+
+fn position(c: &CavRecord) -> Value {
+    json!({"x": c.pose[0], "y": c.pose[1], "z": 0.0})
+}
+
+/// The yaw as a quaternion about the z axis.
+fn orientation(c: &CavRecord) -> Value {
+    let h = c.pose[2] / 2.0;
+    json!({"x": 0.0, "y": 0.0, "z": h.sin(), "w": h.cos()})
+}
+
+/// Each schema's name and its JSON Schema.
+fn schemas_json() -> Vec<(&'static str, Value)> {
+    let num = json!({"type": "number"});
+    let time = json!({"type": "object", "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0}}});
+    let vec3 = json!({"type": "object", "properties": {"x": num, "y": num, "z": num}});
+    let quat = json!({"type": "object", "properties": {"x": num, "y": num, "z": num, "w": num}});
+    let transform = json!({"type": "object", "properties": {
+        "timestamp": time, "parent_frame_id": {"type": "string"}, "child_frame_id": {"type": "string"},
+        "translation": vec3, "rotation": quat}});
+    vec![
+        ("foxglove.FrameTransforms", json!({"title": "foxglove.FrameTransforms", "type": "object", "properties": {"transforms": {"type": "array", "items": transform}}})),
+        ("foxglove.PoseInFrame", json!({"title": "foxglove.PoseInFrame", "type": "object", "properties": {
+            "timestamp": time, "frame_id": {"type": "string"},
+            "pose": {"type": "object", "properties": {"position": vec3, "orientation": quat}}}})),
+        ("laco.CavState", json!({"title": "laco.CavState", "description": "A connected vehicle at one tick", "type": "object", "properties": {
+            "tick": {"type": "integer"}, "time_s": num, "speed": {"type": "number", "description": "m/s"},
+            "active": {"type": "boolean", "description": "still driving"},
+            "detected": {"type": "object", "properties": {"vehicles": {"type": "integer"}, "pedestrians": {"type": "integer"}, "cyclists": {"type": "integer"}}},
+            "nearest_m": {"type": ["number", "null"], "description": "distance to the nearest detected road user, m"},
+            "hazards": {"type": "integer", "description": "detected actors of a scenario's hazard"},
+            "control": {"type": ["object", "null"], "properties": {"steer": num, "throttle": num, "brake": num}}}})),
+        ("laco.V2vEvent", json!({"title": "laco.V2vEvent", "description": "One V2V message at one receiver", "type": "object", "properties": {
+            "tick": {"type": "integer", "description": "tick it was sent in"}, "sender": {"type": "integer"}, "receiver": {"type": "integer"},
+            "seq": {"type": "integer"}, "bytes": {"type": "integer"},
+            "fate": {"type": "string", "enum": ["deliver", "out_of_range", "lost", "expired"]},
+            "at_tick": {"type": ["integer", "null"], "description": "first tick the receiver may read it"},
+            "latency_ms": num}})),
+        ("laco.RouteScore", json!({"title": "laco.RouteScore", "description": "The route's result: every vehicle's score", "type": "object"})),
+    ]
+}
