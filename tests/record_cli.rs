@@ -70,6 +70,7 @@ fn a_recorded_route_is_one_mcap_file_with_foxglove_schemas() {
     let mut schemas = std::collections::BTreeMap::<String, (String, String, String)>::new();
     let mut poses: std::collections::BTreeMap<String, Vec<serde_json::Value>> = Default::default();
     let mut score = None;
+    let mut scene = Vec::new();
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
         let schema = m.channel.schema.as_ref().expect("every channel has a schema");
@@ -80,9 +81,12 @@ fn a_recorded_route_is_one_mcap_file_with_foxglove_schemas() {
             poses.entry(m.channel.topic.clone()).or_default().push(body);
         } else if m.channel.topic == "/score" {
             score = Some(body);
+        } else if m.channel.topic == "/scene" {
+            scene.push(body);
         }
     }
     let expect = [
+        ("/scene", "foxglove.SceneUpdate", ticks.len() + 1),
         ("/tf", "foxglove.FrameTransforms", ticks.len()),
         ("/cav0/pose", "foxglove.PoseInFrame", ticks.len()),
         ("/cav1/pose", "foxglove.PoseInFrame", ticks.len()),
@@ -110,6 +114,18 @@ fn a_recorded_route_is_one_mcap_file_with_foxglove_schemas() {
             assert!(d.min(std::f64::consts::TAU - d) < 1e-9, "vehicle {v}: yaw {yaw} against {p}");
         }
     }
+    // The scene: the map first and kept, then per tick every road user near the vehicles as a
+    // box, the scenario's hazard (r09's red-light runner) in red, and V2V deliveries as lines.
+    let entity = |k: usize| &scene[k]["entities"][0];
+    assert_eq!(entity(0)["id"], "map");
+    assert!(entity(0)["lines"].as_array().unwrap().len() > 50 && !entity(0)["cubes"].as_array().unwrap().is_empty(), "lanes, crosswalks, buildings");
+    let boxes = |k: usize| entity(k)["cubes"].as_array().unwrap().len();
+    assert!((1..scene.len()).all(|k| entity(k)["id"] == "road users" && boxes(k) >= 2), "both vehicles at every tick");
+    let objects_at = |k: usize| ticks[k - 1]["objects"].as_array().unwrap().len();
+    assert!((1..scene.len()).all(|k| boxes(k) == objects_at(k) + 2), "a box per recorded road user and vehicle");
+    let red = |c: &serde_json::Value| c["color"]["r"].as_f64() == Some(0.9) && c["color"]["g"].as_f64() == Some(0.1);
+    assert!((1..scene.len()).any(|k| entity(k)["cubes"].as_array().unwrap().iter().any(red)), "the hazard in red");
+    assert!((1..scene.len()).any(|k| !entity(k)["lines"].as_array().unwrap().is_empty()), "V2V messages as lines");
     // The score is the route's, as the run reported it.
     let score = score.unwrap();
     for v in 0..2 {

@@ -49,11 +49,7 @@ fn paint(r: u8, g: u8, b: u8, a: u8) -> Paint<'static> {
     p
 }
 
-/// Colour of connected vehicle `i`.
-pub fn cav_color(i: usize) -> (u8, u8, u8) {
-    const C: [(u8, u8, u8); 6] = [(255, 140, 0), (40, 200, 60), (160, 80, 220), (0, 170, 170), (230, 60, 60), (200, 200, 0)];
-    C[i % C.len()]
-}
+pub use laco_proto::record::cav_color;
 
 struct Canvas {
     pix: Pixmap,

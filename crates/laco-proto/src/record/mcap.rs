@@ -4,6 +4,7 @@
 //!
 //! | topic | schema | one message per |
 //! |---|---|---|
+//! | `/scene` | `foxglove.SceneUpdate` | the map once (lanes, crosswalks, buildings); then per tick every vehicle and road user as a box coloured by class (scenario hazards red, connected vehicles in their colours) and a line from sender to receiver for every V2V message readable at that tick, coloured by its fate |
 //! | `/tf` | `foxglove.FrameTransforms` | tick: every vehicle's frame `cav<id>` in `map` |
 //! | `/cav<id>/pose` | `foxglove.PoseInFrame` | tick: the vehicle's pose in `map` |
 //! | `/cav<id>/state` | `laco.CavState` | tick: speed, driving, detections, applied control |
@@ -28,7 +29,7 @@ use crate::session::Session;
 
 /// The topics of a route's MCAP file for `vehicles` connected vehicles, in file order.
 pub fn topics(vehicles: usize) -> Vec<String> {
-    let mut t = vec!["/tf".to_string()];
+    let mut t = vec!["/scene".to_string(), "/tf".to_string()];
     for v in 0..vehicles {
         t.push(format!("/cav{v}/pose"));
         t.push(format!("/cav{v}/state"));
@@ -59,7 +60,10 @@ pub fn write_route(dir: &Path, score: &impl Serialize, out: &Path) -> Result<Wri
     let mut w = RouteWriter::new(BufWriter::new(file), session.episode.vehicles).map_err(fail)?;
     let tick_s = session.episode.timing.tick_s();
     let ns = |tick: u64| (tick as f64 * tick_s * 1e9).round() as u64;
+    let map = session.load_map().map_err(|e| FileError::new(&session_path, format!("its map: {e}")))?;
+    w.put("/scene", 0, &scene::map_update(&map)).map_err(fail)?;
     for t in &ticks {
+        w.put("/scene", ns(t.tick), &scene::tick_update(t, &v2v, ns(t.tick))).map_err(fail)?;
         w.tick(t, ns(t.tick)).map_err(fail)?;
     }
     for m in &v2v {
@@ -98,6 +102,7 @@ impl<W: Write + Seek> RouteWriter<W> {
         let mut channels = BTreeMap::new();
         for topic in topics(vehicles) {
             let schema = match topic.as_str() {
+                "/scene" => "foxglove.SceneUpdate",
                 "/tf" => "foxglove.FrameTransforms",
                 "/v2v" => "laco.V2vEvent",
                 "/score" => "laco.RouteScore",
@@ -109,6 +114,7 @@ impl<W: Write + Seek> RouteWriter<W> {
         Ok(RouteWriter { out, channels, counts: BTreeMap::new() })
     }
 
+    /// One message on `topic` (a topic the file does not have is skipped).
     fn put(&mut self, topic: &str, log_time: u64, msg: &Value) -> ::mcap::McapResult<()> {
         let Some(&channel_id) = self.channels.get(topic) else { return Ok(()) };
         let n = self.counts.entry(topic.to_string()).or_insert(0);
@@ -171,7 +177,21 @@ fn schemas_json() -> Vec<(&'static str, Value)> {
     let transform = json!({"type": "object", "properties": {
         "timestamp": time, "parent_frame_id": {"type": "string"}, "child_frame_id": {"type": "string"},
         "translation": vec3, "rotation": quat}});
+    let color = json!({"type": "object", "properties": {"r": num, "g": num, "b": num, "a": num}});
+    let pose = json!({"type": "object", "properties": {"position": vec3, "orientation": quat}});
+    let cube = json!({"type": "object", "properties": {"pose": pose, "size": vec3, "color": color}});
+    let line = json!({"type": "object", "properties": {
+        "type": {"type": "integer", "description": "0 line strip, 1 line loop, 2 line list"}, "pose": pose, "thickness": num,
+        "scale_invariant": {"type": "boolean"}, "points": {"type": "array", "items": vec3}, "color": color,
+        "colors": {"type": "array", "items": color}, "indices": {"type": "array", "items": {"type": "integer"}}}});
+    let entity = json!({"type": "object", "properties": {
+        "timestamp": time, "frame_id": {"type": "string"}, "id": {"type": "string"}, "lifetime": time,
+        "frame_locked": {"type": "boolean"}, "metadata": {"type": "array"}, "arrows": {"type": "array"},
+        "cubes": {"type": "array", "items": cube}, "spheres": {"type": "array"}, "cylinders": {"type": "array"},
+        "lines": {"type": "array", "items": line}, "triangles": {"type": "array"}, "texts": {"type": "array"}, "models": {"type": "array"}}});
     vec![
+        ("foxglove.SceneUpdate", json!({"title": "foxglove.SceneUpdate", "type": "object", "properties": {
+            "deletions": {"type": "array"}, "entities": {"type": "array", "items": entity}}})),
         ("foxglove.FrameTransforms", json!({"title": "foxglove.FrameTransforms", "type": "object", "properties": {"transforms": {"type": "array", "items": transform}}})),
         ("foxglove.PoseInFrame", json!({"title": "foxglove.PoseInFrame", "type": "object", "properties": {
             "timestamp": time, "frame_id": {"type": "string"},
@@ -191,4 +211,95 @@ fn schemas_json() -> Vec<(&'static str, Value)> {
             "latency_ms": num}})),
         ("laco.RouteScore", json!({"title": "laco.RouteScore", "description": "The route's result: every vehicle's score", "type": "object"})),
     ]
+}
+
+/// The `/scene` channel's entities (`foxglove.SceneUpdate`).
+mod scene {
+    use serde_json::{Value, json};
+
+    use super::super::{TickRecord, V2vRecord};
+    use laco_sim::map::Map;
+
+    fn rgba(r: f64, g: f64, b: f64, a: f64) -> Value {
+        json!({"r": r, "g": g, "b": b, "a": a})
+    }
+
+    fn at(x: f64, y: f64, z: f64, yaw: f64) -> Value {
+        json!({"position": {"x": x, "y": y, "z": z}, "orientation": {"x": 0.0, "y": 0.0, "z": (yaw / 2.0).sin(), "w": (yaw / 2.0).cos()}})
+    }
+
+    fn cube(x: f64, y: f64, yaw: f64, size: [f64; 3], color: Value) -> Value {
+        json!({"pose": at(x, y, size[2] / 2.0, yaw), "size": {"x": size[0], "y": size[1], "z": size[2]}, "color": color})
+    }
+
+    fn line(points: &[[f64; 2]], z: f64, thickness: f64, color: Value) -> Value {
+        let points: Vec<Value> = points.iter().map(|p| json!({"x": p[0], "y": p[1], "z": z})).collect();
+        json!({"type": 0, "pose": at(0.0, 0.0, 0.0, 0.0), "thickness": thickness, "scale_invariant": false, "points": points, "color": color, "colors": [], "indices": []})
+    }
+
+    fn entity(id: &str, ns: u64, cubes: Vec<Value>, lines: Vec<Value>) -> Value {
+        json!({
+            "timestamp": super::timestamp(ns), "frame_id": "map", "id": id, "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": false,
+            "metadata": [], "arrows": [], "cubes": cubes, "spheres": [], "cylinders": [], "lines": lines, "triangles": [], "texts": [], "models": [],
+        })
+    }
+
+    /// The map, sent once and kept (lifetime 0): lane centre lines, crosswalk outlines,
+    /// buildings as 6 m blocks.
+    pub(super) fn map_update(map: &Map) -> Value {
+        let lanes: Vec<Value> = map.lanes.iter().map(|l| line(&l.path.points().iter().map(|p| [p.x, p.y]).collect::<Vec<_>>(), 0.02, 0.15, rgba(0.55, 0.55, 0.55, 1.0))).collect();
+        let outline = |r: &laco_sim::geom::Rect| [[r.min[0], r.min[1]], [r.max[0], r.min[1]], [r.max[0], r.max[1]], [r.min[0], r.max[1]], [r.min[0], r.min[1]]];
+        let crosswalks = map.crosswalks.iter().map(|c| line(&outline(&c.area), 0.03, 0.3, rgba(0.95, 0.95, 0.95, 1.0)));
+        let buildings: Vec<Value> = map
+            .buildings
+            .iter()
+            .map(|b| cube(0.5 * (b.min[0] + b.max[0]), 0.5 * (b.min[1] + b.max[1]), 0.0, [b.max[0] - b.min[0], b.max[1] - b.min[1], 6.0], rgba(0.45, 0.42, 0.38, 1.0)))
+            .collect();
+        json!({"deletions": [], "entities": [entity("map", 0, buildings, lanes.into_iter().chain(crosswalks).collect())]})
+    }
+
+    /// The colour of connected vehicle `i`, as `laco render` draws it.
+    fn cav_rgb(i: usize) -> (f64, f64, f64) {
+        let (r, g, b) = super::super::cav_color(i);
+        (f64::from(r) / 255.0, f64::from(g) / 255.0, f64::from(b) / 255.0)
+    }
+
+    /// One tick: every road user and connected vehicle, replacing the last tick's entity,
+    /// and the V2V messages readable at this tick.
+    pub(super) fn tick_update(t: &TickRecord, v2v: &[V2vRecord], ns: u64) -> Value {
+        let mut cubes = Vec::new();
+        for o in &t.objects {
+            let color = if o.hazard {
+                rgba(0.9, 0.1, 0.1, 1.0)
+            } else {
+                match o.class.as_str() {
+                    "pedestrian" => rgba(0.9, 0.0, 0.8, 1.0),
+                    "cyclist" => rgba(0.0, 0.85, 0.9, 1.0),
+                    "static" => rgba(0.5, 0.5, 0.5, 1.0),
+                    _ => rgba(0.16, 0.35, 0.86, 1.0),
+                }
+            };
+            let height = if o.class == "vehicle" { 1.5 } else { 1.7 };
+            cubes.push(cube(o.pose[0], o.pose[1], o.pose[2], [o.size[0].max(0.3), o.size[1].max(0.3), height], color));
+        }
+        for c in &t.cavs {
+            let (r, g, b) = cav_rgb(c.id as usize);
+            let [l, w] = c.size.unwrap_or([4.6, 1.9]);
+            cubes.push(cube(c.pose[0], c.pose[1], c.pose[2], [l, w, 1.5], rgba(r, g, b, if c.active { 1.0 } else { 0.35 })));
+        }
+        let pos = |id: u32| t.cavs.iter().find(|c| c.id == id).map(|c| [c.pose[0], c.pose[1]]);
+        let mut lines = Vec::new();
+        for m in v2v.iter().filter(|m| m.at_tick.map_or(m.tick == t.tick, |a| a == t.tick)) {
+            let color = match m.fate.as_str() {
+                "deliver" => rgba(0.1, 0.8, 0.2, 1.0),
+                "lost" => rgba(0.9, 0.1, 0.1, 1.0),
+                "expired" => rgba(0.95, 0.6, 0.0, 1.0),
+                _ => rgba(0.6, 0.6, 0.6, 1.0),
+            };
+            if let (Some(a), Some(b)) = (pos(m.sender), pos(m.receiver)) {
+                lines.push(line(&[a, b], 2.0, 0.25, color));
+            }
+        }
+        json!({"deletions": [], "entities": [entity("road users", ns, cubes, lines)]})
+    }
 }

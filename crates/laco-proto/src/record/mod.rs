@@ -4,7 +4,8 @@
 //!   it, the simulator's deterministic world can be rebuilt.
 //! * `ticks.jsonl`: one [`TickRecord`] per line and tick, written by the simulator: time,
 //!   every connected vehicle's pose, speed, whether it drives, what its sensor detects
-//!   (per class, and the nearest), and the control it applied.
+//!   (per class, and the nearest), and the control it applied; and the other road users
+//!   near them (class, pose, size, whether it is a scenario's hazard).
 //! * `v2v.jsonl`: one [`V2vRecord`] per line and (message, receiver), written by the
 //!   orchestrator: when it was sent, its size, what the channel did with it and when it
 //!   became readable.
@@ -22,7 +23,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use laco_sim::actors::{ActorClass, Control};
+use laco_sim::actors::{ActorClass, ActorRef, Control};
 use laco_sim::error::FileError;
 use laco_sim::world::World;
 
@@ -48,6 +49,34 @@ pub struct CavRecord {
     pub hazards: u32,
     /// The control applied after this tick's observation (`None` once inactive).
     pub control: Option<[f64; 3]>,
+    /// Length and width, m. Absent in older recordings.
+    #[serde(default)]
+    pub size: Option<[f64; 2]>,
+}
+
+/// Colour of connected vehicle `i`, in frames and in the MCAP scene.
+pub fn cav_color(i: usize) -> (u8, u8, u8) {
+    const C: [(u8, u8, u8); 6] = [(255, 140, 0), (40, 200, 60), (160, 80, 220), (0, 170, 170), (230, 60, 60), (200, 200, 0)];
+    C[i % C.len()]
+}
+
+/// Road users this far from a connected vehicle are recorded (m): the scene a viewer
+/// around the vehicles shows (`laco render`'s default view spans 120 m).
+pub const OBJECT_RADIUS_M: f64 = 80.0;
+
+/// A road user other than the connected vehicles at one tick (within [`OBJECT_RADIUS_M`]
+/// of one).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ObjectRecord {
+    /// `vehicle<i>` (background, parked and scenario vehicles), `walker<i>` or `static<i>`.
+    pub id: String,
+    /// `vehicle`, `pedestrian`, `cyclist` or `static`.
+    pub class: String,
+    pub pose: [f64; 3],
+    /// Length and width, m.
+    pub size: [f64; 2],
+    /// One of a scenario's hazard actors.
+    pub hazard: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -55,6 +84,10 @@ pub struct TickRecord {
     pub tick: u64,
     pub time_s: f64,
     pub cavs: Vec<CavRecord>,
+    /// Every other road user within [`OBJECT_RADIUS_M`] of a connected vehicle. Absent in
+    /// older recordings.
+    #[serde(default)]
+    pub objects: Vec<ObjectRecord>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -93,10 +126,35 @@ pub fn tick_record(world: &World, detections: &[Vec<laco_sim::actors::ObjectStat
                 nearest_m,
                 hazards,
                 control: c.active().then(|| controls.get(i).map(|c| [c.steer, c.throttle, c.brake])).flatten(),
+                size: Some([c.params.length, c.params.width]),
             }
         })
         .collect();
-    TickRecord { tick: world.tick, time_s: world.time, cavs }
+    let near = |o: &laco_sim::actors::ObjectState| world.cavs.iter().any(|c| (o.pos() - c.state.pose.pos()).norm() <= OBJECT_RADIUS_M);
+    // Centimetres and milliradians: what a viewer shows, at a tenth of the file size.
+    let round = |v: f64, q: f64| (v * q).round() / q;
+    let objects = world
+        .objects()
+        .iter()
+        .filter(|o| near(o))
+        .filter_map(|o| {
+            let id = match o.id {
+                ActorRef::Cav(_) => return None,
+                ActorRef::Vehicle(k) => format!("vehicle{k}"),
+                ActorRef::Walker(k) => format!("walker{k}"),
+                ActorRef::Static(k) => format!("static{k}"),
+            };
+            let class = match o.class {
+                ActorClass::Vehicle => "vehicle",
+                ActorClass::Pedestrian => "pedestrian",
+                ActorClass::Cyclist => "cyclist",
+                ActorClass::Static => "static",
+            };
+            let hazard = world.scenarios.iter().any(|s| s.actors.contains(&o.id));
+            Some(ObjectRecord { id, class: class.into(), pose: [round(o.pose.x, 100.0), round(o.pose.y, 100.0), round(o.pose.yaw, 1000.0)], size: o.size, hazard })
+        })
+        .collect();
+    TickRecord { tick: world.tick, time_s: world.time, cavs, objects }
 }
 
 /// Appends JSON lines to a file.
