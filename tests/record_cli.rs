@@ -131,6 +131,23 @@ fn a_recorded_route_is_one_mcap_file_with_foxglove_schemas() {
     for v in 0..2 {
         assert_eq!(score["vehicles"][v]["ds"], report["routes"][0]["vehicles"][v]["ds"], "vehicle {v}");
     }
+    // laco render draws from the MCAP file exactly what it draws from the folder.
+    let frames = |from: &std::path::Path, to: &str| {
+        let dir_out = dir.path().join(to);
+        let out = laco().arg("render").arg(from).arg("--frames").arg(&dir_out).args(["--every", "40"]).output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let mut files: Vec<_> = std::fs::read_dir(&dir_out).unwrap().map(|e| e.unwrap().path()).collect();
+        files.sort();
+        files.iter().map(|f| std::fs::read(f).unwrap()).collect::<Vec<_>>()
+    };
+    let from_mcap = frames(&rec.join("r09.mcap"), "from-mcap");
+    assert_eq!(from_mcap.len(), ticks.len().div_ceil(40));
+    assert!(from_mcap == frames(&rec.join("r09"), "from-folder"), "the same frames");
+    // A cut file is named, not drawn.
+    let cut = dir.path().join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let out = laco().arg("render").arg(&cut).arg("--frames").arg(dir.path().join("x")).output().unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("cut.mcap"), "{}", String::from_utf8_lossy(&out.stderr));
     // The session rides along, and the route is named in the file's metadata.
     let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
     assert_eq!(summary.attachment_indexes.iter().map(|a| a.name.as_str()).collect::<Vec<_>>(), ["session.json"]);

@@ -1,5 +1,5 @@
-//! `laco render DIR`: draws a route recorded by `laco run --record` (see
-//! `laco_proto::record`). The world is rebuilt from the recorded session and replayed with the
+//! `laco render REC`: draws a route recorded by `laco run --record`, from its MCAP file or
+//! its folder (see `laco_proto::record`). The world is rebuilt from the recorded session and replayed with the
 //! recorded controls; every replayed pose is checked against the record, so a frame shows
 //! what happened in the run. Each frame shows the vehicles, their routes and sensor
 //! coverage, and the V2V messages that became readable at that tick (sender → receiver).
@@ -16,7 +16,8 @@ use laco_proto::Session;
 
 #[derive(clap::Args, Debug)]
 pub struct RenderArgs {
-    /// A route's recording folder (`laco run --record DIR` writes DIR/<route>/).
+    /// A route's recording: its MCAP file (`laco run --record DIR` writes DIR/<route>.mcap)
+    /// or its folder (DIR/<route>/, the JSON-lines files).
     pub recording: PathBuf,
     /// Write PNG frames into this folder.
     #[arg(long, value_name = "DIR")]
@@ -39,6 +40,22 @@ pub struct RenderArgs {
     pub px_per_m: f64,
 }
 
+/// The session, ticks and V2V events of a recording: an MCAP file or a route's folder.
+fn load(path: &std::path::Path) -> Result<(Session, Vec<TickRecord>, Vec<V2vRecord>)> {
+    let (session, ticks, v2v) = if path.is_dir() {
+        let session = Session::load(&path.join(record::SESSION)).map_err(anyhow::Error::msg)?;
+        let ticks: Vec<TickRecord> = record::read_lines(&path.join(record::TICKS)).map_err(anyhow::Error::msg)?;
+        (session, ticks, record::read_lines(&path.join(record::V2V)).map_err(anyhow::Error::msg)?)
+    } else {
+        let r = record::mcap::read_route(path).map_err(anyhow::Error::msg)?;
+        (r.session, r.ticks, r.v2v)
+    };
+    if ticks.is_empty() {
+        bail!("{}: no ticks recorded", path.display());
+    }
+    Ok((session, ticks, v2v))
+}
+
 pub fn run(a: RenderArgs) -> Result<ExitCode> {
     if a.frames.is_none() && a.gif.is_none() {
         bail!("nothing to write: give --frames DIR and/or --gif FILE");
@@ -49,13 +66,9 @@ pub fn run(a: RenderArgs) -> Result<ExitCode> {
     if !(a.span_m > 1.0 && a.span_m <= 2000.0 && a.px_per_m > 0.1 && a.px_per_m <= 20.0 && a.span_m * a.px_per_m <= 4096.0) {
         bail!("--span-m {} × --px-per-m {}: frames must be 1 to 4096 pixels wide", a.span_m, a.px_per_m);
     }
-    let dir = &a.recording;
-    let session = Session::load(&dir.join(record::SESSION)).map_err(anyhow::Error::msg)?;
-    let ticks: Vec<TickRecord> = record::read_lines(&dir.join(record::TICKS)).map_err(anyhow::Error::msg)?;
-    let v2v: Vec<V2vRecord> = record::read_lines(&dir.join(record::V2V)).map_err(anyhow::Error::msg)?;
-    if ticks.is_empty() {
-        bail!("{}: no ticks recorded", dir.join(record::TICKS).display());
-    }
+    let (session, ticks, v2v) = load(&a.recording)?;
+    // Where a tick is named in an error.
+    let source = if a.recording.is_dir() { record::TICKS.to_string() } else { a.recording.display().to_string() };
     let map = session.load_map().map_err(anyhow::Error::msg)?;
     let mut world = laco_sim::episode::build_world(map, &session.route, &session.episode).map_err(|e| anyhow::anyhow!("{e}"))?;
     let n = world.cavs.len();
@@ -66,7 +79,7 @@ pub fn run(a: RenderArgs) -> Result<ExitCode> {
     let mut written = 0usize;
     for (k, t) in ticks.iter().enumerate() {
         if t.tick != world.tick || t.cavs.len() != n {
-            bail!("{}: line {}: tick {} with {} vehicles, the replay is at tick {} with {n}", record::TICKS, k + 1, t.tick, t.cavs.len(), world.tick);
+            bail!("{source}: record {}: tick {} with {} vehicles, the replay is at tick {} with {n}", k + 1, t.tick, t.cavs.len(), world.tick);
         }
         for c in &t.cavs {
             let p = world.cavs[c.id as usize].state.pose;

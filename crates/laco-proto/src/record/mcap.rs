@@ -84,6 +84,84 @@ pub fn write_route(dir: &Path, score: &impl Serialize, out: &Path) -> Result<Wri
     Ok(Written { path: out.to_path_buf(), messages: w.counts })
 }
 
+/// A route's recording as read back from its MCAP file.
+#[derive(Clone, Debug)]
+pub struct Recording {
+    pub session: Session,
+    /// Per tick every connected vehicle (from `/cav<id>/pose` and `/cav<id>/state`); the
+    /// other road users are not read back.
+    pub ticks: Vec<TickRecord>,
+    pub v2v: Vec<V2vRecord>,
+}
+
+/// Reads what `laco render` replays from a route's MCAP file: the attached session, every
+/// vehicle's pose and state per tick, the V2V events. A file that is not such a recording
+/// is named with what is missing or malformed.
+pub fn read_route(path: &Path) -> Result<Recording, FileError> {
+    let bytes = std::fs::read(path).map_err(|e| FileError::new(path, format!("cannot read: {e}")))?;
+    let bad = |m: String| FileError::new(path, m);
+    let summary = ::mcap::Summary::read(&bytes).map_err(|e| bad(e.to_string()))?.ok_or_else(|| bad("no MCAP summary (not written to the end?)".into()))?;
+    let index = summary.attachment_indexes.iter().find(|a| a.name == SESSION).ok_or_else(|| bad(format!("no {SESSION} attached: not a laco recording")))?;
+    let attached = ::mcap::read::attachment(&bytes, index).map_err(|e| bad(e.to_string()))?;
+    let session: Session = serde_json::from_slice(&attached.data).map_err(|e| bad(format!("the attached {SESSION}: {e}")))?;
+    let tick_s = session.episode.timing.tick_s();
+    let mut ticks: BTreeMap<u64, BTreeMap<u32, CavRecord>> = BTreeMap::new();
+    let mut v2v = Vec::new();
+    for m in ::mcap::MessageStream::new(&bytes).map_err(|e| bad(e.to_string()))? {
+        let m = m.map_err(|e| bad(e.to_string()))?;
+        let topic = m.channel.topic.as_str();
+        let at = |e: String| bad(format!("{topic}, message {}: {e}", m.sequence));
+        let body: Value = serde_json::from_slice(&m.data).map_err(|e| at(e.to_string()))?;
+        if topic == "/v2v" {
+            v2v.push(serde_json::from_value::<V2vRecord>(body).map_err(|e| at(e.to_string()))?);
+            continue;
+        }
+        let Some((id, kind)) = topic.strip_prefix("/cav").and_then(|r| r.split_once('/')) else { continue };
+        let id: u32 = id.parse().map_err(|_| at("not a vehicle's topic".into()))?;
+        // Log times are ticks of simulation time.
+        let tick = (m.log_time as f64 / (tick_s * 1e9)).round() as u64;
+        let c = ticks.entry(tick).or_default().entry(id).or_insert_with(|| blank(id));
+        match kind {
+            "pose" => {
+                let p = &body["pose"];
+                let (x, y) = (p["position"]["x"].as_f64(), p["position"]["y"].as_f64());
+                let (z, w) = (p["orientation"]["z"].as_f64(), p["orientation"]["w"].as_f64());
+                let (Some(x), Some(y), Some(z), Some(w)) = (x, y, z, w) else { return Err(at("a pose without position or orientation".into())) };
+                c.pose = [x, y, 2.0 * z.atan2(w)];
+            }
+            "state" => state_into(c, &body).map_err(at)?,
+            _ => {}
+        }
+    }
+    let ticks = ticks.into_iter().map(|(tick, cavs)| TickRecord { tick, time_s: tick as f64 * tick_s, cavs: cavs.into_values().collect(), objects: Vec::new() }).collect();
+    Ok(Recording { session, ticks, v2v })
+}
+
+fn blank(id: u32) -> CavRecord {
+    CavRecord { id, pose: [0.0; 3], speed: 0.0, active: false, detected: [0; 3], nearest_m: None, hazards: 0, control: None, size: None }
+}
+
+/// A `/cav<id>/state` message into `c`.
+fn state_into(c: &mut CavRecord, body: &Value) -> Result<(), String> {
+    let num = |k: &str| body[k].as_f64().ok_or_else(|| format!("no `{k}`"));
+    c.speed = num("speed")?;
+    c.active = body["active"].as_bool().ok_or("no `active`")?;
+    let d = &body["detected"];
+    let count = |k: &str| d[k].as_u64().map(|n| n as u32).ok_or_else(|| format!("no `detected.{k}`"));
+    c.detected = [count("vehicles")?, count("pedestrians")?, count("cyclists")?];
+    c.nearest_m = body["nearest_m"].as_f64();
+    c.hazards = body["hazards"].as_u64().unwrap_or(0) as u32;
+    c.control = match &body["control"] {
+        Value::Null => None,
+        k => match (k["steer"].as_f64(), k["throttle"].as_f64(), k["brake"].as_f64()) {
+            (Some(steer), Some(throttle), Some(brake)) => Some([steer, throttle, brake]),
+            _ => return Err("a control without steer, throttle or brake".into()),
+        },
+    };
+    c.size = serde_json::from_value(body["size"].clone()).unwrap_or(None);
+    Ok(())
+}
+
 /// The channels of one file and a sequence number per channel.
 struct RouteWriter<W: Write + Seek> {
     out: ::mcap::Writer<W>,
@@ -136,7 +214,7 @@ impl<W: Write + Seek> RouteWriter<W> {
             let state = json!({
                 "tick": t.tick, "time_s": t.time_s, "speed": c.speed, "active": c.active,
                 "detected": {"vehicles": c.detected[0], "pedestrians": c.detected[1], "cyclists": c.detected[2]},
-                "nearest_m": c.nearest_m, "hazards": c.hazards,
+                "nearest_m": c.nearest_m, "hazards": c.hazards, "size": c.size,
                 "control": c.control.map(|[steer, throttle, brake]| json!({"steer": steer, "throttle": throttle, "brake": brake})),
             });
             self.put(&format!("/cav{}/state", c.id), ns, &state)?;
@@ -202,7 +280,8 @@ fn schemas_json() -> Vec<(&'static str, Value)> {
             "detected": {"type": "object", "properties": {"vehicles": {"type": "integer"}, "pedestrians": {"type": "integer"}, "cyclists": {"type": "integer"}}},
             "nearest_m": {"type": ["number", "null"], "description": "distance to the nearest detected road user, m"},
             "hazards": {"type": "integer", "description": "detected actors of a scenario's hazard"},
-            "control": {"type": ["object", "null"], "properties": {"steer": num, "throttle": num, "brake": num}}}})),
+            "control": {"type": ["object", "null"], "properties": {"steer": num, "throttle": num, "brake": num}},
+            "size": {"type": ["array", "null"], "items": num, "description": "length and width, m"}}})),
         ("laco.V2vEvent", json!({"title": "laco.V2vEvent", "description": "One V2V message at one receiver", "type": "object", "properties": {
             "tick": {"type": "integer", "description": "tick it was sent in"}, "sender": {"type": "integer"}, "receiver": {"type": "integer"},
             "seq": {"type": "integer"}, "bytes": {"type": "integer"},
