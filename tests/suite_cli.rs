@@ -186,7 +186,18 @@ fn ratio_sweep_keeps_more_tokens_at_higher_retention() {
     let (xs, kb) = xs_and_kb(&v);
     assert_eq!(xs, [10.0, 100.0]);
     assert!(kb[1] > 2.0 * kb[0], "all tokens weigh more than a tenth: {kb:?}");
-    assert_eq!(&std::fs::read(dir.path().join("ratio.png")).unwrap()[1..4], b"PNG");
+    let png = std::fs::read(dir.path().join("ratio.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+    // --replot draws the same figure again from ratio.json alone, running nothing.
+    std::fs::remove_file(dir.path().join("ratio.png")).unwrap();
+    std::fs::remove_dir_all(dir.path().join("runs")).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_laco")).args(["bench", "suite", "--experiment", "ratio", "--suite", "smoke", "--replot", "--out"]).arg(dir.path()).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(std::fs::read(dir.path().join("ratio.png")).unwrap(), png);
+    assert!(!dir.path().join("runs").exists(), "nothing was run");
+    std::fs::write(dir.path().join("ratio.json"), "{}").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_laco")).args(["bench", "suite", "--experiment", "ratio", "--replot", "--out"]).arg(dir.path()).output().unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("ratio.json"), "{}", String::from_utf8_lossy(&out.stderr));
 }
 
 #[test]

@@ -43,6 +43,9 @@ pub struct SuiteArgs {
     /// The driving model's folder (default: the model built into the binary).
     #[arg(long, value_name = "DIR")]
     pub model: Option<PathBuf>,
+    /// Only redraw the experiment's figures from OUT/<experiment>.json (nothing is run).
+    #[arg(long)]
+    pub replot: bool,
 }
 
 #[derive(clap::Parser)]
@@ -87,12 +90,38 @@ fn study(a: &SuiteArgs) -> Result<ExitCode> {
     crate::output::emit(if a.json { &text } else { &md })
 }
 
+/// `--replot`: the figures again from the experiment's JSON, as a sweep or study wrote it.
+fn replot(a: &SuiteArgs) -> Result<ExitCode> {
+    let path = a.out.join(format!("{}.json", a.experiment.name()));
+    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let files = match a.experiment {
+        Experiment::Speed => bail!("the speed experiment has no figure"),
+        Experiment::Attention => {
+            #[derive(serde::Deserialize)]
+            struct Studies {
+                studies: Vec<laco_lab::analysis::AttentionStudy>,
+            }
+            let s: Studies = serde_json::from_str(&text).with_context(|| format!("{}: not an attention study", path.display()))?;
+            suite::studies::attention_figures(&s.studies, &a.out)?;
+            vec!["attention-sparsity.png".to_string(), "attention-entropy.png".to_string()]
+        }
+        _ => {
+            let r: report::ExperimentReport = serde_json::from_str(&text).with_context(|| format!("{}: not an experiment report", path.display()))?;
+            report::plots(&r, &a.out)?.iter().map(|p| p.display().to_string()).collect()
+        }
+    };
+    crate::output::emit(&(files.join("\n") + "\n"))
+}
+
 pub fn run(a: SuiteArgs) -> Result<ExitCode> {
     if a.seeds == 0 {
         bail!("--seeds must be at least 1");
     }
     if a.jobs == Some(0) {
         bail!("--jobs must be at least 1");
+    }
+    if a.replot {
+        return replot(&a);
     }
     if matches!(a.experiment, Experiment::Speed | Experiment::Attention) {
         return study(&a);

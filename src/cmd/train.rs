@@ -642,7 +642,7 @@ fn write_plot(out: &std::path::Path, t: &Trainer, vals: &[Validation]) -> Result
         plot::Series { label: "drive (val)", rgb: (23, 60, 120), points: vals.iter().map(|v| (v.step as f64, v.drive as f64)).collect(), dots: true, spread: Vec::new() },
         plot::Series { label: "describe (val)", rgb: (140, 20, 20), points: vals.iter().map(|v| (v.step as f64, v.describe as f64)).collect(), dots: true, spread: Vec::new() },
     ];
-    plot::loss_png(&out.join("loss.png"), "laco train: loss", "step", &series).map_err(anyhow::Error::msg)
+    plot::loss_png(&out.join("loss.png"), "laco train: loss", "training step", "loss (motion or description, per batch)", &series).map_err(anyhow::Error::msg)
 }
 
 /// `--train-only` with the preset `describe` expanded for `vla` (see [`TrainArgs::train_only`]).

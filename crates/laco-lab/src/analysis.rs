@@ -29,7 +29,7 @@ type Result<T> = std::result::Result<T, ModelError>;
 
 const EPS: f32 = 1e-12;
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct AttentionStudy {
     pub scenes: usize,
     pub layers: usize,

@@ -1,8 +1,13 @@
-//! Curves as PNG (tiny-skia), with a built-in 3×5 pixel font for the labels, so no font
-//! file or plotting stack is needed: losses on a log axis ([`loss_png`]) and experiment
-//! results on a linear one with error bars ([`curve_png`]).
+//! Curves as PNG, drawn with `plotters` into an RGB buffer and written by tiny-skia's PNG
+//! encoder: losses on a log axis ([`loss_png`]) and experiment results on a linear one
+//! with error bars ([`curve_png`]). Labels use an embedded font (a subset of DejaVu Sans,
+//! `fonts/`), so no system font is needed. The legend sits in its own column right of the
+//! plot, so it never covers data.
 
-use tiny_skia::{Color, FillRule, Paint, PathBuilder, Pixmap, Rect, Stroke, Transform};
+use plotters::coord::Shift;
+use plotters::coord::CoordTranslate;
+use plotters::prelude::*;
+use plotters::style::FontStyle;
 
 /// One curve: a label, an RGB colour and (x, y) points.
 pub struct Series<'a> {
@@ -16,15 +21,6 @@ pub struct Series<'a> {
     pub spread: Vec<f64>,
 }
 
-/// How values map to the plot's height.
-#[derive(Clone, Copy, PartialEq, Eq)]
-enum YAxis {
-    /// Log scale, grid at 1, 2, 5 × 10^k (losses); points ≤ 0 are left out.
-    Log,
-    /// Linear from min(0, lowest) to the highest value, grid at a round step.
-    Linear,
-}
-
 /// Why a plot was not drawn.
 #[derive(Debug, thiserror::Error)]
 pub enum PlotError {
@@ -32,282 +28,157 @@ pub enum PlotError {
     Allocate,
     #[error("nothing to plot")]
     Empty,
+    #[error("the plot's font: {0}")]
+    Font(String),
+    #[error("drawing: {0}")]
+    Draw(String),
     #[error("{}: {message}", path.display())]
     Write { path: std::path::PathBuf, message: String },
 }
 
-/// A round step (1, 2 or 5 × 10^k) that cuts `range` into about `n` parts.
-fn nice_step(range: f64, n: f64) -> f64 {
-    let raw = (range / n).max(1e-12);
-    let mag = 10f64.powf(raw.log10().floor());
-    let f = raw / mag;
-    mag * if f < 1.5 {
-        1.0
-    } else if f < 3.5 {
-        2.0
-    } else if f < 7.5 {
-        5.0
-    } else {
-        10.0
-    }
+/// DejaVu Sans, ASCII and the few symbols the labels use (±, ×, µ, ρ, dashes); its
+/// licence is `fonts/DejaVu-LICENSE`.
+static FONT: &[u8] = include_bytes!("../fonts/DejaVuSans-subset.ttf");
+const FAMILY: &str = "sans-serif";
+const SIZE: (u32, u32) = (1080, 600);
+/// The legend's column, pixels.
+const LEGEND_W: u32 = 240;
+
+fn register_font() -> Result<(), PlotError> {
+    static DONE: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
+    DONE.get_or_init(|| plotters::style::register_font(FAMILY, FontStyle::Normal, FONT).map_err(|_| "not a TrueType font".to_string()))
+        .clone()
+        .map_err(PlotError::Font)
 }
 
-/// The multiples of a round step within `[lo, hi]`.
-fn round_ticks(lo: f64, hi: f64, n: f64) -> Vec<f64> {
-    let step = nice_step(hi - lo, n);
-    let mut t = (lo / step).ceil() * step;
-    let mut out = Vec::new();
-    while t <= hi + step * 1e-9 {
-        out.push(if t.abs() < step * 1e-9 { 0.0 } else { t });
-        t += step;
-    }
-    out
+fn draw_err<E: std::fmt::Debug>(e: E) -> PlotError {
+    PlotError::Draw(format!("{e:?}"))
 }
 
-/// 3×5 glyphs, rows top to bottom, 3 bits each (MSB left).
-fn glyph(c: char) -> Option<[u8; 5]> {
-    Some(match c.to_ascii_lowercase() {
-        '0' => [7, 5, 5, 5, 7],
-        '1' => [2, 6, 2, 2, 7],
-        '2' => [7, 1, 7, 4, 7],
-        '3' => [7, 1, 7, 1, 7],
-        '4' => [5, 5, 7, 1, 1],
-        '5' => [7, 4, 7, 1, 7],
-        '6' => [7, 4, 7, 5, 7],
-        '7' => [7, 1, 1, 1, 1],
-        '8' => [7, 5, 7, 5, 7],
-        '9' => [7, 5, 7, 1, 7],
-        '.' => [0, 0, 0, 0, 2],
-        '-' => [0, 0, 7, 0, 0],
-        ':' => [0, 2, 0, 2, 0],
-        '(' => [1, 2, 2, 2, 1],
-        ')' => [4, 2, 2, 2, 4],
-        '/' => [1, 1, 2, 4, 4],
-        'a' => [2, 5, 7, 5, 5],
-        'b' => [6, 5, 6, 5, 6],
-        'c' => [7, 4, 4, 4, 7],
-        'd' => [6, 5, 5, 5, 6],
-        'e' => [7, 4, 6, 4, 7],
-        'f' => [7, 4, 6, 4, 4],
-        'g' => [7, 4, 5, 5, 7],
-        'h' => [5, 5, 7, 5, 5],
-        'i' => [7, 2, 2, 2, 7],
-        'j' => [1, 1, 1, 5, 7],
-        'k' => [5, 5, 6, 5, 5],
-        'l' => [4, 4, 4, 4, 7],
-        'm' => [5, 7, 7, 5, 5],
-        'n' => [6, 5, 5, 5, 5],
-        'o' => [7, 5, 5, 5, 7],
-        'p' => [7, 5, 7, 4, 4],
-        'q' => [7, 5, 5, 7, 1],
-        'r' => [6, 5, 6, 5, 5],
-        's' => [7, 4, 7, 1, 7],
-        't' => [7, 2, 2, 2, 2],
-        'u' => [5, 5, 5, 5, 7],
-        'v' => [5, 5, 5, 5, 2],
-        'w' => [5, 5, 7, 7, 5],
-        'x' => [5, 5, 2, 5, 5],
-        'y' => [5, 5, 2, 2, 2],
-        'z' => [7, 1, 2, 4, 7],
-        ' ' => [0, 0, 0, 0, 0],
-        _ => return None,
-    })
-}
-
-fn paint(rgb: (u8, u8, u8)) -> Paint<'static> {
-    let mut p = Paint::default();
-    p.set_color(Color::from_rgba8(rgb.0, rgb.1, rgb.2, 255));
-    p.anti_alias = true;
-    p
-}
-
-/// Draws `text` with its top-left at (x, y), `scale` pixels per font pixel.
-fn text(pix: &mut Pixmap, x: f32, y: f32, scale: f32, rgb: (u8, u8, u8), s: &str) {
-    let p = paint(rgb);
-    let mut cx = x;
-    for ch in s.chars() {
-        if let Some(rows) = glyph(ch) {
-            for (r, bits) in rows.iter().enumerate() {
-                for col in 0..3 {
-                    if bits & (4 >> col) != 0 {
-                        if let Some(rect) = Rect::from_xywh(cx + col as f32 * scale, y + r as f32 * scale, scale, scale) {
-                            pix.fill_rect(rect, &p, Transform::identity(), None);
-                        }
-                    }
-                }
-            }
+/// Renders the series on a log-scale y axis (losses, points ≤ 0 left out) and writes `path`.
+pub fn loss_png(path: &std::path::Path, title: &str, x_label: &str, y_label: &str, series: &[Series]) -> Result<(), PlotError> {
+    let positive: Vec<Series> = series
+        .iter()
+        .map(|s| Series { label: s.label, rgb: s.rgb, points: s.points.iter().copied().filter(|p| p.1 > 0.0 && p.0.is_finite() && p.1.is_finite()).collect(), dots: s.dots, spread: Vec::new() })
+        .collect();
+    let (x0, x1, y0, y1) = data_range(&positive, false).ok_or(PlotError::Empty)?;
+    let (lo, hi) = (y0 / 1.25, y1 * 1.25);
+    write_png(path, |area| {
+        let mut chart = builder(area, title).build_cartesian_2d(x0..x1, (lo..hi).log_scale()).map_err(draw_err)?;
+        chart.configure_mesh().x_desc(x_label).y_desc(y_label).label_style((FAMILY, 16)).axis_desc_style((FAMILY, 18)).light_line_style(TRANSPARENT).draw().map_err(draw_err)?;
+        for s in &positive {
+            draw_series(&mut chart, s)?;
         }
-        cx += 4.0 * scale;
+        Ok(())
+    }, &positive)
+}
+
+/// Renders the series on a linear y axis (from min(0, lowest)) with their error bars and
+/// writes `path`; the x axis is labelled at `x_ticks` (e.g. the swept values), or at round
+/// steps when empty.
+pub fn curve_png(path: &std::path::Path, title: &str, x_label: &str, y_label: &str, series: &[Series], x_ticks: &[f64]) -> Result<(), PlotError> {
+    let (x0, x1, y0, y1) = data_range(series, true).ok_or(PlotError::Empty)?;
+    let lo = y0.min(0.0);
+    let hi = if y1 - lo < 1e-9 { lo + 1.0 } else { y1 + 0.05 * (y1 - lo) };
+    let pad = if x1 - x0 < 1e-9 { 1.0 } else { 0.03 * (x1 - x0) };
+    let ticks = x_ticks.to_vec();
+    write_png(path, |area| {
+        let mut chart = builder(area, title).build_cartesian_2d((x0 - pad)..(x1 + pad), lo..hi).map_err(draw_err)?;
+        let mut mesh = chart.configure_mesh();
+        let fmt = |v: &f64| fmt_tick(*v);
+        mesh.x_desc(x_label).y_desc(y_label).label_style((FAMILY, 16)).axis_desc_style((FAMILY, 18)).y_label_formatter(&fmt).light_line_style(TRANSPARENT);
+        let at_ticks = |v: &f64| ticks.iter().find(|t| (**t - *v).abs() < 1e-9 * (1.0 + t.abs())).map(|t| fmt_tick(*t)).unwrap_or_default();
+        if ticks.is_empty() {
+            mesh.x_label_formatter(&fmt).draw().map_err(draw_err)?;
+        } else {
+            // Plotters places labels at round values; ask for many, name only the swept ones
+            // and mark those alone.
+            mesh.x_labels(400).x_label_formatter(&at_ticks).disable_x_mesh().set_tick_mark_size(LabelAreaPosition::Bottom, 0).draw().map_err(draw_err)?;
+            let y = chart.y_range();
+            let (y_lo, span) = (y.start, y.end - y.start);
+            chart.draw_series(ticks.iter().map(|&t| PathElement::new(vec![(t, y_lo), (t, y_lo + 0.015 * span)], BLACK.stroke_width(1)))).map_err(draw_err)?;
+        }
+        for s in series {
+            draw_series(&mut chart, s)?;
+            let color = RGBColor(s.rgb.0, s.rgb.1, s.rgb.2);
+            let bars = s.points.iter().zip(&s.spread).filter(|(_, d)| **d > 0.0).map(|(&(x, y), &d)| ErrorBar::new_vertical(x, y - d, y, y + d, color.stroke_width(2), 10));
+            chart.draw_series(bars).map_err(draw_err)?;
+        }
+        Ok(())
+    }, series)
+}
+
+fn builder<'a, 'b>(area: &'a DrawingArea<BitMapBackend<'b>, Shift>, title: &str) -> ChartBuilder<'a, 'b, BitMapBackend<'b>> {
+    let mut b = ChartBuilder::on(area);
+    b.caption(title, (FAMILY, 22)).margin(14).x_label_area_size(52).y_label_area_size(78);
+    b
+}
+
+fn draw_series<'a, DB: DrawingBackend + 'a, CT: CoordTranslate<From = (f64, f64)>>(chart: &mut ChartContext<'a, DB, CT>, s: &Series) -> Result<(), PlotError> {
+    let color = RGBColor(s.rgb.0, s.rgb.1, s.rgb.2);
+    if s.dots {
+        chart.draw_series(s.points.iter().map(|&p| Circle::new(p, 4, color.filled()))).map_err(draw_err)?;
+    } else {
+        chart.draw_series(LineSeries::new(s.points.iter().copied(), color.stroke_width(2))).map_err(draw_err)?;
     }
+    Ok(())
+}
+
+/// Draws the plot (`plot`) and the legend column into one image and writes it.
+fn write_png(path: &std::path::Path, plot: impl FnOnce(&DrawingArea<BitMapBackend, Shift>) -> Result<(), PlotError>, series: &[Series]) -> Result<(), PlotError> {
+    register_font()?;
+    let (w, h) = SIZE;
+    let mut rgb = vec![255u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, (w, h)).into_drawing_area();
+        let (area, legend) = root.split_horizontally(w - LEGEND_W);
+        plot(&area)?;
+        for (k, s) in series.iter().enumerate() {
+            let y = 70 + 28 * k as i32;
+            let color = RGBColor(s.rgb.0, s.rgb.1, s.rgb.2);
+            if s.dots {
+                legend.draw(&Circle::new((20, y), 4, color.filled())).map_err(draw_err)?;
+            } else {
+                legend.draw(&PathElement::new(vec![(8, y), (34, y)], color.stroke_width(3))).map_err(draw_err)?;
+            }
+            legend.draw(&Text::new(s.label.to_string(), (42, y - 9), (FAMILY, 16).into_font().color(&BLACK))).map_err(draw_err)?;
+        }
+        root.present().map_err(draw_err)?;
+    }
+    let mut pix = tiny_skia::Pixmap::new(w, h).ok_or(PlotError::Allocate)?;
+    for (px, c) in pix.pixels_mut().iter_mut().zip(rgb.chunks_exact(3)) {
+        *px = tiny_skia::PremultipliedColorU8::from_rgba(c[0], c[1], c[2], 255).ok_or(PlotError::Allocate)?;
+    }
+    pix.save_png(path).map_err(|e| PlotError::Write { path: path.to_path_buf(), message: e.to_string() })
+}
+
+/// The data's x and y range (with error bars when `spread`), or `None` without a finite point.
+fn data_range(series: &[Series], spread: bool) -> Option<(f64, f64, f64, f64)> {
+    let mut r: Option<(f64, f64, f64, f64)> = None;
+    for s in series {
+        for (i, &(x, y)) in s.points.iter().enumerate() {
+            if !(x.is_finite() && y.is_finite()) {
+                continue;
+            }
+            let d = if spread { s.spread.get(i).copied().filter(|d| d.is_finite()).unwrap_or(0.0) } else { 0.0 };
+            r = Some(match r {
+                None => (x, x, y - d, y + d),
+                Some((a, b, c, e)) => (a.min(x), b.max(x), c.min(y - d), e.max(y + d)),
+            });
+        }
+    }
+    r.map(|(a, b, c, d)| if b - a < 1e-12 { (a - 0.5, b + 0.5, c, d) } else { (a, b, c, d) })
 }
 
 fn fmt_tick(v: f64) -> String {
     if v == 0.0 {
         "0".into()
-    } else if v.fract() == 0.0 && v.abs() < 1e15 {
+    } else if (v.fract() == 0.0 && v.abs() < 1e15) || v.abs() >= 10.0 {
         format!("{v:.0}")
-    } else if v.abs() >= 10.0 {
-        format!("{:.0}", v)
     } else if v.abs() >= 1.0 {
-        format!("{:.1}", v)
+        format!("{v:.1}")
     } else {
-        format!("{:.2}", v)
-    }
-}
-
-/// Renders the series on a log-scale y axis (losses) and writes `path`.
-pub fn loss_png(path: &std::path::Path, title: &str, x_label: &str, series: &[Series]) -> Result<(), PlotError> {
-    plot_png(path, title, x_label, series, YAxis::Log, &[])
-}
-
-/// Renders the series on a linear y axis with their error bars and writes `path`; the x
-/// axis is labelled at `x_ticks` (e.g. the swept values), or at round steps when empty.
-pub fn curve_png(path: &std::path::Path, title: &str, x_label: &str, series: &[Series], x_ticks: &[f64]) -> Result<(), PlotError> {
-    plot_png(path, title, x_label, series, YAxis::Linear, x_ticks)
-}
-
-fn plot_png(path: &std::path::Path, title: &str, x_label: &str, series: &[Series], axis: YAxis, x_ticks: &[f64]) -> Result<(), PlotError> {
-    let (w, h) = (960u32, 600u32);
-    let mut pix = Pixmap::new(w, h).ok_or(PlotError::Allocate)?;
-    pix.fill(Color::WHITE);
-    let (left, right, top, bottom) = (90.0f32, 20.0f32, 50.0f32, 60.0f32);
-    let pw = w as f32 - left - right;
-    let ph = h as f32 - top - bottom;
-    let shown = |y: f64| shown(axis, y);
-    let (x0, x1, y0, y1) = data_range(series, axis).ok_or(PlotError::Empty)?;
-    let (a0, a1, grid) = y_grid(axis, y0, y1);
-    let to_axis = |y: f64| if axis == YAxis::Log { y.log10() } else { y };
-    let sx = |x: f64| left + ((x - x0) / (x1 - x0)) as f32 * pw;
-    let sy = |y: f64| top + ph - ((to_axis(y) - a0) / (a1 - a0)) as f32 * ph;
-    let grey = (200, 200, 200);
-    let black = (0, 0, 0);
-    let line = |pix: &mut Pixmap, from: (f32, f32), to: (f32, f32), rgb: (u8, u8, u8), width: f32| {
-        let mut pb = PathBuilder::new();
-        pb.move_to(from.0, from.1);
-        pb.line_to(to.0, to.1);
-        if let Some(path) = pb.finish() {
-            pix.stroke_path(&path, &paint(rgb), &Stroke { width, ..Stroke::default() }, Transform::identity(), None);
-        }
-    };
-    for &y in &grid {
-        let py = sy(y);
-        line(&mut pix, (left, py), (left + pw, py), grey, 1.0);
-        text(&mut pix, 8.0, py - 5.0, 2.0, black, &fmt_tick(y));
-    }
-    let xs: Vec<f64> = if x_ticks.is_empty() { round_ticks(x0, x1, 5.0) } else { x_ticks.iter().copied().filter(|x| x.is_finite() && *x >= x0 && *x <= x1).collect() };
-    for x in xs {
-        let label = fmt_tick(x);
-        line(&mut pix, (sx(x), top + ph), (sx(x), top + ph + 5.0), black, 1.0);
-        text(&mut pix, sx(x) - 4.0 * label.len() as f32 + 1.0, top + ph + 10.0, 2.0, black, &label);
-    }
-    if let Some(r) = Rect::from_xywh(left, top, pw, ph) {
-        let path = PathBuilder::from_rect(r);
-        pix.stroke_path(&path, &paint(black), &Stroke { width: 1.5, ..Stroke::default() }, Transform::identity(), None);
-    }
-    text(&mut pix, left, 12.0, 3.0, black, title);
-    text(&mut pix, left + pw / 2.0 - 30.0, h as f32 - 25.0, 2.5, black, x_label);
-    // Curves and the legend.
-    for (si, s) in series.iter().enumerate() {
-        let p = paint(s.rgb);
-        let valid: Vec<(f32, f32)> = s.points.iter().filter(|q| shown(q.1) && q.0.is_finite()).map(|&(x, y)| (sx(x), sy(y))).collect();
-        if axis == YAxis::Linear {
-            for (i, &(x, y)) in s.points.iter().enumerate() {
-                let d = spread_at(s, i);
-                if d > 0.0 && shown(y) && x.is_finite() {
-                    let px = sx(x);
-                    line(&mut pix, (px, sy(y - d)), (px, sy(y + d)), s.rgb, 1.5);
-                    line(&mut pix, (px - 4.0, sy(y - d)), (px + 4.0, sy(y - d)), s.rgb, 1.5);
-                    line(&mut pix, (px - 4.0, sy(y + d)), (px + 4.0, sy(y + d)), s.rgb, 1.5);
-                }
-            }
-        }
-        if s.dots {
-            for &(x, y) in &valid {
-                let mut pb = PathBuilder::new();
-                pb.push_circle(x, y, 3.5);
-                if let Some(path) = pb.finish() {
-                    pix.fill_path(&path, &p, FillRule::Winding, Transform::identity(), None);
-                }
-            }
-        } else if valid.len() > 1 {
-            let mut pb = PathBuilder::new();
-            pb.move_to(valid[0].0, valid[0].1);
-            for &(x, y) in &valid[1..] {
-                pb.line_to(x, y);
-            }
-            if let Some(path) = pb.finish() {
-                pix.stroke_path(&path, &p, &Stroke { width: 2.0, ..Stroke::default() }, Transform::identity(), None);
-            }
-        }
-        let ly = top + 10.0 + 18.0 * si as f32;
-        if let Some(r) = Rect::from_xywh(left + pw - 260.0, ly, 14.0, 10.0) {
-            pix.fill_rect(r, &p, Transform::identity(), None);
-        }
-        text(&mut pix, left + pw - 240.0, ly, 2.0, black, s.label);
-    }
-    pix.save_png(path).map_err(|e| PlotError::Write { path: path.to_path_buf(), message: e.to_string() })
-}
-
-/// Whether a value can be drawn on `axis` (finite; positive on a log axis).
-fn shown(axis: YAxis, y: f64) -> bool {
-    y.is_finite() && (axis == YAxis::Linear || y > 0.0)
-}
-
-/// Series `s`'s spread at point `i` (0 where none is given).
-fn spread_at(s: &Series, i: usize) -> f64 {
-    s.spread.get(i).copied().filter(|d| d.is_finite() && *d > 0.0).unwrap_or(0.0)
-}
-
-/// The drawable points' x and y range (error bars included on a linear axis); `None`
-/// when nothing can be drawn.
-fn data_range(series: &[Series], axis: YAxis) -> Option<(f64, f64, f64, f64)> {
-    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-    for s in series {
-        for (i, &(x, y)) in s.points.iter().enumerate() {
-            if !shown(axis, y) || !x.is_finite() {
-                continue;
-            }
-            let d = if axis == YAxis::Linear { spread_at(s, i) } else { 0.0 };
-            x0 = x0.min(x);
-            x1 = x1.max(x);
-            y0 = y0.min(y - d);
-            y1 = y1.max(y + d);
-        }
-    }
-    if x0 > x1 {
-        return None;
-    }
-    if x1 - x0 < 1e-9 {
-        x1 = x0 + 1.0;
-    }
-    Some((x0, x1, y0, y1))
-}
-
-/// The y range in axis units (log10 on a log axis) and the grid values.
-fn y_grid(axis: YAxis, y0: f64, y1: f64) -> (f64, f64, Vec<f64>) {
-    match axis {
-        YAxis::Log => {
-            let (a0, a1) = (y0.log10().floor(), y1.log10().ceil().max(y0.log10().floor() + 1.0));
-            let mut grid = Vec::new();
-            let mut k = a0;
-            while k < a1 + 1e-9 {
-                for m in [1.0, 2.0, 5.0] {
-                    let y = m * 10f64.powf(k);
-                    if y.log10() <= a1 + 1e-9 {
-                        grid.push(y);
-                    }
-                }
-                k += 1.0;
-            }
-            (a0, a1, grid)
-        }
-        YAxis::Linear => {
-            let lo = y0.min(0.0);
-            let hi = if y1 - lo < 1e-9 { lo + 1.0 } else { y1 };
-            let step = nice_step(hi - lo, 5.0);
-            let (lo, hi) = ((lo / step).floor() * step, (hi / step).ceil() * step);
-            (lo, hi, round_ticks(lo, hi, 5.0))
-        }
+        format!("{v:.2}")
     }
 }
 
@@ -327,29 +198,37 @@ mod tests {
     use super::*;
 
     #[test]
-    fn ticks_are_round_steps_inside_the_range() {
-        assert_eq!(round_ticks(0.0, 100.0, 5.0), vec![0.0, 20.0, 40.0, 60.0, 80.0, 100.0]);
-        assert_eq!(round_ticks(2.0, 8.0, 5.0), vec![2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0]);
-        assert_eq!(round_ticks(0.0, 84.1, 5.0), vec![0.0, 20.0, 40.0, 60.0, 80.0]);
-        assert_eq!(round_ticks(1.0, 3000.0, 5.0), vec![500.0, 1000.0, 1500.0, 2000.0, 2500.0, 3000.0]);
+    fn tick_labels_are_short() {
         assert_eq!(fmt_tick(4.0), "4");
         assert_eq!(fmt_tick(0.5), "0.50");
+        assert_eq!(fmt_tick(12.34), "12");
     }
 
     #[test]
-    fn a_linear_curve_with_error_bars_and_zero_values_is_drawn() {
-        let dir = std::env::temp_dir().join(format!("laco-plot-test-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("curve.png");
+    fn a_linear_curve_with_error_bars_and_zero_values_is_drawn_with_text_and_a_legend_apart() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("curve.png");
         let s = [Series { label: "laco", rgb: (214, 39, 40), points: vec![(2.0, 0.0), (4.0, 60.0), (8.0, 80.0)], dots: false, spread: vec![0.0, 5.0, 2.5] }];
-        curve_png(&path, "scale: DS", "vehicles", &s, &[2.0, 4.0, 8.0]).unwrap();
-        let png = Pixmap::load_png(&path).unwrap();
-        // The curve's colour is on the image (the zero point is kept on a linear axis).
-        let red = png.pixels().iter().filter(|p| p.red() > 180 && p.green() < 80 && p.blue() < 80).count();
-        assert!(red > 100, "{red} red pixels");
+        curve_png(&path, "scale: DS", "vehicles", "DS", &s, &[2.0, 4.0, 8.0]).unwrap();
+        let png = tiny_skia::Pixmap::load_png(&path).unwrap();
+        let (w, h) = (png.width(), png.height());
+        let red = |x: u32, y: u32| {
+            let p = png.pixel(x, y).unwrap();
+            p.red() > 180 && p.green() < 80 && p.blue() < 80
+        };
+        // The curve's colour is on the plot (the zero point is kept on a linear axis) and in
+        // the legend's column, which holds nothing else of the data.
+        let in_plot = (0..w - LEGEND_W).flat_map(|x| (0..h).map(move |y| (x, y))).filter(|&(x, y)| red(x, y)).count();
+        let in_legend = (w - LEGEND_W..w).flat_map(|x| (0..h).map(move |y| (x, y))).filter(|&(x, y)| red(x, y)).count();
+        assert!(in_plot > 300, "{in_plot} red pixels in the plot");
+        assert!((20..400).contains(&in_legend), "{in_legend} red pixels in the legend: its line only");
+        // Text: dark anti-aliased pixels left of the plot (the y labels).
+        let grey = (0..78).flat_map(|x| (0..h).map(move |y| (x, y))).filter(|&(x, y)| png.pixel(x, y).is_some_and(|p| p.red() < 120 && p.red() == p.green())).count();
+        assert!(grey > 50, "{grey} text pixels beside the y axis");
         // Nothing positive to draw on a log axis is an error, not a panic.
         let zeros = [Series { label: "z", rgb: (0, 0, 0), points: vec![(1.0, 0.0)], dots: false, spread: Vec::new() }];
-        assert!(loss_png(&dir.join("loss.png"), "t", "x", &zeros).is_err());
-        std::fs::remove_dir_all(&dir).unwrap();
+        assert!(matches!(loss_png(&dir.path().join("loss.png"), "t", "x", "loss", &zeros), Err(PlotError::Empty)));
+        let losses = [Series { label: "drive", rgb: (31, 119, 180), points: (1..100).map(|i| (i as f64, 2.0 / i as f64)).collect(), dots: false, spread: Vec::new() }];
+        loss_png(&dir.path().join("loss.png"), "t", "step", "loss", &losses).unwrap();
     }
 }

@@ -46,6 +46,9 @@ pub enum ExperimentError {
     Json(#[from] serde_json::Error),
     #[error("a run thread panicked")]
     Panicked,
+    /// An experiment's file that does not hold what it should.
+    #[error("{0}")]
+    Input(String),
 }
 
 impl ExperimentError {

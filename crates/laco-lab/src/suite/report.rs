@@ -211,8 +211,16 @@ pub fn plots(r: &ExperimentReport, out: &Path) -> Result<Vec<PathBuf>> {
         let slug: String = g.chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '-' }).collect();
         let name = if slug.is_empty() { format!("{}.png", r.experiment.name()) } else { format!("{}-{}.png", r.experiment.name(), slug.split('-').next().unwrap_or("x")) };
         let path = out.join(name);
-        let x_label = if g.is_empty() { r.experiment.name().to_string() } else { g.clone() };
-        crate::plot::curve_png(&path, &format!("{}: DS (mean and std over seeds)", r.experiment.name()), &x_label, &series, &ticks)?;
+        let x_label = match (r.experiment, g.as_str()) {
+            (Experiment::Depth, _) => "SSKD depth L_comm (% of the layers)".to_string(),
+            (Experiment::Ratio, _) => "CHSA retention ratio (% of the prefix)".to_string(),
+            (Experiment::LatentSteps, _) => "ILD latent steps m".to_string(),
+            (Experiment::Scale, _) => "connected vehicles".to_string(),
+            (_, "drop") => "drop probability".to_string(),
+            (_, "") => r.experiment.name().to_string(),
+            _ => g.clone(),
+        };
+        crate::plot::curve_png(&path, &format!("{}: DS, mean and std over seeds", r.experiment.name()), &x_label, "driving score (DS)", &series, &ticks)?;
         files.push(path);
     }
     Ok(files)

@@ -10,6 +10,7 @@ use laco_sim::map::Map;
 use laco_sim::observation::Observation;
 
 use super::Result;
+use crate::analysis::AttentionStudy;
 use super::report::{pm, stat};
 
 /// Where a study's scenes come from and where its figures go.
@@ -93,16 +94,29 @@ pub fn attention(vla: &Arc<Vla>, map: &Arc<Map>, a: &Study) -> Result<(serde_jso
     for l in 0..layers {
         let _ = writeln!(md, "| {l} | {} | {} | {} | {} |", pm(&over(&|s| s.entropy_ego[l]), 3), pm(&over(&|s| s.entropy_full_fusion[l]), 3), pm(&over(&|s| s.foreign_share_full[l]), 2), pm(&over(&|s| s.foreign_share_sskd[l]), 2));
     }
+    attention_figures(&studies, a.out)?;
+    Ok((serde_json::json!({"experiment": "attention", "suite": a.suite, "seeds": a.seeds, "model": vla.fingerprint()?, "studies": studies}), md))
+}
+
+
+/// The attention study's two figures (`attention-sparsity.png`, `attention-entropy.png`)
+/// from its per-seed studies, the means over seeds; into `out`.
+pub fn attention_figures(studies: &[AttentionStudy], out: &Path) -> Result<()> {
+    let Some(first) = studies.first() else { return Ok(()) };
+    let layers = first.layers;
+    if let Some(k) = studies.iter().position(|s| s.top_share.len() < 100 || s.entropy_ego.len() < layers || s.entropy_full_fusion.len() < layers) {
+        return Err(super::ExperimentError::Input(format!("attention study {k}: fewer than 100 shares or {layers} layers of entropy")));
+    }
+    let over = |f: &dyn Fn(&AttentionStudy) -> f64| stat(&studies.iter().map(f).collect::<Vec<_>>());
     let curve: Vec<(f64, f64)> = (0..100).map(|k| ((k + 1) as f64, over(&|s| s.top_share[k].1).mean)).collect();
     let series = [crate::plot::Series { label: "attention mass share (%)", rgb: (31, 119, 180), points: curve, dots: false, spread: Vec::new() }];
-    crate::plot::curve_png(&a.out.join("attention-sparsity.png"), "attention: top x % of observation tokens", "x %", &series, &[])?;
-    let per_layer = |f: &dyn Fn(&crate::analysis::AttentionStudy, usize) -> f64| (0..layers).map(|l| (l as f64, over(&|s| f(s, l)).mean)).collect::<Vec<_>>();
+    crate::plot::curve_png(&out.join("attention-sparsity.png"), "attention: top x % of observation tokens", "observation tokens kept (top x, %)", "attention mass (%)", &series, &[])?;
+    let per_layer = |f: &dyn Fn(&AttentionStudy, usize) -> f64| (0..layers).map(|l| (l as f64, over(&|s| f(s, l)).mean)).collect::<Vec<_>>();
     let series = [
         crate::plot::Series { label: "ego only", rgb: (31, 119, 180), points: per_layer(&|s, l| s.entropy_ego[l]), dots: false, spread: Vec::new() },
         crate::plot::Series { label: "full-depth fusion", rgb: (214, 39, 40), points: per_layer(&|s, l| s.entropy_full_fusion[l]), dots: false, spread: Vec::new() },
     ];
     let layer_ticks: Vec<f64> = (0..layers).map(|l| l as f64).collect();
-    crate::plot::curve_png(&a.out.join("attention-entropy.png"), "attention entropy per layer", "layer", &series, &layer_ticks)?;
-    Ok((serde_json::json!({"experiment": "attention", "suite": a.suite, "seeds": a.seeds, "model": vla.fingerprint()?, "studies": studies}), md))
+    crate::plot::curve_png(&out.join("attention-entropy.png"), "attention entropy per layer", "layer", "entropy (nats)", &series, &layer_ticks)?;
+    Ok(())
 }
-
