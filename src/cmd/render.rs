@@ -82,7 +82,10 @@ pub fn run(a: RenderArgs) -> Result<ExitCode> {
             bail!("{source}: record {}: tick {} with {} vehicles, the replay is at tick {} with {n}", k + 1, t.tick, t.cavs.len(), world.tick);
         }
         for c in &t.cavs {
-            let p = world.cavs[c.id as usize].state.pose;
+            let Some(cav) = world.cavs.get(c.id as usize) else {
+                bail!("{source}: record {}: vehicle {}, the session has {n}", k + 1, c.id);
+            };
+            let p = cav.state.pose;
             if (p.x - c.pose[0]).abs() > 1e-6 || (p.y - c.pose[1]).abs() > 1e-6 {
                 bail!("the replay left the record at tick {}, vehicle {}: recorded ({:.3}, {:.3}), replayed ({:.3}, {:.3})", t.tick, c.id, c.pose[0], c.pose[1], p.x, p.y);
             }

@@ -61,9 +61,15 @@ impl Session {
 
     /// Reads a session and checks the mode's options.
     pub fn load(path: &Path) -> Result<Session, ProtoError> {
-        let file = |message: String| ProtoError::File { path: path.to_path_buf(), message };
-        let text = std::fs::read_to_string(path).map_err(|e| file(format!("cannot read: {e}")))?;
-        let session: Session = serde_json::from_str(&text).map_err(|e| file(e.to_string()))?;
+        let text = std::fs::read_to_string(path).map_err(|e| ProtoError::File { path: path.to_path_buf(), message: format!("cannot read: {e}") })?;
+        Session::parse(&text, path)
+    }
+
+    /// A session from its JSON `text` (read from `origin`, which errors name), its mode's
+    /// options checked.
+    pub fn parse(text: &str, origin: &Path) -> Result<Session, ProtoError> {
+        let file = |message: String| ProtoError::File { path: origin.to_path_buf(), message };
+        let session: Session = serde_json::from_str(text).map_err(|e| file(e.to_string()))?;
         session.options().map_err(|e| file(e.to_string()))?;
         Ok(session)
     }

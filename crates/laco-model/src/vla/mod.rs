@@ -290,18 +290,22 @@ impl Vla {
             }
             params.push((name, t.clone()));
         }
-        let get = |n: &str| -> Tensor { params.iter().find(|(k, _)| k == n).map(|(_, t)| t.clone()).expect("spec listed above") };
-        let mlp = |n: &str| Mlp {
-            w1: get(&format!("vla.{n}.fc1.weight")),
-            b1: get(&format!("vla.{n}.fc1.bias")),
-            w2: get(&format!("vla.{n}.fc2.weight")),
-            b2: get(&format!("vla.{n}.fc2.bias")),
+        let get = |n: &str| -> Result<Tensor> {
+            params.iter().find(|(k, _)| k == n).map(|(_, t)| t.clone()).ok_or_else(|| ModelError::MissingTensor { path: PathBuf::from("<vla>"), name: n.to_string() })
+        };
+        let mlp = |n: &str| -> Result<Mlp> {
+            Ok(Mlp {
+                w1: get(&format!("vla.{n}.fc1.weight"))?,
+                b1: get(&format!("vla.{n}.fc1.bias"))?,
+                w2: get(&format!("vla.{n}.fc2.weight"))?,
+                b2: get(&format!("vla.{n}.fc2.bias"))?,
+            })
         };
         Ok(Vla {
-            obs_proj: mlp("obs_proj"),
-            state_proj: mlp("state_proj"),
-            route_proj: mlp("route_proj"),
-            head: mlp("motion_head"),
+            obs_proj: mlp("obs_proj")?,
+            state_proj: mlp("state_proj")?,
+            route_proj: mlp("route_proj")?,
+            head: mlp("motion_head")?,
             lm,
             cfg,
             vocab,

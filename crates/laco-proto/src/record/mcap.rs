@@ -17,7 +17,7 @@
 
 use std::collections::BTreeMap;
 use std::io::{BufWriter, Seek, Write};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde::Serialize;
 use serde_json::{Value, json};
@@ -38,20 +38,12 @@ pub fn topics(vehicles: usize) -> Vec<String> {
     t
 }
 
-/// What was written.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct Written {
-    pub path: PathBuf,
-    /// Messages per topic.
-    pub messages: BTreeMap<String, u64>,
-}
-
 /// Writes the recording in `dir` (`session.json`, `ticks.jsonl`, `v2v.jsonl`) and the
 /// route's `score` to `out`. A recording that cannot be read is named by file and line.
-pub fn write_route(dir: &Path, score: &impl Serialize, out: &Path) -> Result<Written, FileError> {
+pub fn write_route(dir: &Path, score: &impl Serialize, out: &Path) -> Result<(), FileError> {
     let session_path = dir.join(SESSION);
-    let session = Session::load(&session_path).map_err(|e| FileError::new(&session_path, e.to_string()))?;
-    let session_text = std::fs::read(&session_path).map_err(|e| FileError::new(&session_path, e.to_string()))?;
+    let session_text = std::fs::read_to_string(&session_path).map_err(|e| FileError::new(&session_path, format!("cannot read: {e}")))?;
+    let session = Session::parse(&session_text, &session_path).map_err(|e| FileError::new(&session_path, e.to_string()))?;
     let ticks: Vec<TickRecord> = read_lines(&dir.join(TICKS))?;
     let v2v: Vec<V2vRecord> = read_lines(&dir.join(V2V))?;
     let score = serde_json::to_value(score).map_err(|e| FileError::new(out, format!("the route's score: {e}")))?;
@@ -62,14 +54,20 @@ pub fn write_route(dir: &Path, score: &impl Serialize, out: &Path) -> Result<Wri
     let ns = |tick: u64| (tick as f64 * tick_s * 1e9).round() as u64;
     let map = session.load_map().map_err(|e| FileError::new(&session_path, format!("its map: {e}")))?;
     w.put("/scene", 0, &scene::map_update(&map)).map_err(fail)?;
+    // The messages each tick shows: deliveries when they become readable, the others when sent.
+    let mut shown: BTreeMap<u64, Vec<&V2vRecord>> = BTreeMap::new();
+    for m in &v2v {
+        shown.entry(m.at_tick.unwrap_or(m.tick)).or_default().push(m);
+    }
     for t in &ticks {
-        w.put("/scene", ns(t.tick), &scene::tick_update(t, &v2v, ns(t.tick))).map_err(fail)?;
+        let messages = shown.get(&t.tick).map_or(&[][..], Vec::as_slice);
+        w.put("/scene", ns(t.tick), &scene::tick_update(t, messages, ns(t.tick))).map_err(fail)?;
         w.tick(t, ns(t.tick)).map_err(fail)?;
     }
     for m in &v2v {
-        w.v2v(m, ns(m.tick)).map_err(fail)?;
+        w.put("/v2v", ns(m.tick), &serde_json::to_value(m).unwrap_or(Value::Null)).map_err(fail)?;
     }
-    w.score(&score, ns(ticks.last().map_or(0, |t| t.tick))).map_err(fail)?;
+    w.put("/score", ns(ticks.last().map_or(0, |t| t.tick)), &score).map_err(fail)?;
     let meta = BTreeMap::from([
         ("route".to_string(), session.route.name.clone()),
         ("comm".to_string(), session.comm.name().to_string()),
@@ -78,10 +76,10 @@ pub fn write_route(dir: &Path, score: &impl Serialize, out: &Path) -> Result<Wri
     ]);
     w.out.write_metadata(&::mcap::records::Metadata { name: "laco".into(), metadata: meta }).map_err(fail)?;
     w.out
-        .attach(&::mcap::Attachment { log_time: 0, create_time: 0, name: SESSION.into(), media_type: "application/json".into(), data: session_text.into() })
+        .attach(&::mcap::Attachment { log_time: 0, create_time: 0, name: SESSION.into(), media_type: "application/json".into(), data: session_text.into_bytes().into() })
         .map_err(fail)?;
     w.out.finish().map_err(fail)?;
-    Ok(Written { path: out.to_path_buf(), messages: w.counts })
+    Ok(())
 }
 
 /// A route's recording as read back from its MCAP file.
@@ -103,7 +101,8 @@ pub fn read_route(path: &Path) -> Result<Recording, FileError> {
     let summary = ::mcap::Summary::read(&bytes).map_err(|e| bad(e.to_string()))?.ok_or_else(|| bad("no MCAP summary (not written to the end?)".into()))?;
     let index = summary.attachment_indexes.iter().find(|a| a.name == SESSION).ok_or_else(|| bad(format!("no {SESSION} attached: not a laco recording")))?;
     let attached = ::mcap::read::attachment(&bytes, index).map_err(|e| bad(e.to_string()))?;
-    let session: Session = serde_json::from_slice(&attached.data).map_err(|e| bad(format!("the attached {SESSION}: {e}")))?;
+    let text = std::str::from_utf8(&attached.data).map_err(|e| bad(format!("the attached {SESSION}: {e}")))?;
+    let session = Session::parse(text, path).map_err(|e| bad(format!("the attached {SESSION}: {e}")))?;
     let tick_s = session.episode.timing.tick_s();
     let mut ticks: BTreeMap<u64, BTreeMap<u32, CavRecord>> = BTreeMap::new();
     let mut v2v = Vec::new();
@@ -221,15 +220,6 @@ impl<W: Write + Seek> RouteWriter<W> {
         }
         Ok(())
     }
-
-    fn v2v(&mut self, m: &V2vRecord, ns: u64) -> ::mcap::McapResult<()> {
-        let v = serde_json::to_value(m).unwrap_or(Value::Null);
-        self.put("/v2v", ns, &v)
-    }
-
-    fn score(&mut self, score: &Value, ns: u64) -> ::mcap::McapResult<()> {
-        self.put("/score", ns, score)
-    }
 }
 
 fn timestamp(ns: u64) -> Value {
@@ -344,8 +334,8 @@ mod scene {
     }
 
     /// One tick: every road user and connected vehicle, replacing the last tick's entity,
-    /// and the V2V messages readable at this tick.
-    pub(super) fn tick_update(t: &TickRecord, v2v: &[V2vRecord], ns: u64) -> Value {
+    /// and `messages`, the V2V messages this tick shows.
+    pub(super) fn tick_update(t: &TickRecord, messages: &[&V2vRecord], ns: u64) -> Value {
         let mut cubes = Vec::new();
         for o in &t.objects {
             let color = if o.hazard {
@@ -368,7 +358,7 @@ mod scene {
         }
         let pos = |id: u32| t.cavs.iter().find(|c| c.id == id).map(|c| [c.pose[0], c.pose[1]]);
         let mut lines = Vec::new();
-        for m in v2v.iter().filter(|m| m.at_tick.map_or(m.tick == t.tick, |a| a == t.tick)) {
+        for m in messages {
             let color = match m.fate.as_str() {
                 "deliver" => rgba(0.1, 0.8, 0.2, 1.0),
                 "lost" => rgba(0.9, 0.1, 0.1, 1.0),
