@@ -94,6 +94,9 @@ fn bad_training_arguments_are_named() {
         (vec!["train", "--out", o, "--features", "laco-world-v99"], "laco-world-v99"),
         (vec!["train", "--out", o, "--dagger-comm", "noncollab,language"], "not language"),
         (vec!["train", "--out", o, "--dagger-comm", "lacoo"], "lacoo"),
+        (vec!["train", "--out", o, "--payload-grad"], "--payload-grad"),
+        (vec!["train", "--out", o, "--payload-grad", "--collab-mix", "1,0"], "--payload-grad"),
+        (vec!["train", "--out", o, "--latent-adapter"], "--init"),
         (vec!["train", "--out", o, "--resume", "--routes", "1", "--seeds", "1", "--max-ticks", "20", "--suite-routes", "false"], "no checkpoint"),
     ] {
         let r = laco(&args);
@@ -190,4 +193,32 @@ fn training_only_what_descriptions_read_leaves_the_driving_weights_as_they_were(
     let r = laco(&args);
     let err = String::from_utf8_lossy(&r.stderr);
     assert!(!r.status.success() && err.contains("--train-only describe trains what descriptions alone read") && !err.contains("episodes recorded"), "{err}");
+}
+
+#[test]
+fn a_latent_adapter_trained_through_payloads_moves_nothing_else() {
+    let tmp = tempfile::tempdir().unwrap();
+    let weights = concat!(env!("CARGO_MANIFEST_DIR"), "/crates/laco-model/weights/ego-only");
+    let out = tmp.path().join("adapter");
+    let args = [
+        "train", "--out", out.to_str().unwrap(), "--init", weights, "--latent-adapter", "--payload-grad", "--train-only", "vla.latent_adapter", "--mix", "0,0,0", "--collab-mix", "0,1", "--collab-depths", "1",
+        "--steps", "2", "--no-dagger", "--max-ticks", "60", "--traffic", "5", "--routes", "2", "--overtake-routes", "0", "--suite-routes", "false", "--seeds", "1", "--batch", "4",
+    ];
+    let r = laco(&args);
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(r.status.success(), "{err}");
+    assert!(err.contains("adding a latent adapter at the identity") && err.contains("parameters (vla.latent_adapter)"), "{err}");
+    let (before, after) = (laco_model::vla::Vla::load(weights).unwrap(), laco_model::vla::Vla::load(out.join("model")).unwrap());
+    let a = after.latent_adapter().expect("the trained model keeps its adapter");
+    let d = a.dims()[0];
+    let eye = laco_model::candle_core::Tensor::eye(d, laco_model::candle_core::DType::F32, &laco_model::candle_core::Device::Cpu).unwrap();
+    let off: f32 = (a - &eye).unwrap().abs().unwrap().sum_all().unwrap().to_scalar().unwrap();
+    assert!(off > 0.0, "the receivers' loss moved the adapter");
+    let mut rest = after.named_parameters();
+    rest.retain(|(n, _)| n != laco_model::vla::LATENT_ADAPTER);
+    assert_eq!(rest.len(), before.named_parameters().len());
+    for ((name, x), (_, y)) in before.named_parameters().iter().zip(&rest) {
+        let moved: f32 = (x - y).unwrap().abs().unwrap().sum_all().unwrap().to_scalar().unwrap();
+        assert_eq!(moved, 0.0, "{name} moved");
+    }
 }

@@ -167,6 +167,17 @@ pub struct TrainArgs {
     /// refused.
     #[arg(long, value_delimiter = ',', value_name = "NAMES")]
     pub train_only: Vec<String>,
+    /// Give the --init model a latent adapter: a learnt `[d, d]` map after ILD's
+    /// closed-form W_a, starting at the identity, that only latent steps read. With
+    /// --payload-grad --train-only vla.latent_adapter a model learns what to send while it
+    /// drives alone bit-identically.
+    #[arg(long, requires = "init")]
+    pub latent_adapter: bool,
+    /// Payload batches keep the sender's latent steps in the graph, so the receiver's
+    /// driving loss trains what the sender's latent steps depend on (needs a payload share
+    /// in --collab-mix).
+    #[arg(long)]
+    pub payload_grad: bool,
 }
 
 #[derive(Serialize)]
@@ -245,14 +256,15 @@ struct Validation {
 /// The payloads of collaboration batches: each sample's collaborator view turned into its
 /// LACO payload by the model as it is, through the run-time code
 /// ([`laco_agent::comm::training_payload`]), cut to one of `depths` (picked by a hash of
-/// the sample, so a resumed run picks the same).
-fn payload_maker(depths: Vec<usize>) -> impl Fn(&Vla, &Sample, usize) -> laco_model::Result<Option<laco_model::vla::TrainPayload>> {
+/// the sample, so a resumed run picks the same); with `grad` attached to the sender's
+/// latent steps (`--payload-grad`).
+fn payload_maker(depths: Vec<usize>, grad: bool) -> impl Fn(&Vla, &Sample, usize) -> laco_model::Result<Option<laco_model::vla::TrainPayload>> {
     move |vla, s, prefix| {
         let Some(view) = &s.collab else { return Ok(None) };
         let h = laco_common::hash::fnv1a(s.frame.state.iter().chain(&view.frame.state).map(|x| u64::from(x.to_bits())));
         let depth = depths[(h % depths.len() as u64) as usize].min(vla.lm.num_layers());
         let opts = laco_proto::CommOptions { sskd_depth: laco_proto::Depth::Layers(depth), ..Default::default() };
-        laco_agent::comm::training_payload(vla, view, &opts, prefix)
+        laco_agent::comm::training_payload(vla, view, &opts, prefix, grad)
     }
 }
 
@@ -292,7 +304,7 @@ fn validate(vla: &Vla, data: &[Sample], step: usize, labels: laco_model::vla::La
 pub fn run(args: TrainArgs) -> Result<ExitCode> {
     check_args(&args)?;
     let collab = args.collab_mix.iter().any(|m| *m > 0.0);
-    let payloads = payload_maker(args.collab_depths.clone());
+    let payloads = payload_maker(args.collab_depths.clone(), args.payload_grad);
     let dagger_at = dagger_steps(&args)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("--out: cannot create {}", args.out.display()))?;
     let ck = args.out.join("checkpoint");
@@ -354,8 +366,11 @@ fn jobs(args: &TrainArgs) -> usize {
 
 /// The checks of `laco train`'s arguments that clap cannot make.
 fn check_args(args: &TrainArgs) -> Result<()> {
-    if args.mix.len() != 3 || args.mix.iter().any(|m| !m.is_finite() || *m < 0.0) || args.mix.iter().sum::<f64>() <= 0.0 {
-        bail!("--mix: give three shares, drive,describe,context, each at least 0 and not all 0 (got {:?})", args.mix);
+    if args.mix.len() != 3 || args.mix.iter().any(|m| !m.is_finite() || *m < 0.0) {
+        bail!("--mix: give three shares, drive,describe,context, each at least 0 (got {:?})", args.mix);
+    }
+    if args.mix.iter().chain(&args.collab_mix).sum::<f64>() <= 0.0 {
+        bail!("--mix and --collab-mix: every share is 0, so no task would train (got --mix {:?} --collab-mix {:?})", args.mix, args.collab_mix);
     }
     if args.steps == 0 || args.batch == 0 || args.shift_repeat == 0 || args.caution_repeat == 0 {
         bail!("--steps, --batch, --shift-repeat and --caution-repeat must be at least 1");
@@ -378,6 +393,9 @@ fn check_args(args: &TrainArgs) -> Result<()> {
     let collab = args.collab_mix.iter().any(|m| *m > 0.0);
     if args.train_only.iter().any(|p| p == "describe") && (args.mix[0] > 0.0 || args.mix[2] > 0.0 || collab) {
         bail!("--train-only describe trains what descriptions alone read, so driving batches would train none of it: give --mix 0,SHARE,0 and --collab-mix 0,0 (got --mix {:?} --collab-mix {:?})", args.mix, args.collab_mix);
+    }
+    if args.payload_grad && args.collab_mix[1] <= 0.0 {
+        bail!("--payload-grad trains through the payloads of payload batches: give --collab-mix a payload share above 0 (got {:?})", args.collab_mix);
     }
     if args.sensor_labels && !collab {
         bail!("--sensor-labels: the sensor expert's labels are recorded by collaboration rollouts; give --collab-mix too");
@@ -444,6 +462,12 @@ fn make_trainer(args: &TrainArgs, vocab: &Vocab, ck: &std::path::Path) -> Result
         let (vla, varmap) = Vla::load_trainable(dir).with_context(|| format!("--init {}", dir.display()))?;
         laco_agent::drive::check_model(&vla).map_err(|e| anyhow::anyhow!("--init {}: {e}", dir.display()))?;
         eprintln!("fine-tuning {} (fingerprint {})", dir.display(), vla.fingerprint()?);
+        let (vla, varmap) = if args.latent_adapter {
+            eprintln!("adding a latent adapter at the identity");
+            vla.with_latent_adapter().with_context(|| format!("--init {} --latent-adapter", dir.display()))?
+        } else {
+            (vla, varmap)
+        };
         let own = features::Layout::of(&vla);
         match args.features.filter(|&l| l != own) {
             None => {
@@ -477,6 +501,7 @@ fn make_trainer(args: &TrainArgs, vocab: &Vocab, ck: &std::path::Path) -> Result
             state_dim: new_layout.state_dim(),
             route_dim: features::ROUTE_DIM,
             vocab: vocab.words().to_vec(),
+            latent_adapter: false,
         };
         let (vla, varmap) = Vla::new_trainable(lm, vc, args.seed).context("model configuration")?;
         let train_only = trained_parts(&args.train_only, &vla)?;

@@ -425,7 +425,7 @@ fn training_fuses_a_payload_as_run_time_does() {
             let mut tr = rx.prefill(rx_obs).unwrap();
             (rx.decide(&mut tr, &[(9, Received::Kv(p))]).unwrap(), rx.ego_decision(&mut tr).unwrap())
         };
-        let payloads = |v: &Vla, s: &Sample, prefix: usize| laco_agent::comm::training_payload(v, s.collab.as_ref().unwrap(), &opts, prefix);
+        let payloads = |v: &Vla, s: &Sample, prefix: usize| laco_agent::comm::training_payload(v, s.collab.as_ref().unwrap(), &opts, prefix, false);
         let trained = model.batch_motions(&Batch { samples: samples.iter().collect(), task: Task::DriveWithPayload, labels: Default::default() }, &payloads).unwrap();
         for (k, (rx, tx)) in [(&a, &b), (&b, &a)].into_iter().enumerate() {
             let (fused, alone) = run_time(rx, tx);
@@ -436,4 +436,60 @@ fn training_fuses_a_payload_as_run_time_does() {
             assert!(moved > 1e-4, "depth {depth}, vehicle {k}: the payload changes the decision at all");
         }
     }
+}
+
+#[test]
+fn a_latent_adapter_changes_what_is_sent_and_learns_from_the_receiver_not_how_it_drives_alone() {
+    use laco_agent::features::{self, EgoMemory};
+    use laco_model::vla::{Batch, CollabView, Motion, Sample, Task, LATENT_ADAPTER};
+    let (a, b) = two_views();
+    let plain = vla();
+    let (adapted, varmap) = plain.with_latent_adapter().unwrap();
+    let adapted = Arc::new(adapted);
+    let opts = CommOptions::default();
+    let send = |model: &Arc<Vla>| {
+        let mut tx = CommAgent::new(model.clone(), RigSpec::front(), CommMode::Laco, opts.clone()).unwrap();
+        let mut t = tx.prefill(&b).unwrap();
+        let Some(Outgoing::Kv(p)) = tx.outgoing(&mut t).unwrap() else { panic!("laco sends KV") };
+        let mut rx = CommAgent::new(model.clone(), RigSpec::front(), CommMode::Laco, opts.clone()).unwrap();
+        let mut r = rx.prefill(&a).unwrap();
+        let fused = rx.decide(&mut r, &[(1, Received::Kv(p.clone()))]).unwrap();
+        (p, fused, rx.ego_decision(&mut r).unwrap())
+    };
+    // At the identity it sends what the plain model sends.
+    let (p0, fused0, alone0) = send(&plain);
+    let (p1, fused1, alone1) = send(&adapted);
+    assert_eq!(alone1, alone0);
+    let l = p0.num_layers() - 1;
+    assert!(max_diff(&p1.layer(l).unwrap().k, &p0.layer(l).unwrap().k) < 1e-4);
+    let gap = fused1.targets().iter().zip(fused0.targets()).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+    assert!(gap < 1e-3, "identity adapter: {gap}");
+    // The receiver's loss reaches the sender's adapter through the payload, only when asked.
+    let view = |o: &Observation| {
+        let mut m = EgoMemory::default();
+        m.update(o);
+        (features::frame(features::Layout::of(&adapted), o, &RigSpec::front(), &m), adapted.vocab().encode(laco_agent::text::instruction(o.command)))
+    };
+    let ((fa, ia), (fb, ib)) = (view(&a), view(&b));
+    let sample = Sample { frame: fa, instruction: ia, shared_motion: Some(Motion { v_des: 1.0, ..Motion::default() }), collab: Some(CollabView { sender: 1, frame: fb, instruction: ib }), ..Sample::default() };
+    let batch = Batch { samples: vec![&sample], task: Task::DriveWithPayload, labels: Default::default() };
+    let var = varmap.data().lock().unwrap().get(LATENT_ADAPTER).unwrap().clone();
+    for grad in [true, false] {
+        let payloads = |v: &Vla, s: &Sample, prefix: usize| laco_agent::comm::training_payload(v, s.collab.as_ref().unwrap(), &opts, prefix, grad);
+        let (loss, _) = adapted.batch_loss_with(&batch, &payloads).unwrap();
+        let grads = loss.backward().unwrap();
+        let norm = grads.get(var.as_tensor()).map(|g| g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap());
+        if grad {
+            assert!(norm.is_some_and(|n| n > 0.0 && n.is_finite()), "gradient of the adapter: {norm:?}");
+        } else {
+            assert!(norm.is_none_or(|n| n == 0.0), "a detached payload trains nothing: {norm:?}");
+        }
+    }
+    // Moved off the identity, it changes the latent part of the payload but not the ego's decision.
+    let d = var.as_tensor().dims()[0];
+    let moved: Vec<f32> = (0..d * d).map(|k| if k % (d + 1) == 0 { 1.0 } else if k % 7 == 0 { 0.3 } else { 0.0 }).collect();
+    var.set(&Tensor::from_vec(moved, (d, d), &Device::Cpu).unwrap()).unwrap();
+    let (p2, _, alone2) = send(&adapted);
+    assert_eq!(alone2, alone0, "ego-only driving never reads the adapter");
+    assert!(max_diff(&p2.layer(0).unwrap().k, &p0.layer(0).unwrap().k) > 1e-3, "the latent steps' keys move");
 }

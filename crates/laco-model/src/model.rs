@@ -103,6 +103,8 @@ pub(crate) enum InitKind {
     Normal,
     One,
     Zero,
+    /// The identity matrix (square parameters only).
+    Identity,
 }
 
 /// Name, shape and initialisation of one parameter, in Hugging Face naming.
@@ -261,6 +263,7 @@ impl Model {
                 },
                 InitKind::One => Init::Const(1.0),
                 InitKind::Zero => Init::Const(0.0),
+                InitKind::Identity => return Err(ModelError::Input(format!("{}: the backbone has no identity-initialised parameter", s.name))),
             };
             Ok(vb.get_with_hints(s.shape.as_slice(), &s.name, init)?)
         };
@@ -284,6 +287,7 @@ impl Model {
                 }
                 InitKind::One => Tensor::ones(s.shape.as_slice(), DType::F32, &device)?,
                 InitKind::Zero => Tensor::zeros(s.shape.as_slice(), DType::F32, &device)?,
+                InitKind::Identity => Tensor::eye(s.shape[0], DType::F32, &device)?,
             };
             tensors.insert(s.name, t);
         }

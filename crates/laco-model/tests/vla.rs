@@ -13,7 +13,7 @@ const ROUTE: usize = 3;
 fn config() -> (ModelConfig, VlaConfig) {
     let lm = ModelConfig::llama(0, 32, 48, 2, 4, 2);
     let words = ["vehicle", "pedestrian", "ahead", "left", "right", "stop", "go", "slow", "1", "2"];
-    let vc = VlaConfig { format: VlaConfig::FORMAT, features: "test-v1".into(), obs_dim: OBS, state_dim: STATE, route_dim: ROUTE, vocab: words.iter().map(|s| s.to_string()).collect() };
+    let vc = VlaConfig { format: VlaConfig::FORMAT, features: "test-v1".into(), obs_dim: OBS, state_dim: STATE, route_dim: ROUTE, vocab: words.iter().map(|s| s.to_string()).collect(), latent_adapter: false };
     (lm, vc)
 }
 
@@ -152,6 +152,28 @@ fn save_load_and_bytes_give_the_same_decisions() {
     // The same folder reads as a plain language model too.
     let plain = laco_model::Model::load(dir.path()).unwrap();
     assert_eq!(plain.config().vocab_size, loaded.vocab().len());
+}
+
+#[test]
+fn a_latent_adapter_starts_at_the_identity_and_round_trips() {
+    let (lm, vc) = config();
+    let (vla, _) = Vla::new_trainable(lm, vc, 7).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    vla.save(dir.path()).unwrap();
+    let cfg = std::fs::read_to_string(dir.path().join("config.json")).unwrap();
+    assert!(!cfg.contains("latent_adapter"), "a model without an adapter writes no field, so its fingerprint stays");
+    assert!(vla.latent_adapter().is_none());
+    let (adapted, varmap) = vla.with_latent_adapter().unwrap();
+    let a = adapted.latent_adapter().expect("the copy has an adapter");
+    assert_eq!(a.to_vec2::<f32>().unwrap(), Tensor::eye(32, laco_model::candle_core::DType::F32, &laco_model::candle_core::Device::Cpu).unwrap().to_vec2::<f32>().unwrap());
+    assert!(varmap.data().lock().unwrap().contains_key(laco_model::vla::LATENT_ADAPTER), "the adapter is a variable");
+    assert!(adapted.with_latent_adapter().is_err(), "a second adapter is refused");
+    let s = sample(2, 4);
+    assert_eq!(adapted.decide(&prompt(&s, true), None).unwrap(), vla.decide(&prompt(&s, true), None).unwrap(), "no decision reads the adapter");
+    adapted.save(dir.path()).unwrap();
+    let loaded = Vla::load(dir.path()).unwrap();
+    assert_eq!(loaded.latent_adapter().unwrap().to_vec2::<f32>().unwrap(), a.to_vec2::<f32>().unwrap());
+    assert_ne!(loaded.fingerprint().unwrap(), vla.fingerprint().unwrap());
 }
 
 #[test]

@@ -90,6 +90,8 @@ pub struct CommAgent {
     mode: &'static dyn ModelMode,
     opts: CommOptions,
     realign: Option<ild::Realignment>,
+    /// How the latent steps run: fused kernels, or differentiable for training.
+    latent_exec: Exec,
     shape: ModelShape,
     l_comm: usize,
     layout: features::Layout,
@@ -104,14 +106,18 @@ impl CommAgent {
             return Err(ModelError::Input("perception sharing feeds the rule-based expert, not the model".into()));
         };
         let realign = if mode.uses_latent_steps() && opts.steps() > 0 {
-            Some(ild::Realignment::compute(&vla.lm, ild::DEFAULT_RIDGE)?)
+            let r = ild::Realignment::compute(&vla.lm, ild::DEFAULT_RIDGE)?;
+            Some(match vla.latent_adapter() {
+                Some(a) => r.adapted(a)?,
+                None => r,
+            })
         } else {
             None
         };
         let shape = ModelShape::of(&vla);
         let l_comm = opts.sskd_depth.layers_of(shape.layers);
         let layout = features::Layout::of(&vla);
-        Ok(CommAgent { vla, rig, mode, opts, realign, shape, l_comm, layout, memory: EgoMemory::default() })
+        Ok(CommAgent { vla, rig, mode, opts, realign, latent_exec: Exec::Fused, shape, l_comm, layout, memory: EgoMemory::default() })
     }
 
     /// An ego-only (`noncollab`) agent: nothing to set up, so nothing can fail.
@@ -120,7 +126,20 @@ impl CommAgent {
         let opts = CommOptions::default();
         let l_comm = opts.sskd_depth.layers_of(shape.layers);
         let layout = features::Layout::of(&vla);
-        CommAgent { vla, rig, mode: &modes::noncollab::Noncollab, opts, realign: None, shape, l_comm, layout, memory: EgoMemory::default() }
+        CommAgent { vla, rig, mode: &modes::noncollab::Noncollab, opts, realign: None, latent_exec: Exec::Fused, shape, l_comm, layout, memory: EgoMemory::default() }
+    }
+
+    /// This agent with its latent steps in the graph ([`Exec::Differentiable`]), so a loss
+    /// on what a receiver decides from its payload trains what the steps depend on (the
+    /// latent adapter). For training: slower than the fused kernels.
+    pub fn with_latent_gradients(mut self) -> CommAgent {
+        self.latent_exec = Exec::Differentiable;
+        self
+    }
+
+    /// How the latent steps run.
+    pub(crate) fn latent_exec(&self) -> Exec {
+        self.latent_exec
     }
 
     pub fn mode(&self) -> CommMode {
@@ -223,12 +242,15 @@ impl CommAgent {
 /// The fused payload of a collaboration training sample: `view`'s LACO payload as `vla`
 /// makes it now (ILD, CHSA and SSKD at `opts`, by [`CommAgent::outgoing`]), fused by
 /// [`fusion::fuse`] for a receiver whose prefix has `receiver_prefix` tokens, exactly as
-/// at run time. `None` when the payload is empty.
-pub fn training_payload(vla: &Vla, view: &laco_model::vla::CollabView, opts: &CommOptions, receiver_prefix: usize) -> Result<Option<laco_model::vla::TrainPayload>> {
+/// at run time. `None` when the payload is empty. With `grad` the latent steps run in the
+/// graph ([`CommAgent::with_latent_gradients`]) and the payload stays attached to it, so
+/// the receiver's loss reaches the sender's latent adapter; without, it is detached.
+pub fn training_payload(vla: &Vla, view: &laco_model::vla::CollabView, opts: &CommOptions, receiver_prefix: usize, grad: bool) -> Result<Option<laco_model::vla::TrainPayload>> {
     let agent = CommAgent::new(Arc::new(vla.clone()), RigSpec::front(), CommMode::Laco, opts.clone())?;
+    let agent = if grad { agent.with_latent_gradients() } else { agent };
     let mut tick = agent.prefill_frame(&view.frame, &view.instruction)?;
     let Some(Outgoing::Kv(p)) = agent.outgoing(&mut tick)? else { return Ok(None) };
-    let p = p.detach();
+    let p = if grad { p } else { p.detach() };
     let fused = fusion::fuse(&vla.lm, std::slice::from_ref(&p), opts.sskd.then_some(agent.l_comm), receiver_prefix as u32)?;
     if fused.foreign.is_empty() {
         return Ok(None);

@@ -79,6 +79,18 @@ impl Realignment {
         Ok(Realignment { w_a, target_norm: target_norm as f32, ridge })
     }
 
+    /// This realignment followed by the learnt map `adapter` (`[d, d]`, the model's
+    /// [`laco_model::vla::Vla::latent_adapter`]): `W_a A`, so a latent input is
+    /// `h W_a A` rescaled. Computed in the graph, so a gradient reaches `A`.
+    pub fn adapted(self, adapter: &Tensor) -> Result<Realignment> {
+        let d = self.w_a.dims()[0];
+        if adapter.dims() != [d, d] {
+            return Err(ModelError::Input(format!("latent adapter of shape {:?}, W_a is [{d}, {d}]", adapter.dims())));
+        }
+        let w_a = self.w_a.matmul(&adapter.to_dtype(DType::F32)?)?;
+        Ok(Realignment { w_a, ..self })
+    }
+
     /// Realigns hidden states `[T, d]` (after the final norm) into input embeddings
     /// `[T, d]`: `h W_a`, each row rescaled to [`Realignment::target_norm`].
     pub fn align(&self, hidden: &Tensor) -> Result<Tensor> {
@@ -114,10 +126,17 @@ pub struct LatentTrace {
 /// appending one position to `cache`. No token is decoded. With `capture_attention` the
 /// attention of each step is kept (CHSA scores prefill tokens with it).
 pub fn latent_steps(model: &Model, realign: &Realignment, cache: &mut KvCache, last: &Tensor, m: usize, capture_attention: bool) -> Result<LatentTrace> {
+    latent_steps_with(model, realign, cache, last, m, capture_attention, Exec::Fused)
+}
+
+/// [`latent_steps`] run by `exec`: [`Exec::Differentiable`] keeps the steps in the graph,
+/// so the receiver's loss trains what they depend on (training); [`Exec::Fused`] is
+/// inference.
+pub fn latent_steps_with(model: &Model, realign: &Realignment, cache: &mut KvCache, last: &Tensor, m: usize, capture_attention: bool, exec: Exec) -> Result<LatentTrace> {
     let mut current = last.clone();
     let mut hidden = Vec::with_capacity(m);
     let mut attention = Vec::new();
-    let opts = ForwardOptions { capture_attention, exec: Exec::Fused, ..ForwardOptions::default() };
+    let opts = ForwardOptions { capture_attention, exec, ..ForwardOptions::default() };
     for _ in 0..m {
         let e = realign.align(&current)?.to_dtype(model.dtype())?;
         let out = model.forward_embeds(&e, cache, &opts)?;

@@ -69,6 +69,11 @@ pub struct VlaConfig {
     pub route_dim: usize,
     /// The non-special words of the vocabulary, in id order after [`SPECIALS`].
     pub vocab: Vec<String>,
+    /// Whether the model holds `vla.latent_adapter` (`[d, d]`), a learnt map after ILD's
+    /// closed-form realignment `W_a` that only latent steps use (see
+    /// [`Vla::latent_adapter`]); absent from the file when false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub latent_adapter: bool,
 }
 
 impl VlaConfig {
@@ -258,8 +263,14 @@ fn vla_specs(vc: &VlaConfig, d: usize) -> Vec<(String, Vec<usize>, InitKind, f64
     mlp("state_proj", vc.state_dim, d, 0.02);
     mlp("route_proj", vc.route_dim, d, 0.02);
     mlp("motion_head", d, MOTION_OUT, 0.02);
+    if vc.latent_adapter {
+        out.push((LATENT_ADAPTER.to_string(), vec![d, d], InitKind::Identity, 0.0));
+    }
     out
 }
+
+/// The name of the latent adapter's parameter (see [`Vla::latent_adapter`]).
+pub const LATENT_ADAPTER: &str = "vla.latent_adapter";
 
 /// The driving VLA (see the module docs).
 #[derive(Clone, Debug)]
@@ -271,6 +282,7 @@ pub struct Vla {
     state_proj: Mlp,
     route_proj: Mlp,
     head: Mlp,
+    latent_adapter: Option<Tensor>,
     /// The `vla.*` parameters under their names, for saving.
     params: Vec<(String, Tensor)>,
 }
@@ -306,6 +318,7 @@ impl Vla {
             state_proj: mlp("state_proj")?,
             route_proj: mlp("route_proj")?,
             head: mlp("motion_head")?,
+            latent_adapter: if cfg.latent_adapter { Some(get(LATENT_ADAPTER)?) } else { None },
             lm,
             cfg,
             vocab,
@@ -333,6 +346,7 @@ impl Vla {
                     InitKind::Normal => Tensor::from_vec((0..n).map(|_| (rng.normal() * std) as f32).collect::<Vec<f32>>(), shape.as_slice(), &Device::Cpu)?,
                     InitKind::One => Tensor::ones(shape.as_slice(), DType::F32, &Device::Cpu)?,
                     InitKind::Zero => Tensor::zeros(shape.as_slice(), DType::F32, &Device::Cpu)?,
+                    InitKind::Identity => Tensor::eye(shape[0], DType::F32, &Device::Cpu)?,
                 };
                 let var = candle_core::Var::from_tensor(&t)?;
                 tensors.insert(name.clone(), var.as_tensor().clone());
@@ -394,6 +408,27 @@ impl Vla {
             }
         }
         Self::trainable(self.lm.config().clone(), cfg, params)
+    }
+
+    /// A trainable copy of this model with a latent adapter ([`Vla::latent_adapter`]) at
+    /// the identity, so until training moves it the copy decides, and sends, exactly as
+    /// this model does. Refused when the model already has one.
+    pub fn with_latent_adapter(&self) -> Result<(Vla, VarMap)> {
+        if self.cfg.latent_adapter {
+            return Err(ModelError::Input("the model already has a latent adapter".into()));
+        }
+        let cfg = VlaConfig { latent_adapter: true, ..self.cfg.clone() };
+        let d = self.lm.config().hidden_size;
+        let mut params = self.named_parameters();
+        params.push((LATENT_ADAPTER.to_string(), Tensor::eye(d, DType::F32, &Device::Cpu)?));
+        Self::trainable(self.lm.config().clone(), cfg, params)
+    }
+
+    /// ILD's learnt map after the realignment `W_a`, `[d, d]` (`h W_a A`, then rescaled):
+    /// only latent steps read it, so ego-only driving never depends on it. `None`: the
+    /// model has none and ILD is the paper's training-free `W_a` alone.
+    pub fn latent_adapter(&self) -> Option<&Tensor> {
+        self.latent_adapter.as_ref()
     }
 
     /// A copy of this model whose parameters that `only` touches ([`TrainedPart`]) are

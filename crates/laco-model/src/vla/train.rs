@@ -55,6 +55,10 @@ impl Task {
     /// Whether this task's loss reaches the parameter `name`: descriptions end in the LM
     /// head and never read the motion head, driving the other way round.
     pub fn reaches(self, name: &str) -> bool {
+        if selects(super::LATENT_ADAPTER, name) {
+            // Only latent steps read it, and only payloads carry them.
+            return self == Task::DriveWithPayload;
+        }
         match self {
             Task::Describe => !selects("vla.motion_head", name),
             _ => !selects("lm_head", name),
@@ -72,7 +76,9 @@ pub struct CollabView {
 
 /// A collaborator's payload fused for one training sample: what the ego's `<act>` query
 /// attends to beside its own prefix, and the query's position after the band of received
-/// tokens (see laco-agent's `laco::fusion`).
+/// tokens (see laco-agent's `laco::fusion`). Its tensors may carry gradients back to what
+/// made them (the sender's latent steps, `laco train --payload-grad`); detach them
+/// otherwise.
 #[derive(Clone, Debug)]
 pub struct TrainPayload {
     pub foreign: crate::cache::ForeignKv,
@@ -455,8 +461,10 @@ impl Vla {
             let pad = |x: Option<&Tensor>, n: usize| -> Result<Tensor> {
                 let zeros = || Tensor::zeros((nkv, f_max - n, hd), DType::F32, &dev);
                 Ok(match x {
-                    Some(x) if n == f_max => x.to_dtype(DType::F32)?.detach(),
-                    Some(x) => Tensor::cat(&[&x.to_dtype(DType::F32)?.detach(), &zeros()?], 1)?,
+                    // Not detached: a payload made with gradients ([`TrainPayload`])
+                    // trains what made it.
+                    Some(x) if n == f_max => x.to_dtype(DType::F32)?,
+                    Some(x) => Tensor::cat(&[&x.to_dtype(DType::F32)?, &zeros()?], 1)?,
                     None => Tensor::zeros((nkv, f_max, hd), DType::F32, &dev)?,
                 })
             };

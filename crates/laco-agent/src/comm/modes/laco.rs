@@ -39,7 +39,7 @@ impl ModelMode for Laco {
         let mut cache = ego.cache;
         let m = opts.steps();
         let trace = match agent.realignment() {
-            Some(r) if m > 0 => Some(ild::latent_steps(&agent.vla().lm, r, &mut cache, &ego.hidden, m, opts.chsa)?),
+            Some(r) if m > 0 => Some(ild::latent_steps_with(&agent.vla().lm, r, &mut cache, &ego.hidden, m, opts.chsa, agent.latent_exec())?),
             _ => None,
         };
         // CHSA picks among the observation tokens (patches and objects), as the paper's

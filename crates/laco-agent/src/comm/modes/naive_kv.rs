@@ -24,7 +24,7 @@ impl ModelMode for NaiveKv {
         let ego = agent.ego_step(tick)?;
         let mut cache = ego.cache;
         if let Some(r) = agent.realignment() {
-            ild::latent_steps(&agent.vla().lm, r, &mut cache, &ego.hidden, agent.options().steps(), false)?;
+            ild::latent_steps_with(&agent.vla().lm, r, &mut cache, &ego.hidden, agent.options().steps(), false, agent.latent_exec())?;
         }
         Ok(Some(Outgoing::Kv(cache)))
     }
