@@ -71,13 +71,16 @@ fn a_recorded_route_is_one_mcap_file_with_foxglove_schemas() {
     let mut poses: std::collections::BTreeMap<String, Vec<serde_json::Value>> = Default::default();
     let mut score = None;
     let mut scene = Vec::new();
+    let mut others: std::collections::BTreeMap<String, Vec<serde_json::Value>> = Default::default();
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
         let schema = m.channel.schema.as_ref().expect("every channel has a schema");
         schemas.insert(m.channel.topic.clone(), (schema.name.clone(), schema.encoding.clone(), m.channel.message_encoding.clone()));
         *counts.entry(m.channel.topic.clone()).or_default() += 1;
         let body: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
-        if m.channel.topic.ends_with("/pose") {
+        if m.channel.topic.ends_with("/decision") || m.channel.topic.ends_with("/comm") {
+            others.entry(m.channel.topic.clone()).or_default().push(body);
+        } else if m.channel.topic.ends_with("/pose") {
             poses.entry(m.channel.topic.clone()).or_default().push(body);
         } else if m.channel.topic == "/score" {
             score = Some(body);
@@ -85,6 +88,9 @@ fn a_recorded_route_is_one_mcap_file_with_foxglove_schemas() {
             scene.push(body);
         }
     }
+    // Decisions and receive counters: one per tick a vehicle drives.
+    let active = |v: usize| ticks.iter().filter(|t| t["cavs"][v]["active"] == true).count();
+    assert!(active(0) > 100 && active(1) > 100);
     let expect = [
         ("/scene", "foxglove.SceneUpdate", ticks.len() + 1),
         ("/tf", "foxglove.FrameTransforms", ticks.len()),
@@ -92,6 +98,10 @@ fn a_recorded_route_is_one_mcap_file_with_foxglove_schemas() {
         ("/cav1/pose", "foxglove.PoseInFrame", ticks.len()),
         ("/cav0/state", "laco.CavState", ticks.len()),
         ("/cav1/state", "laco.CavState", ticks.len()),
+        ("/cav0/decision", "laco.Decision", active(0)),
+        ("/cav1/decision", "laco.Decision", active(1)),
+        ("/cav0/comm", "laco.CommCounters", active(0)),
+        ("/cav1/comm", "laco.CommCounters", active(1)),
         ("/v2v", "laco.V2vEvent", v2v_lines),
         ("/score", "laco.RouteScore", 1),
     ];
@@ -125,7 +135,19 @@ fn a_recorded_route_is_one_mcap_file_with_foxglove_schemas() {
     assert!((1..scene.len()).all(|k| boxes(k) == objects_at(k) + 2), "a box per recorded road user and vehicle");
     let red = |c: &serde_json::Value| c["color"]["r"].as_f64() == Some(0.9) && c["color"]["g"].as_f64() == Some(0.1);
     assert!((1..scene.len()).any(|k| entity(k)["cubes"].as_array().unwrap().iter().any(red)), "the hazard in red");
-    assert!((1..scene.len()).any(|k| !entity(k)["lines"].as_array().unwrap().is_empty()), "V2V messages as lines");
+    // Each driving vehicle's sensor coverage (a fan per camera), then the V2V messages.
+    let session: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(rec.join("r09/session.json")).unwrap()).unwrap();
+    let cameras = session["episode"]["rig"]["cameras"].as_array().unwrap().len();
+    let driving_at = |k: usize| ticks[k - 1]["cavs"].as_array().unwrap().iter().filter(|c| c["active"] == true).count();
+    let lines = |k: usize| entity(k)["lines"].as_array().unwrap().len();
+    assert!(cameras > 0 && (1..scene.len()).all(|k| lines(k) >= driving_at(k) * cameras), "every driving vehicle's coverage");
+    assert!((1..scene.len()).any(|k| lines(k) > driving_at(k) * cameras), "V2V messages as lines");
+    // The sensor expert says what it decided; perception sharing counts what it fused.
+    let first = &others["/cav0/decision"][0];
+    assert_eq!(first, &ticks[0]["cavs"][0]["decision"], "the decision recorded is the agent's");
+    assert!(first["v_des"].as_f64().is_some_and(|v| v > 0.0) && first.get("stop_m").is_some(), "{first}");
+    let last = others["/cav1/comm"].last().unwrap();
+    assert!(last["accepted"].as_u64().is_some_and(|n| n > 0) && last["rejected"] == 0, "{last}");
     // The score is the route's, as the run reported it.
     let score = score.unwrap();
     for v in 0..2 {

@@ -172,6 +172,15 @@ impl Driver for ModelDriver {
     fn reason(&self) -> &str {
         &self.reason
     }
+
+    fn decision(&self) -> Option<laco_sim::driver::Decision> {
+        Some(decision_of(&self.last))
+    }
+}
+
+/// A model's motion as the decision a recording shows.
+pub fn decision_of(m: &Motion) -> laco_sim::driver::Decision {
+    laco_sim::driver::Decision { v_des: f64::from(m.v_des), stop_m: m.stop_m.map(f64::from), lead_mps: f64::from(m.lead_mps), shift_m: f64::from(m.shift_m) }
 }
 
 /// A driver factory for `laco_sim`'s episodes: the VLA for every vehicle.

@@ -105,7 +105,7 @@ pub mod agent_to_sim {
     /// A control decision (CARLA convention: steer in [-1, 1], positive right).
     #[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
     #[repr(C)]
-    #[type_name("laco::ControlMsg/2")]
+    #[type_name("laco::ControlMsg/3")]
     pub struct ControlMsg {
         pub tick: u64,
         pub vehicle: u32,
@@ -117,8 +117,41 @@ pub mod agent_to_sim {
         /// Time the agent took to decide, nanoseconds.
         pub decide_ns: u64,
         /// The agent's receive counters, reported with every control so that the orchestrator
-        /// has them however the agent ends (the simulator ignores them).
+        /// has them however the agent ends (the simulator records them).
         pub counts: ReceiveCounts,
+        /// What the driver decided before its controller (for recordings).
+        pub decision: DecisionMsg,
+    }
+
+    /// A driver's decision ([`laco_sim::driver::Decision`]) in fixed-size form.
+    #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+    #[repr(C)]
+    #[type_name("laco::DecisionMsg/1")]
+    pub struct DecisionMsg {
+        /// 1 when the driver said what it decided (the fields below mean something).
+        pub known: u32,
+        /// 1 when it stops for something at `stop_m`.
+        pub stops: u32,
+        pub v_des: f64,
+        pub stop_m: f64,
+        pub lead_mps: f64,
+        pub shift_m: f64,
+    }
+
+    impl DecisionMsg {
+        pub fn new(d: Option<laco_sim::driver::Decision>) -> DecisionMsg {
+            match d {
+                Some(d) => DecisionMsg { known: 1, stops: u32::from(d.stop_m.is_some()), v_des: d.v_des, stop_m: d.stop_m.unwrap_or(0.0), lead_mps: d.lead_mps, shift_m: d.shift_m },
+                None => DecisionMsg::default(),
+            }
+        }
+
+        /// The decision, if one was sent and every field is finite (it came from another
+        /// process).
+        pub fn decision(&self) -> Option<laco_sim::driver::Decision> {
+            let finite = [self.v_des, self.stop_m, self.lead_mps, self.shift_m].iter().all(|x| x.is_finite());
+            (self.known == 1 && finite).then_some(laco_sim::driver::Decision { v_des: self.v_des, stop_m: (self.stops == 1).then_some(self.stop_m), lead_mps: self.lead_mps, shift_m: self.shift_m })
+        }
     }
 
     /// Payloads addressed to one vehicle so far.

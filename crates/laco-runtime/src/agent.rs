@@ -13,11 +13,11 @@ use std::time::{Duration, Instant};
 use laco_proto::CommMode;
 use laco_proto::payload::PayloadHeader;
 use laco_proto::ports::AgentEnds;
-use laco_proto::wire::{ControlMsg, MAX_FLIPS, MAX_PERMITS, PermitHeader, PermitKind, READY_TICK};
+use laco_proto::wire::{ControlMsg, DecisionMsg, MAX_FLIPS, MAX_PERMITS, PermitHeader, PermitKind, READY_TICK};
 use laco_bus::{Run, RunId, SliceSample, WaitOutcome, Waiter, monotonic_ns};
 use laco_sim::actors::ObjectState;
 use laco_sim::actors::Control;
-use laco_sim::driver::{Driver, DriverInput};
+use laco_sim::driver::{Decision, Driver, DriverInput};
 use laco_sim::expert::{DriverKind, Expert};
 use laco_sim::map::Map;
 use laco_sim::observation::Observation;
@@ -50,9 +50,9 @@ const SIM_SILENCE: Duration = Duration::from_secs(120);
 trait Brain {
     /// Decodes a delivered body (checksum verified, mode the run's).
     fn check(&self, mode: CommMode, lanes: usize, sender: u32, header: &PayloadHeader, body: &[u8]) -> Result<Fused, String>;
-    /// The tick's control from the observation and what was delivered. A model that fails
-    /// brakes.
-    fn decide(&mut self, o: &Observation, map: &Map, route: &Route, delivered: &Delivered, vehicle: u32) -> Control;
+    /// The tick's control from the observation and what was delivered, and the decision
+    /// behind it when the driver can say. A model that fails brakes.
+    fn decide(&mut self, o: &Observation, map: &Map, route: &Route, delivered: &Delivered, vehicle: u32) -> (Control, Option<Decision>);
     /// This vehicle's own payload of the tick, written straight into shared memory;
     /// whether one was sent.
     fn publish(&mut self, publisher: &laco_bus::SlicePublisher<PayloadHeader>, o: &Observation, vehicle: u32, seq: u64, mode: CommMode, decide_ns: u64) -> Result<bool, RunError>;
@@ -223,8 +223,9 @@ impl Brain for Driving {
         }
     }
 
-    fn decide(&mut self, o: &Observation, map: &Map, route: &Route, delivered: &Delivered, _vehicle: u32) -> Control {
-        self.0.drive(&DriverInput { obs: o, map, route, truth: None, shared: &delivered.shared })
+    fn decide(&mut self, o: &Observation, map: &Map, route: &Route, delivered: &Delivered, _vehicle: u32) -> (Control, Option<Decision>) {
+        let control = self.0.drive(&DriverInput { obs: o, map, route, truth: None, shared: &delivered.shared });
+        (control, self.0.decision())
     }
 
     fn publish(&mut self, publisher: &laco_bus::SlicePublisher<PayloadHeader>, o: &Observation, vehicle: u32, seq: u64, _mode: CommMode, decide_ns: u64) -> Result<bool, RunError> {
@@ -249,7 +250,7 @@ impl Brain for Modelled {
         self.agent.decode(header, body).map(|r| Fused::Model(sender, r)).map_err(|e| e.to_string())
     }
 
-    fn decide(&mut self, o: &Observation, _map: &Map, _route: &Route, delivered: &Delivered, vehicle: u32) -> Control {
+    fn decide(&mut self, o: &Observation, _map: &Map, _route: &Route, delivered: &Delivered, vehicle: u32) -> (Control, Option<Decision>) {
         let agent = &mut self.agent;
         let mut tick = None;
         let decided = agent.prefill(o).and_then(|mut t| {
@@ -259,10 +260,10 @@ impl Brain for Modelled {
         });
         self.tick = tick;
         match decided {
-            Ok(m) => laco_agent::drive::control_for(o, &m),
+            Ok(m) => (laco_agent::drive::control_for(o, &m), Some(laco_agent::drive::decision_of(&m))),
             Err(e) => {
                 tracing::error!(vehicle, tick = o.tick, "driving model failed, braking: {e}");
-                Control::STOP
+                (Control::STOP, None)
             }
         }
     }
@@ -348,7 +349,7 @@ pub fn run_agent(session_path: &Path, run_id: &str, vehicle: u32) -> Result<Rece
         let delivered = fuse_permitted(&p, &mut inbox, brain.as_ref(), mode, map.lanes.len(), vehicle, &mut counts);
         // Anything held past the channel's expiry will never be permitted.
         inbox.held.retain(|_, s| s.header().tick + session.max_held_payloads as u64 >= o.tick);
-        let control = brain.decide(&o, &map, &route, &delivered, vehicle);
+        let (control, decision) = brain.decide(&o, &map, &route, &delivered, vehicle);
         let decide_ns = t0.elapsed().as_nanos() as u64;
         let sent = match &ports.v2v_pub {
             Some(publisher) => brain.publish(publisher, &o, vehicle, seq, mode, decide_ns)?,
@@ -366,6 +367,7 @@ pub fn run_agent(session_path: &Path, run_id: &str, vehicle: u32) -> Result<Rece
             brake: control.brake,
             decide_ns,
             counts,
+            decision: DecisionMsg::new(decision),
         };
         ports.ctrl_pub.publish(msg, &[])?;
     }

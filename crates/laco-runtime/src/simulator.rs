@@ -11,6 +11,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use laco_proto::ports::SimulatorEnds;
+use laco_proto::record::{AgentReport, CommRecord};
 use laco_proto::wire::{MAX_VEHICLES, ObsHeader, OrchToSimHeader, READY_TICK, TruthEntry, TruthHeader, VehicleEnd};
 use laco_bus::{Run, RunId, Waiter, WaitOutcome};
 use laco_sim::actors::{Control, ObjectState};
@@ -71,7 +72,7 @@ fn publish_tick(world: &World, ports: &SimulatorEnds, rig: &RigSpec, detections:
 
 /// The controls of this tick from every driving vehicle, into `controls`. A vehicle the
 /// orchestrator reports dead, or whose agent sends nothing within `timeout`, ends its route.
-fn collect_controls(world: &mut World, ports: &SimulatorEnds, waiter: &Waiter, timeout: Duration, controls: &mut [Control]) -> Result<(), RunError> {
+fn collect_controls(world: &mut World, ports: &SimulatorEnds, waiter: &Waiter, timeout: Duration, controls: &mut [Control], reports: &mut [AgentReport]) -> Result<(), RunError> {
     let n = world.cavs.len();
     let tick = world.tick;
     let mut pending: Vec<usize> = (0..n).filter(|&v| world.cavs[v].active()).collect();
@@ -82,6 +83,8 @@ fn collect_controls(world: &mut World, ports: &SimulatorEnds, waiter: &Waiter, t
                 let c = *s.header();
                 if c.tick == tick && c.vehicle as usize == v {
                     controls[v] = Control { steer: c.steer, throttle: c.throttle, brake: c.brake }.sanitized();
+                    let k = c.counts;
+                    reports[v] = AgentReport { decision: c.decision.decision(), comm: CommRecord { accepted: k.accepted, rejected: k.rejected, missing: k.missing } };
                     pending.retain(|&p| p != v);
                 }
             })?;
@@ -138,6 +141,7 @@ pub fn serve(session_path: &Path, run_id: &str) -> Result<(), RunError> {
     handshake(&ports, &waiter)?;
     let rig = session.episode.rig.clone();
     let mut controls = vec![Control::STOP; n];
+    let mut reports = vec![AgentReport::default(); n];
     let mut recorder = match &session.record {
         Some(dir) => Some(laco_proto::record::LineWriter::create(&dir.join(laco_proto::record::TICKS))?),
         None => None,
@@ -148,9 +152,9 @@ pub fn serve(session_path: &Path, run_id: &str) -> Result<(), RunError> {
         if world.done() {
             break;
         }
-        collect_controls(&mut world, &ports, &waiter, timeout, &mut controls)?;
+        collect_controls(&mut world, &ports, &waiter, timeout, &mut controls, &mut reports)?;
         if let Some(r) = recorder.as_mut() {
-            r.write(&laco_proto::record::tick_record(&world, &detections, &controls))?;
+            r.write(&laco_proto::record::tick_record(&world, &detections, &controls, &reports))?;
         }
         world.step(&controls);
     }

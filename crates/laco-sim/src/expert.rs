@@ -633,6 +633,11 @@ impl Driver for Expert {
     fn reason(&self) -> &str {
         self.reason
     }
+
+    fn decision(&self) -> Option<crate::driver::Decision> {
+        let t = &self.trace;
+        Some(crate::driver::Decision { v_des: t.v_des, stop_m: t.stop_m, lead_mps: t.lead_mps, shift_m: t.shift_m })
+    }
 }
 
 /// What one decision of the expert knows: its inputs, its vehicle's geometry, where it is

@@ -4,10 +4,12 @@
 //!
 //! | topic | schema | one message per |
 //! |---|---|---|
-//! | `/scene` | `foxglove.SceneUpdate` | the map once (lanes, crosswalks, buildings); then per tick every vehicle and road user as a box coloured by class (scenario hazards red, connected vehicles in their colours) and a line from sender to receiver for every V2V message readable at that tick, coloured by its fate |
+//! | `/scene` | `foxglove.SceneUpdate` | the map once (lanes, crosswalks, buildings); then per tick every vehicle and road user as a box coloured by class (scenario hazards red, connected vehicles in their colours), each connected vehicle's sensor coverage (one fan per camera, in its colour) and a line from sender to receiver for every V2V message readable at that tick, coloured by its fate |
 //! | `/tf` | `foxglove.FrameTransforms` | tick: every vehicle's frame `cav<id>` in `map` |
 //! | `/cav<id>/pose` | `foxglove.PoseInFrame` | tick: the vehicle's pose in `map` |
 //! | `/cav<id>/state` | `laco.CavState` | tick: speed, driving, detections, applied control |
+//! | `/cav<id>/decision` | `laco.Decision` | tick it drives, where its driver says: desired speed, stop distance, followed speed, lateral shift |
+//! | `/cav<id>/comm` | `laco.CommCounters` | tick it drives: payloads its agent accepted, rejected as corrupt, and found missing so far |
 //! | `/v2v` | `laco.V2vEvent` | message and receiver, at its send tick: size, fate, readable tick, latency |
 //! | `/score` | `laco.RouteScore` | once, at the last tick: the route's result |
 //!
@@ -33,6 +35,8 @@ pub fn topics(vehicles: usize) -> Vec<String> {
     for v in 0..vehicles {
         t.push(format!("/cav{v}/pose"));
         t.push(format!("/cav{v}/state"));
+        t.push(format!("/cav{v}/decision"));
+        t.push(format!("/cav{v}/comm"));
     }
     t.extend(["/v2v".to_string(), "/score".to_string()]);
     t
@@ -61,7 +65,7 @@ pub fn write_route(dir: &Path, score: &impl Serialize, out: &Path) -> Result<(),
     }
     for t in &ticks {
         let messages = shown.get(&t.tick).map_or(&[][..], Vec::as_slice);
-        w.put("/scene", ns(t.tick), &scene::tick_update(t, messages, ns(t.tick))).map_err(fail)?;
+        w.put("/scene", ns(t.tick), &scene::tick_update(t, messages, &session.episode.rig, ns(t.tick))).map_err(fail)?;
         w.tick(t, ns(t.tick)).map_err(fail)?;
     }
     for m in &v2v {
@@ -129,6 +133,8 @@ pub fn read_route(path: &Path) -> Result<Recording, FileError> {
                 c.pose = [x, y, 2.0 * z.atan2(w)];
             }
             "state" => state_into(c, &body).map_err(at)?,
+            "decision" => c.decision = Some(serde_json::from_value(body).map_err(|e| at(e.to_string()))?),
+            "comm" => c.comm = Some(serde_json::from_value(body).map_err(|e| at(e.to_string()))?),
             _ => {}
         }
     }
@@ -137,7 +143,7 @@ pub fn read_route(path: &Path) -> Result<Recording, FileError> {
 }
 
 fn blank(id: u32) -> CavRecord {
-    CavRecord { id, pose: [0.0; 3], speed: 0.0, active: false, detected: [0; 3], nearest_m: None, hazards: 0, control: None, size: None }
+    CavRecord { id, pose: [0.0; 3], speed: 0.0, active: false, detected: [0; 3], nearest_m: None, hazards: 0, control: None, size: None, decision: None, comm: None }
 }
 
 /// A `/cav<id>/state` message into `c`.
@@ -184,6 +190,8 @@ impl<W: Write + Seek> RouteWriter<W> {
                 "/v2v" => "laco.V2vEvent",
                 "/score" => "laco.RouteScore",
                 t if t.ends_with("/pose") => "foxglove.PoseInFrame",
+                t if t.ends_with("/decision") => "laco.Decision",
+                t if t.ends_with("/comm") => "laco.CommCounters",
                 _ => "laco.CavState",
             };
             channels.insert(topic.clone(), out.add_channel(schemas[schema], &topic, "json", &BTreeMap::new())?);
@@ -217,6 +225,12 @@ impl<W: Write + Seek> RouteWriter<W> {
                 "control": c.control.map(|[steer, throttle, brake]| json!({"steer": steer, "throttle": throttle, "brake": brake})),
             });
             self.put(&format!("/cav{}/state", c.id), ns, &state)?;
+            if let Some(d) = &c.decision {
+                self.put(&format!("/cav{}/decision", c.id), ns, &serde_json::to_value(d).unwrap_or(Value::Null))?;
+            }
+            if let Some(k) = &c.comm {
+                self.put(&format!("/cav{}/comm", c.id), ns, &serde_json::to_value(k).unwrap_or(Value::Null))?;
+            }
         }
         Ok(())
     }
@@ -272,6 +286,15 @@ fn schemas_json() -> Vec<(&'static str, Value)> {
             "hazards": {"type": "integer", "description": "detected actors of a scenario's hazard"},
             "control": {"type": ["object", "null"], "properties": {"steer": num, "throttle": num, "brake": num}},
             "size": {"type": ["array", "null"], "items": num, "description": "length and width, m"}}})),
+        ("laco.Decision", json!({"title": "laco.Decision", "description": "What a driver decided at one tick, before its controller", "type": "object", "properties": {
+            "v_des": {"type": "number", "description": "desired free speed, m/s"},
+            "stop_m": {"type": ["number", "null"], "description": "where the front must come to rest, m ahead; null: nothing to stop for"},
+            "lead_mps": {"type": "number", "description": "speed of what is followed, m/s"},
+            "shift_m": {"type": "number", "description": "lateral shift of the pursuit point, left positive, m"}}})),
+        ("laco.CommCounters", json!({"title": "laco.CommCounters", "description": "Payloads addressed to one vehicle so far, as its agent counted them", "type": "object", "properties": {
+            "accepted": {"type": "integer", "description": "checked and fused"},
+            "rejected": {"type": "integer", "description": "rejected as corrupt"},
+            "missing": {"type": "integer", "description": "permitted but never held (its buffer overflowed)"}}})),
         ("laco.V2vEvent", json!({"title": "laco.V2vEvent", "description": "One V2V message at one receiver", "type": "object", "properties": {
             "tick": {"type": "integer", "description": "tick it was sent in"}, "sender": {"type": "integer"}, "receiver": {"type": "integer"},
             "seq": {"type": "integer"}, "bytes": {"type": "integer"},
@@ -288,6 +311,7 @@ mod scene {
 
     use super::super::{TickRecord, V2vRecord};
     use laco_sim::map::Map;
+    use laco_sim::sensors::RigSpec;
 
     fn rgba(r: f64, g: f64, b: f64, a: f64) -> Value {
         json!({"r": r, "g": g, "b": b, "a": a})
@@ -327,6 +351,27 @@ mod scene {
         json!({"deletions": [], "entities": [entity("map", 0, buildings, lanes.into_iter().chain(crosswalks).collect())]})
     }
 
+    /// Each camera's field of view from a vehicle at `pose` as a closed outline: the sensor
+    /// origin, then the arc at the camera's range.
+    fn coverage(pose: [f64; 3], rig: &RigSpec) -> Vec<Vec<[f64; 2]>> {
+        let (x, y, yaw) = (pose[0], pose[1], pose[2]);
+        let o = [x + rig.mount_forward_m * yaw.cos(), y + rig.mount_forward_m * yaw.sin()];
+        rig.cameras
+            .iter()
+            .map(|cam| {
+                let (mid, half) = (yaw + cam.yaw_deg.to_radians(), cam.fov_deg.to_radians() / 2.0);
+                let mut pts = vec![o];
+                const STEPS: usize = 16;
+                for k in 0..=STEPS {
+                    let a = mid - half + 2.0 * half * k as f64 / STEPS as f64;
+                    pts.push([o[0] + cam.range_m * a.cos(), o[1] + cam.range_m * a.sin()]);
+                }
+                pts.push(o);
+                pts
+            })
+            .collect()
+    }
+
     /// The colour of connected vehicle `i`, as `laco render` draws it.
     fn cav_rgb(i: usize) -> (f64, f64, f64) {
         let (r, g, b) = super::super::cav_color(i);
@@ -335,7 +380,7 @@ mod scene {
 
     /// One tick: every road user and connected vehicle, replacing the last tick's entity,
     /// and `messages`, the V2V messages this tick shows.
-    pub(super) fn tick_update(t: &TickRecord, messages: &[&V2vRecord], ns: u64) -> Value {
+    pub(super) fn tick_update(t: &TickRecord, messages: &[&V2vRecord], rig: &RigSpec, ns: u64) -> Value {
         let mut cubes = Vec::new();
         for o in &t.objects {
             let color = if o.hazard {
@@ -358,6 +403,12 @@ mod scene {
         }
         let pos = |id: u32| t.cavs.iter().find(|c| c.id == id).map(|c| [c.pose[0], c.pose[1]]);
         let mut lines = Vec::new();
+        for c in t.cavs.iter().filter(|c| c.active) {
+            let (r, g, b) = cav_rgb(c.id as usize);
+            for fan in coverage(c.pose, rig) {
+                lines.push(line(&fan, 0.05, 0.08, rgba(r, g, b, 0.5)));
+            }
+        }
         for m in messages {
             let color = match m.fate.as_str() {
                 "deliver" => rgba(0.1, 0.8, 0.2, 1.0),

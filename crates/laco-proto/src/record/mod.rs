@@ -24,6 +24,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use laco_sim::actors::{ActorClass, ActorRef, Control};
+use laco_sim::driver::Decision;
 use laco_sim::error::FileError;
 use laco_sim::world::World;
 
@@ -52,6 +53,32 @@ pub struct CavRecord {
     /// Length and width, m. Absent in older recordings.
     #[serde(default)]
     pub size: Option<[f64; 2]>,
+    /// What its driver decided this tick, before the controller (`None` once inactive, or
+    /// where the driver cannot say). Absent in older recordings.
+    #[serde(default)]
+    pub decision: Option<Decision>,
+    /// Its agent's receive counters so far (`None` once inactive). Absent in older
+    /// recordings.
+    #[serde(default)]
+    pub comm: Option<CommRecord>,
+}
+
+/// Payloads addressed to one vehicle so far, as its agent counted them.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct CommRecord {
+    /// Checked and fused.
+    pub accepted: u64,
+    /// Rejected as corrupt.
+    pub rejected: u64,
+    /// Permitted but never held (its buffer overflowed).
+    pub missing: u64,
+}
+
+/// What an agent sent with its control of a tick, besides the control.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct AgentReport {
+    pub decision: Option<Decision>,
+    pub comm: CommRecord,
 }
 
 /// Colour of connected vehicle `i`, in frames and in the MCAP scene.
@@ -105,8 +132,9 @@ pub struct V2vRecord {
     pub latency_ms: f64,
 }
 
-/// A tick's record from the world (before it steps) and the controls about to be applied.
-pub fn tick_record(world: &World, detections: &[Vec<laco_sim::actors::ObjectState>], controls: &[Control]) -> TickRecord {
+/// A tick's record from the world (before it steps), the controls about to be applied
+/// and what the agents reported with them.
+pub fn tick_record(world: &World, detections: &[Vec<laco_sim::actors::ObjectState>], controls: &[Control], reports: &[AgentReport]) -> TickRecord {
     let cavs = world
         .cavs
         .iter()
@@ -127,6 +155,8 @@ pub fn tick_record(world: &World, detections: &[Vec<laco_sim::actors::ObjectStat
                 hazards,
                 control: c.active().then(|| controls.get(i).map(|c| [c.steer, c.throttle, c.brake])).flatten(),
                 size: Some([c.params.length, c.params.width]),
+                decision: c.active().then(|| reports.get(i).and_then(|r| r.decision)).flatten(),
+                comm: c.active().then(|| reports.get(i).map(|r| r.comm)).flatten(),
             }
         })
         .collect();
