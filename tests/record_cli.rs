@@ -9,9 +9,16 @@ use common::laco;
 fn a_recorded_route_renders_to_frames_and_a_gif() {
     let dir = tempfile::tempdir().unwrap();
     let rec = dir.path().join("rec");
-    let out = laco().args(["run", "--scenario", "r09", "--comm", "perception", "--record"]).arg(&rec).output().unwrap();
+    let out = laco().args(["run", "--scenario", "r09", "--comm", "perception", "--record-jsonl", "--record"]).arg(&rec).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let route = rec.join("r09");
+    assert!(rec.join("r09.mcap").exists());
+    // Without --record-jsonl the MCAP file is all that stays.
+    let only = dir.path().join("only");
+    let out = laco().args(["run", "--scenario", "r09", "--comm", "noncollab", "--record"]).arg(&only).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let left: Vec<_> = std::fs::read_dir(&only).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+    assert_eq!(left, ["r09.mcap"]);
     for f in ["session.json", "ticks.jsonl", "v2v.jsonl"] {
         assert!(route.join(f).exists(), "{f}");
     }
@@ -59,7 +66,7 @@ fn a_recorded_route_renders_to_frames_and_a_gif() {
 fn a_recorded_route_is_one_mcap_file_with_foxglove_schemas() {
     let dir = tempfile::tempdir().unwrap();
     let rec = dir.path().join("rec");
-    let out = laco().args(["run", "--scenario", "r09", "--comm", "perception", "--json", "--deterministic", "--record"]).arg(&rec).output().unwrap();
+    let out = laco().args(["run", "--scenario", "r09", "--comm", "perception", "--json", "--deterministic", "--record-jsonl", "--record"]).arg(&rec).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let ticks: Vec<serde_json::Value> = std::fs::read_to_string(rec.join("r09/ticks.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();

@@ -85,10 +85,16 @@ pub struct RunArgs {
     /// Print the run's results as one JSON document.
     #[arg(long)]
     pub json: bool,
-    /// Record every route into DIR/<route>/ (session, per-tick poses, detections and
-    /// controls, V2V events as JSON lines); `laco render DIR/<route>` draws it.
+    /// Record every route as one MCAP file, DIR/<route>.mcap, which Foxglove opens and
+    /// `laco render` draws: the scene, every vehicle's pose, state, decision and receive
+    /// counters per tick, the V2V events, the score and the session.
     #[arg(long, value_name = "DIR")]
     pub record: Option<PathBuf>,
+    /// Also keep the JSON lines each MCAP file is made from (DIR/<route>/: session.json,
+    /// ticks.jsonl, v2v.jsonl), for scripts; without it the folder goes once the route's
+    /// MCAP file is written (a route that fails before that keeps it).
+    #[arg(long, requires = "record")]
+    pub record_jsonl: bool,
     /// Leave wall-clock measurements out (payload generation times, wall time, process ids):
     /// the same seed then prints byte-identical results. Not with a measured latency.
     #[arg(long)]
@@ -219,6 +225,7 @@ pub(crate) fn options(args: &RunArgs) -> Result<(RunOptions, Suite)> {
         keep_work_dir: args.out.is_some(),
         deterministic: args.deterministic,
         record: args.record.clone(),
+        record_jsonl: args.record_jsonl,
         program: std::env::current_exe().context("finding the laco binary to spawn")?,
     };
     Ok((opts, suite))

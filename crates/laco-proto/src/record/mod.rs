@@ -1,20 +1,23 @@
-//! Episode recordings (`laco run --record DIR`), one folder per route:
+//! Episode recordings (`laco run --record DIR`): one MCAP file per route,
+//! `DIR/<route>.mcap`, for Foxglove and `laco render` ([`mcap`]). While the route runs the
+//! processes write it as JSON lines into `DIR/<route>/`, which the orchestrator turns into
+//! the MCAP file once the route is scored and then removes (`--record-jsonl` keeps it; a
+//! route that fails before its score keeps it too):
 //!
 //! * `session.json`: the session the processes ran (map, route, episode, seed, mode): with
 //!   it, the simulator's deterministic world can be rebuilt.
 //! * `ticks.jsonl`: one [`TickRecord`] per line and tick, written by the simulator: time,
 //!   every connected vehicle's pose, speed, whether it drives, what its sensor detects
-//!   (per class, and the nearest), and the control it applied; and the other road users
-//!   near them (class, pose, size, whether it is a scenario's hazard).
+//!   (per class, and the nearest), its driver's decision, its agent's receive counters and
+//!   the control it applied; and the other road users near them (class, pose, size,
+//!   whether it is a scenario's hazard).
 //! * `v2v.jsonl`: one [`V2vRecord`] per line and (message, receiver), written by the
 //!   orchestrator: when it was sent, its size, what the channel did with it and when it
 //!   became readable.
 //!
-//! `laco render DIR` replays `session.json` with the recorded controls (checking every pose
-//! against the record) and draws frames with the V2V deliveries of each tick.
-//!
-//! When the route is scored, the orchestrator also writes the three into one MCAP file
-//! beside the folder, `DIR/<route>.mcap`, for Foxglove ([`mcap`]).
+//! `laco render` replays the session with the recorded controls (checking every pose
+//! against the record) and draws frames with the V2V deliveries of each tick, from the
+//! MCAP file or such a folder.
 
 pub mod mcap;
 

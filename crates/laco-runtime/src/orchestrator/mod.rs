@@ -52,8 +52,11 @@ pub struct RunOptions {
     /// it stays when a vehicle's agent crashed or timed out (for its log; a warning names
     /// the folder) and when the route fails, except when it was interrupted (Ctrl-C).
     pub keep_work_dir: bool,
-    /// Record every route into `record/<route>/` (see `laco_proto::record`).
+    /// Record every route into `record/<route>.mcap`, from the JSON lines the processes
+    /// write into `record/<route>/` (see `laco_proto::record`).
     pub record: Option<PathBuf>,
+    /// Keep `record/<route>/` once the MCAP file is written.
+    pub record_jsonl: bool,
     /// Leave wall-clock measurements (payload generation times, wall time, the run's process
     /// id) out of the results, so the same seed and configuration give byte-identical output.
     pub deterministic: bool,
@@ -682,6 +685,12 @@ fn drive_route(opts: &RunOptions, entry: &RouteEntry, started: Instant, guard: R
     };
     if let Some(rd) = &session.record {
         write_mcap(rd, &run)?;
+        if !opts.record_jsonl
+            && let Err(e) = std::fs::remove_dir_all(rd)
+        {
+            // The MCAP file holds everything: a folder left behind is no reason to fail.
+            tracing::warn!(dir = %rd.display(), "could not remove the recording's JSON lines: {e}");
+        }
     }
     Ok(run)
 }
