@@ -1,5 +1,7 @@
-//! `laco bench throughput` as a user runs it: tiny sizes, few iterations, all three
-//! transports, valid JSON, clear errors, and no iceoryx2 files left behind.
+//! `laco bench throughput` as a user runs it: tiny sizes, few iterations, short streams,
+//! all three transports and two receiver counts, valid JSON with every part's rows, clear
+//! errors naming the option, and no iceoryx2 files left behind. Structure and accounting
+//! are asserted, never speed (the machines are shared).
 
 use std::path::Path;
 use std::process::Command;
@@ -26,42 +28,142 @@ fn files_with_prefix(prefix: &str) -> Vec<std::path::PathBuf> {
     out
 }
 
+/// The fields every row has (null where they do not apply to its part).
+const ROW_FIELDS: [&str; 17] = [
+    "part", "transport", "bytes", "receivers", "touch", "iters", "warmup", "p50_us", "p99_us", "rtt_p50_us", "gib_per_s", "mib_per_s",
+    "msgs_per_s", "sent", "received", "dropped", "refused",
+];
+
+/// `row[key]` as a number, or a panic naming the row.
+fn num(row: &serde_json::Value, key: &str) -> f64 {
+    row[key].as_f64().unwrap_or_else(|| panic!("{key} is not a number in {row}"))
+}
+
+fn count(row: &serde_json::Value, key: &str) -> u64 {
+    row[key].as_u64().unwrap_or_else(|| panic!("{key} is not a count in {row}"))
+}
+
+fn is_null(row: &serde_json::Value, keys: &[&str]) {
+    for k in keys {
+        assert!(row[*k].is_null(), "{k} should be null in {row}");
+    }
+}
+
+fn check_latency(rows: &[&serde_json::Value]) {
+    assert_eq!(rows.len(), 3 * 2 * 2, "3 transports x 2 receiver counts x 2 touches");
+    for t in ["iceoryx2", "uds", "tcp"] {
+        for r in [1u64, 3] {
+            for touch in ["none", "all"] {
+                let found: Vec<_> = rows.iter().filter(|x| x["transport"] == t && x["receivers"].as_u64() == Some(r) && x["touch"] == touch).collect();
+                assert_eq!(found.len(), 1, "{t} x {r} receivers x touch {touch}");
+                let row = found[0];
+                assert_eq!(row["bytes"].as_u64(), Some(4096), "{row}");
+                assert_eq!(row["iters"].as_u64(), Some(20), "{row}");
+                count(row, "warmup");
+                let (p50, p99) = (num(row, "p50_us"), num(row, "p99_us"));
+                assert!(p50 > 0.0 && p50 <= p99, "{row}");
+                assert!(num(row, "rtt_p50_us") > 0.0 && num(row, "gib_per_s") > 0.0 && num(row, "mib_per_s") > 0.0, "{row}");
+                is_null(row, &["msgs_per_s", "sent", "received", "dropped", "refused"]);
+            }
+        }
+    }
+}
+
+fn check_ceilings(rows: &[&serde_json::Value]) {
+    assert_eq!(rows.len(), 4, "memcpy and crc32 at 4KiB and 14KiB");
+    for what in ["memcpy", "crc32"] {
+        for bytes in [4096u64, 14 << 10] {
+            let row = rows
+                .iter()
+                .find(|x| x["transport"] == what && x["part"] == what && x["bytes"].as_u64() == Some(bytes))
+                .unwrap_or_else(|| panic!("no {what} row at {bytes} B"));
+            assert_eq!((row["receivers"].as_u64(), row["touch"].as_str()), (Some(1), Some("all")), "{row}");
+            assert!(num(row, "p50_us") > 0.0 && num(row, "p50_us") <= num(row, "p99_us") && num(row, "gib_per_s") > 0.0, "{row}");
+            is_null(row, &["msgs_per_s", "sent", "received", "dropped", "refused", "rtt_p50_us", "warmup"]);
+        }
+    }
+}
+
+fn check_sustained(rows: &[&serde_json::Value]) {
+    assert_eq!(rows.len(), 3 * 2, "3 transports x (1 and the largest receiver count)");
+    for t in ["iceoryx2", "uds", "tcp"] {
+        for r in [1u64, 3] {
+            let row = rows
+                .iter()
+                .find(|x| x["transport"] == t && x["receivers"].as_u64() == Some(r))
+                .unwrap_or_else(|| panic!("no sustained row for {t} x {r}"));
+            assert_eq!((row["bytes"].as_u64(), row["touch"].as_str()), (Some(14 << 10), Some("all")), "{row}");
+            let (sent, received, dropped) = (count(row, "sent"), count(row, "received"), count(row, "dropped"));
+            assert_eq!(sent, received + dropped, "{row}");
+            assert_eq!(sent % r, 0, "sent counts every message once per receiver: {row}");
+            assert!(received > 0, "{row}");
+            count(row, "refused");
+            if t != "iceoryx2" {
+                // Sockets block the writer: back-pressure, never a loss.
+                assert_eq!((dropped, count(row, "refused")), (0, 0), "{row}");
+            }
+            assert!(num(row, "msgs_per_s") > 0.0 && num(row, "gib_per_s") > 0.0, "{row}");
+            is_null(row, &["p50_us", "p99_us", "rtt_p50_us", "iters", "warmup"]);
+        }
+    }
+}
+
 #[test]
-fn json_has_every_transport_and_size_and_the_run_is_cleaned_up() {
+fn json_has_every_part_transport_receiver_count_and_touch_and_the_run_is_cleaned_up() {
     let out = laco()
-        .args(["bench", "throughput", "--sizes", "512B,4KiB,1MiB", "--iters", "5", "--json"])
+        .args(["bench", "throughput", "--sizes", "4KiB", "--iters", "20", "--receivers", "1,3", "--touch", "both"])
+        .args(["--sustained-secs", "0.3", "--sustained-sizes", "14KiB", "--json"])
         .output()
         .expect("laco runs");
     assert!(out.status.success(), "stderr: {}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON on stdout");
     let results = v["results"].as_array().expect("results");
-    assert_eq!(results.len(), 9, "3 transports x 3 sizes");
-    for t in ["iceoryx2", "uds", "tcp"] {
-        for bytes in [512u64, 4096, 1 << 20] {
-            let r = results
-                .iter()
-                .find(|r| r["transport"] == t && r["bytes"].as_u64() == Some(bytes))
-                .unwrap_or_else(|| panic!("no result for {t} at {bytes} B"));
-            assert_eq!(r["iters"].as_u64(), Some(5));
-            let p50 = r["p50_us"].as_f64().expect("p50_us");
-            let p99 = r["p99_us"].as_f64().expect("p99_us");
-            let mib = r["mib_per_s"].as_f64().expect("mib_per_s");
-            assert!(p50 > 0.0 && p99 >= p50 && mib > 0.0, "{r}");
-        }
+    for row in results {
+        let keys: std::collections::BTreeSet<&str> = row.as_object().expect("a row is an object").keys().map(String::as_str).collect();
+        assert_eq!(keys, ROW_FIELDS.into_iter().collect(), "{row}");
+        assert!(row["transport"].is_string() && row["bytes"].is_u64() && row["receivers"].is_u64(), "{row}");
+        assert!(row["touch"] == "none" || row["touch"] == "all", "{row}");
     }
+    let part = |p: &str| results.iter().filter(|r| r["part"] == p).collect::<Vec<_>>();
+    check_latency(&part("latency"));
+    check_ceilings(&[part("memcpy"), part("crc32")].concat());
+    check_sustained(&part("sustained"));
+    assert_eq!(results.len(), 12 + 4 + 6, "no other rows");
+    assert!(v["sustained"].as_str().is_some_and(|d| d.contains("subscriber buffer")), "{}", v["sustained"]);
     let run_id = v["run_id"].as_str().expect("run_id");
     let left = files_with_prefix(&format!("{run_id}."));
     assert!(left.is_empty(), "left behind: {left:?}");
+    let socket = std::env::temp_dir().join(format!("{run_id}.uds"));
+    assert!(!socket.exists(), "left behind: {}", socket.display());
 }
 
 #[test]
-fn the_table_names_the_transports() {
-    let out = laco().args(["bench", "throughput", "--sizes", "1KiB", "--iters", "3"]).output().expect("laco runs");
+fn the_table_names_the_parts_and_the_transports() {
+    let out = laco()
+        .args(["bench", "throughput", "--sizes", "1KiB", "--iters", "3", "--receivers", "1"])
+        .args(["--sustained-secs", "0.1", "--sustained-sizes", "1KB"])
+        .output()
+        .expect("laco runs");
     assert!(out.status.success(), "stderr: {}", String::from_utf8_lossy(&out.stderr));
     let text = String::from_utf8_lossy(&out.stdout);
-    for t in ["iceoryx2", "uds", "tcp", "p50", "p99", "MiB/s"] {
+    for t in ["latency", "ceilings", "sustained", "iceoryx2", "uds", "tcp", "memcpy", "crc32", "p50", "p99", "GiB/s", "msgs/s", "dropped", "1KB"] {
         assert!(text.contains(t), "{t} missing from:\n{text}");
     }
+}
+
+#[test]
+fn without_a_sustained_part_there_are_no_sustained_rows() {
+    let out = laco()
+        .args(["bench", "throughput", "--sizes", "1KiB", "--iters", "3", "--receivers", "1", "--touch", "all"])
+        .args(["--transports", "iceoryx2", "--sustained-secs", "0", "--json"])
+        .output()
+        .expect("laco runs");
+    assert!(out.status.success(), "stderr: {}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON on stdout");
+    let results = v["results"].as_array().expect("results");
+    let parts: Vec<(&str, &str)> = results.iter().map(|r| (r["part"].as_str().unwrap(), r["touch"].as_str().unwrap())).collect();
+    assert_eq!(parts, [("memcpy", "all"), ("crc32", "all"), ("latency", "all")], "{results:?}");
+    assert!(v["sustained"].is_null());
 }
 
 #[test]
@@ -76,6 +178,35 @@ fn a_bad_size_is_an_error_naming_it() {
     let out = laco().args(["bench", "throughput", "--iters", "0"]).output().expect("laco runs");
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--iters"));
+}
+
+#[test]
+fn bad_options_are_errors_naming_the_option() {
+    let cases: [(&str, &str); 16] = [
+        ("--receivers", ""),
+        ("--receivers", ","),
+        ("--receivers", "0"),
+        ("--receivers", "17"),
+        ("--receivers", "1,x"),
+        ("--receivers", "-3"),
+        ("--sustained-secs", "-1"),
+        ("--sustained-secs", "NaN"),
+        ("--sustained-secs", "inf"),
+        ("--sustained-secs", "soon"),
+        ("--touch", "some"),
+        ("--touch", ""),
+        ("--sustained-sizes", ""),
+        ("--sustained-sizes", "14KB,0"),
+        ("--sizes", ""),
+        ("--transports", "udp"),
+    ];
+    for (opt, value) in cases {
+        let out = laco().args(["bench", "throughput", opt, value]).output().expect("laco runs");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{opt} {value:?} accepted");
+        assert!(err.contains(opt), "{opt} {value:?}: {err}");
+        assert!(!err.contains("panicked"), "{opt} {value:?}: {err}");
+    }
 }
 
 #[test]
@@ -108,9 +239,10 @@ fn find_peer(run_id: &str, transport: &str) -> Option<u32> {
 #[test]
 fn a_peer_killed_mid_run_is_an_error_and_leaves_no_files() {
     use std::time::{Duration, Instant};
+    // Three receivers: one of them dies, and the bench says so.
     for transport in ["iceoryx2", "uds"] {
         let bench = laco()
-            .args(["bench", "throughput", "--sizes", "1KiB", "--iters", "1000000", "--transports", transport, "--json"])
+            .args(["bench", "throughput", "--sizes", "1KiB", "--iters", "1000000", "--receivers", "3", "--transports", transport, "--json"])
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::piped())
             .spawn()

@@ -9,7 +9,8 @@ use anyhow::{Context, Result, bail};
 pub enum BenchCommand {
     /// Headless simulator ticks per second (default density, 2 CAVs with front cameras).
     Sim(SimBenchArgs),
-    /// Payload delivery between two processes: iceoryx2 zero-copy against a Unix socket and TCP loopback.
+    /// Payload delivery between processes: iceoryx2 zero-copy against a Unix socket and TCP
+    /// loopback (latency with 1 to 16 receivers, touching or not; memcpy ceiling; sustained streams).
     Throughput(ThroughputArgs),
     /// The driving model per call: features, prefill, one decision, one decoding step (p50/p90).
     Model(ModelBenchArgs),
@@ -29,19 +30,41 @@ pub enum BenchCommand {
 
 #[derive(clap::Args, Debug)]
 pub struct ThroughputArgs {
-    /// Payload sizes, comma-separated, in B, KiB or MiB.
+    /// Latency payload sizes, comma-separated, in B, KB (1000 B), KiB, MB or MiB.
     #[arg(long, value_parser = parse_sizes, default_value = "1KiB,64KiB,1MiB,8MiB,16MiB")]
     pub sizes: Sizes,
-    /// Measured iterations per size (default: 512 MiB worth, between 100 and 2000).
+    /// Measured latency messages per size, touch and receiver count (default: 128 MiB
+    /// worth, between 50 and 400; a tenth more are warm-up). The default run takes about a
+    /// minute and a half on a 2-vCPU machine.
     #[arg(long)]
     pub iters: Option<usize>,
     /// Transports to measure (default: iceoryx2,uds,tcp).
     #[arg(long, value_delimiter = ',', value_parser = parse_transport)]
     pub transports: Vec<laco_lab::bench::transport::Transport>,
+    /// How the latency receivers read each payload: none (the first, middle and last byte),
+    /// all (the runtime codec's CRC-32 over every byte, checked against the sender's), or
+    /// both (every latency row measured with each, interleaved).
+    #[arg(long, value_name = "none|all|both", value_parser = parse_touch, default_value = "both")]
+    pub touch: laco_lab::bench::transport::TouchChoice,
+    /// Receiver counts of the latency part, comma-separated, 1 to 16: that many receiver
+    /// processes, each getting every message (one-way latency is the last one's). The
+    /// sustained part uses 1 and the largest.
+    #[arg(long, value_name = "LIST", value_parser = parse_receivers, default_value = "1,3,7", allow_negative_numbers = true)]
+    pub receivers: Receivers,
+    /// Seconds each sustained stream runs (per transport, receiver count and size); 0 skips
+    /// the sustained part.
+    #[arg(long, value_name = "S", value_parser = parse_secs, default_value = "2", allow_negative_numbers = true)]
+    pub sustained_secs: f64,
+    /// Payload sizes of the sustained part, as --sizes (default: the runtime's LACO, visual
+    /// and naive-kv payloads, and 1 MiB).
+    #[arg(long, value_name = "LIST", value_parser = parse_sizes, default_value = "14KB,19KB,210KB,1MiB")]
+    pub sustained_sizes: Sizes,
     /// Rewrite every payload byte before each send (default: each buffer once, then only the checked bytes).
     #[arg(long)]
     pub write_payload: bool,
-    /// Print {"results": [{"transport", "bytes", "p50_us", "p99_us", "mib_per_s", ...}]} as JSON.
+    /// Print {"results": [{"part", "transport", "bytes", "receivers", "touch", "p50_us",
+    /// "p99_us", "gib_per_s", "msgs_per_s", "sent", "received", "dropped", ...}]} as JSON
+    /// (every row has every field, null where it does not apply).
     #[arg(long)]
     pub json: bool,
 }
@@ -52,6 +75,12 @@ pub struct ThroughputPeerArgs {
     pub run_id: laco_bus::RunId,
     #[arg(long, value_parser = parse_transport)]
     pub transport: laco_lab::bench::transport::Transport,
+    #[arg(long, value_parser = parse_part, default_value = "latency")]
+    pub part: laco_lab::bench::transport::PeerPart,
+    #[arg(long, default_value_t = 0)]
+    pub index: usize,
+    #[arg(long, default_value_t = 1)]
+    pub receivers: usize,
     #[arg(long)]
     pub connect: Option<String>,
 }
@@ -60,8 +89,28 @@ pub struct ThroughputPeerArgs {
 #[derive(Debug, Clone)]
 pub struct Sizes(pub Vec<usize>);
 
+/// A list of receiver counts.
+#[derive(Debug, Clone)]
+pub struct Receivers(pub Vec<usize>);
+
 fn parse_sizes(s: &str) -> Result<Sizes, laco_lab::bench::transport::BenchError> {
     laco_lab::bench::transport::parse_sizes(s).map(Sizes)
+}
+
+fn parse_receivers(s: &str) -> Result<Receivers, laco_lab::bench::transport::BenchError> {
+    laco_lab::bench::transport::parse_receivers(s).map(Receivers)
+}
+
+fn parse_secs(s: &str) -> Result<f64, laco_lab::bench::transport::BenchError> {
+    laco_lab::bench::transport::parse_secs(s)
+}
+
+fn parse_touch(s: &str) -> Result<laco_lab::bench::transport::TouchChoice, laco_lab::bench::transport::BenchError> {
+    s.parse()
+}
+
+fn parse_part(s: &str) -> Result<laco_lab::bench::transport::PeerPart, laco_lab::bench::transport::BenchError> {
+    s.parse()
 }
 
 fn parse_transport(s: &str) -> Result<laco_lab::bench::transport::Transport, laco_lab::bench::transport::BenchError> {
@@ -212,7 +261,14 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
         BenchCommand::Model(a) => bench_model(a),
         BenchCommand::Throughput(a) => bench_throughput(a),
         BenchCommand::ThroughputPeer(a) => {
-            let args = laco_lab::bench::transport::PeerArgs { run_id: a.run_id, transport: a.transport, connect: a.connect };
+            let args = laco_lab::bench::transport::PeerArgs {
+                run_id: a.run_id,
+                transport: a.transport,
+                part: a.part,
+                index: a.index,
+                receivers: a.receivers,
+                connect: a.connect,
+            };
             laco_lab::bench::transport::run_peer(&args)?;
             Ok(ExitCode::SUCCESS)
         }
@@ -290,15 +346,25 @@ fn bench_model(a: ModelBenchArgs) -> Result<ExitCode> {
     crate::output::emit(&text)
 }
 
-/// `laco bench throughput`: payload delivery between two processes per transport and size.
+/// `laco bench throughput`: payload delivery per transport, size, receiver count and touch,
+/// the memory-copy ceiling, and sustained streams.
 fn bench_throughput(a: ThroughputArgs) -> Result<ExitCode> {
     use laco_lab::bench::transport::{BenchOptions, PeerCommand, run_bench};
     if a.iters == Some(0) {
         bail!("--iters must be at least 1");
     }
-    let program = std::env::current_exe().context("finding the laco executable to start the benchmark peer")?;
+    let program = std::env::current_exe().context("finding the laco executable to start the benchmark peers")?;
     let peer = PeerCommand { program, args: vec!["bench".into(), "throughput-peer".into()] };
-    let mut opts = BenchOptions { sizes: a.sizes.0, iters: a.iters, write_payload: a.write_payload, ..BenchOptions::new(peer) };
+    let mut opts = BenchOptions {
+        sizes: a.sizes.0,
+        iters: a.iters,
+        touch: a.touch,
+        receivers: a.receivers.0,
+        sustained_secs: a.sustained_secs,
+        sustained_sizes: a.sustained_sizes.0,
+        write_payload: a.write_payload,
+        ..BenchOptions::new(peer)
+    };
     if !a.transports.is_empty() {
         opts.transports = a.transports;
     }
