@@ -55,7 +55,9 @@ pub struct RunOptions {
     /// Record every route into `record/<route>.mcap`, from the JSON lines the processes
     /// write into `record/<route>/` (see `laco_proto::record`).
     pub record: Option<PathBuf>,
-    /// Keep `record/<route>/` once the MCAP file is written.
+    /// Keep `record/<route>/` once the MCAP file is written (left out of the
+    /// configuration when false, so deterministic run ids stay as they were).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub record_jsonl: bool,
     /// Leave wall-clock measurements (payload generation times, wall time, the run's process
     /// id) out of the results, so the same seed and configuration give byte-identical output.
