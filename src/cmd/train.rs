@@ -173,6 +173,13 @@ pub struct TrainArgs {
     /// drives alone bit-identically.
     #[arg(long, requires = "init")]
     pub latent_adapter: bool,
+    /// Give the --init model a foreign adapter: learnt maps, starting at the identity, on
+    /// the keys and values of a received LACO payload at each fused layer, before the
+    /// receiver attends to them. With --train-only vla.foreign_adapter --mix 0,0,0
+    /// --collab-mix 0,1 a model learns to read payloads while it drives alone
+    /// bit-identically (no --payload-grad needed).
+    #[arg(long, requires = "init")]
+    pub foreign_adapter: bool,
     /// Payload batches keep the sender's latent steps in the graph, so the receiver's
     /// driving loss trains what the sender's latent steps depend on (needs a payload share
     /// in --collab-mix).
@@ -468,6 +475,12 @@ fn make_trainer(args: &TrainArgs, vocab: &Vocab, ck: &std::path::Path) -> Result
         } else {
             (vla, varmap)
         };
+        let (vla, varmap) = if args.foreign_adapter {
+            eprintln!("adding a foreign adapter at the identity");
+            vla.with_foreign_adapter().with_context(|| format!("--init {} --foreign-adapter", dir.display()))?
+        } else {
+            (vla, varmap)
+        };
         let own = features::Layout::of(&vla);
         match args.features.filter(|&l| l != own) {
             None => {
@@ -502,6 +515,7 @@ fn make_trainer(args: &TrainArgs, vocab: &Vocab, ck: &std::path::Path) -> Result
             route_dim: features::ROUTE_DIM,
             vocab: vocab.words().to_vec(),
             latent_adapter: false,
+            foreign_adapter: false,
         };
         let (vla, varmap) = Vla::new_trainable(lm, vc, args.seed).context("model configuration")?;
         let train_only = trained_parts(&args.train_only, &vla)?;

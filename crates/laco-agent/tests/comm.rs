@@ -493,3 +493,47 @@ fn a_latent_adapter_changes_what_is_sent_and_learns_from_the_receiver_not_how_it
     assert_eq!(alone2, alone0, "ego-only driving never reads the adapter");
     assert!(max_diff(&p2.layer(0).unwrap().k, &p0.layer(0).unwrap().k) > 1e-3, "the latent steps' keys move");
 }
+
+#[test]
+fn a_foreign_adapter_changes_how_payloads_are_read_and_learns_without_touching_driving_alone() {
+    use laco_agent::features::{self, EgoMemory};
+    use laco_model::vla::{Batch, CollabView, FOREIGN_ADAPTER, Motion, Sample, Task};
+    let (a, b) = two_views();
+    let plain = vla();
+    let (adapted, varmap) = plain.with_foreign_adapter().unwrap();
+    let adapted = Arc::new(adapted);
+    let opts = CommOptions::default();
+    let mut tx = CommAgent::new(plain.clone(), RigSpec::front(), CommMode::Laco, opts.clone()).unwrap();
+    let mut t = tx.prefill(&b).unwrap();
+    let Some(Outgoing::Kv(p)) = tx.outgoing(&mut t).unwrap() else { panic!("laco sends KV") };
+    let read = |model: &Arc<Vla>| {
+        let mut rx = CommAgent::new(model.clone(), RigSpec::front(), CommMode::Laco, opts.clone()).unwrap();
+        let mut r = rx.prefill(&a).unwrap();
+        let fused = rx.decide(&mut r, &[(1, Received::Kv(p.clone()))]).unwrap();
+        (fused, rx.ego_decision(&mut r).unwrap())
+    };
+    let (fused0, alone0) = read(&plain);
+    let (fused1, alone1) = read(&adapted);
+    assert_eq!(alone1, alone0);
+    let gap = |x: &Motion, y: &Motion| x.targets().iter().zip(y.targets()).map(|(p, q)| (p - q).abs()).fold(0.0f32, f32::max);
+    assert!(gap(&fused1, &fused0) < 1e-4, "at the identity it reads as the plain model does");
+    // The receiver's loss reaches the adapter through a detached payload.
+    let view = |o: &Observation| {
+        let mut m = EgoMemory::default();
+        m.update(o);
+        (features::frame(features::Layout::of(&adapted), o, &RigSpec::front(), &m), adapted.vocab().encode(laco_agent::text::instruction(o.command)))
+    };
+    let ((fa, ia), (fb, ib)) = (view(&a), view(&b));
+    let sample = Sample { frame: fa, instruction: ia, shared_motion: Some(Motion { v_des: 1.0, ..Motion::default() }), collab: Some(CollabView { sender: 1, frame: fb, instruction: ib }), ..Sample::default() };
+    let batch = Batch { samples: vec![&sample], task: Task::DriveWithPayload, labels: Default::default() };
+    let var = varmap.data().lock().unwrap().get(FOREIGN_ADAPTER).unwrap().clone();
+    let payloads = |v: &Vla, s: &Sample, prefix: usize| laco_agent::comm::training_payload(v, s.collab.as_ref().unwrap(), &opts, prefix, false);
+    let (loss, _) = adapted.batch_loss_with(&batch, &payloads).unwrap();
+    let g = loss.backward().unwrap().get(var.as_tensor()).map(|g| g.get(0).unwrap().sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap());
+    assert!(g.is_some_and(|n| n > 0.0 && n.is_finite()), "gradient at the fused layer: {g:?}");
+    // Scaled values change the fused decision, never the ego's.
+    var.set(&(var.as_tensor() * 0.5).unwrap()).unwrap();
+    let (fused2, alone2) = read(&adapted);
+    assert_eq!(alone2, alone0, "ego-only driving never reads the adapter");
+    assert!(gap(&fused2, &fused0) > 1e-4, "the adapter changes what the payload does");
+}

@@ -13,7 +13,7 @@ const ROUTE: usize = 3;
 fn config() -> (ModelConfig, VlaConfig) {
     let lm = ModelConfig::llama(0, 32, 48, 2, 4, 2);
     let words = ["vehicle", "pedestrian", "ahead", "left", "right", "stop", "go", "slow", "1", "2"];
-    let vc = VlaConfig { format: VlaConfig::FORMAT, features: "test-v1".into(), obs_dim: OBS, state_dim: STATE, route_dim: ROUTE, vocab: words.iter().map(|s| s.to_string()).collect(), latent_adapter: false };
+    let vc = VlaConfig { format: VlaConfig::FORMAT, features: "test-v1".into(), obs_dim: OBS, state_dim: STATE, route_dim: ROUTE, vocab: words.iter().map(|s| s.to_string()).collect(), latent_adapter: false, foreign_adapter: false };
     (lm, vc)
 }
 
@@ -174,6 +174,18 @@ fn a_latent_adapter_starts_at_the_identity_and_round_trips() {
     let loaded = Vla::load(dir.path()).unwrap();
     assert_eq!(loaded.latent_adapter().unwrap().to_vec2::<f32>().unwrap(), a.to_vec2::<f32>().unwrap());
     assert_ne!(loaded.fingerprint().unwrap(), vla.fingerprint().unwrap());
+    // A foreign adapter beside it: identity maps per layer and KV head, kept by a round trip.
+    let (both, _) = loaded.with_foreign_adapter().unwrap();
+    assert!(both.with_foreign_adapter().is_err());
+    let dir2 = tempfile::tempdir().unwrap();
+    both.save(dir2.path()).unwrap();
+    let both = Vla::load(dir2.path()).unwrap();
+    assert!(both.latent_adapter().is_some());
+    let kv = laco_model::LayerKv::new(Tensor::rand(0f32, 1.0, (2, 3, 8), &laco_model::candle_core::Device::Cpu).unwrap(), Tensor::rand(0f32, 1.0, (2, 3, 8), &laco_model::candle_core::Device::Cpu).unwrap()).unwrap();
+    let f = laco_model::ForeignKv { per_layer: vec![Some(kv.clone()), None] };
+    let g = both.adapt_foreign(&f).unwrap();
+    let diff = (&g.per_layer[0].as_ref().unwrap().v - &kv.v).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+    assert!(diff < 1e-6 && g.per_layer[1].is_none(), "identity maps change nothing");
 }
 
 #[test]

@@ -251,7 +251,7 @@ pub fn training_payload(vla: &Vla, view: &laco_model::vla::CollabView, opts: &Co
     let mut tick = agent.prefill_frame(&view.frame, &view.instruction)?;
     let Some(Outgoing::Kv(p)) = agent.outgoing(&mut tick)? else { return Ok(None) };
     let p = if grad { p } else { p.detach() };
-    let fused = fusion::fuse(&vla.lm, std::slice::from_ref(&p), opts.sskd.then_some(agent.l_comm), receiver_prefix as u32)?;
+    let fused = fusion::fuse_laco(vla, std::slice::from_ref(&p), opts.sskd.then_some(agent.l_comm), receiver_prefix as u32)?;
     if fused.foreign.is_empty() {
         return Ok(None);
     }

@@ -42,6 +42,14 @@ pub struct Fusion {
     pub query_pos: u32,
 }
 
+/// [`fuse`] for LACO payloads read by `vla`: then through its foreign adapter, if it has
+/// one ([`Vla::adapt_foreign`]), at run time and in training alike.
+pub fn fuse_laco(vla: &laco_model::vla::Vla, received: &[KvCache], depth: Option<usize>, prefix_end: u32) -> Result<Fusion> {
+    let mut f = fuse(&vla.lm, received, depth, prefix_end)?;
+    f.foreign = vla.adapt_foreign(&f.foreign)?;
+    Ok(f)
+}
+
 /// The foreign KV the ego attends to: each received cache cut to its layers `< depth`
 /// (`None`: every layer it carries, naive fusion), moved into the band after the
 /// receiver's prefix (which ends at `prefix_end`, its first free position), side by side

@@ -74,6 +74,11 @@ pub struct VlaConfig {
     /// [`Vla::latent_adapter`]); absent from the file when false.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub latent_adapter: bool,
+    /// Whether the model holds `vla.foreign_adapter` (`[layers, 2, kv_heads, head_dim,
+    /// head_dim]`), learnt maps a receiver applies to a LACO payload's keys and values
+    /// before it attends to them (see [`Vla::adapt_foreign`]); absent when false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub foreign_adapter: bool,
 }
 
 impl VlaConfig {
@@ -251,7 +256,8 @@ impl Mlp {
 }
 
 /// The parameters of the encoder and head, `(name, shape, init)`.
-fn vla_specs(vc: &VlaConfig, d: usize) -> Vec<(String, Vec<usize>, InitKind, f64)> {
+fn vla_specs(vc: &VlaConfig, lm: &ModelConfig) -> Vec<(String, Vec<usize>, InitKind, f64)> {
+    let d = lm.hidden_size;
     let mut out = Vec::new();
     let mut mlp = |name: &str, inp: usize, outp: usize, last_std: f64| {
         out.push((format!("vla.{name}.fc1.weight"), vec![d, inp], InitKind::Normal, 1.0 / (inp as f64).sqrt()));
@@ -266,7 +272,25 @@ fn vla_specs(vc: &VlaConfig, d: usize) -> Vec<(String, Vec<usize>, InitKind, f64
     if vc.latent_adapter {
         out.push((LATENT_ADAPTER.to_string(), vec![d, d], InitKind::Identity, 0.0));
     }
+    if vc.foreign_adapter {
+        out.push((FOREIGN_ADAPTER.to_string(), foreign_adapter_shape(lm), InitKind::Identity, 0.0));
+    }
     out
+}
+
+/// The name of the foreign adapter's parameter (see [`Vla::adapt_foreign`]).
+pub const FOREIGN_ADAPTER: &str = "vla.foreign_adapter";
+
+fn foreign_adapter_shape(lm: &ModelConfig) -> Vec<usize> {
+    vec![lm.num_hidden_layers, 2, lm.num_key_value_heads, lm.head_dim, lm.head_dim]
+}
+
+/// Identity matrices over the last two axes of `shape` (square there).
+fn identity(shape: &[usize]) -> Result<Tensor> {
+    let n = *shape.last().unwrap_or(&0);
+    let count: usize = shape[..shape.len().saturating_sub(2)].iter().product();
+    let eye = Tensor::eye(n, DType::F32, &Device::Cpu)?;
+    Ok(eye.unsqueeze(0)?.repeat((count, 1, 1))?.reshape(shape)?)
 }
 
 /// The name of the latent adapter's parameter (see [`Vla::latent_adapter`]).
@@ -283,6 +307,7 @@ pub struct Vla {
     route_proj: Mlp,
     head: Mlp,
     latent_adapter: Option<Tensor>,
+    foreign_adapter: Option<Tensor>,
     /// The `vla.*` parameters under their names, for saving.
     params: Vec<(String, Tensor)>,
 }
@@ -292,10 +317,9 @@ const WEIGHTS: &str = "model.safetensors";
 
 impl Vla {
     fn build(lm: Model, cfg: VlaConfig, tensors: &HashMap<String, Tensor>) -> Result<Vla> {
-        let d = lm.config().hidden_size;
         let vocab = Vocab::new(&cfg.vocab)?;
         let mut params = Vec::new();
-        for (name, shape, _, _) in vla_specs(&cfg, d) {
+        for (name, shape, _, _) in vla_specs(&cfg, lm.config()) {
             let t = tensors.get(&name).ok_or_else(|| ModelError::MissingTensor { path: PathBuf::from("<vla>"), name: name.clone() })?;
             if t.dims() != shape.as_slice() {
                 return Err(ModelError::ShapeMismatch { path: PathBuf::from("<vla>"), name, expected: shape, found: t.dims().to_vec() });
@@ -319,6 +343,7 @@ impl Vla {
             route_proj: mlp("route_proj")?,
             head: mlp("motion_head")?,
             latent_adapter: if cfg.latent_adapter { Some(get(LATENT_ADAPTER)?) } else { None },
+            foreign_adapter: if cfg.foreign_adapter { Some(get(FOREIGN_ADAPTER)?) } else { None },
             lm,
             cfg,
             vocab,
@@ -335,18 +360,17 @@ impl Vla {
         lm_cfg.eos_token_ids = vec![special::EOS];
         cfg.check(Path::new("<new>"), &lm_cfg)?;
         let (lm, varmap) = Model::new_trainable(lm_cfg, seed)?;
-        let d = lm.config().hidden_size;
         let mut rng = crate::model::SplitMix64(seed ^ 0x5A5A_1234_9876_ABCD);
         let mut tensors = HashMap::new();
         {
             let mut data = varmap.data().lock().map_err(|_| ModelError::Input("VarMap lock poisoned".into()))?;
-            for (name, shape, init, std) in vla_specs(&cfg, d) {
+            for (name, shape, init, std) in vla_specs(&cfg, lm.config()) {
                 let n: usize = shape.iter().product();
                 let t = match init {
                     InitKind::Normal => Tensor::from_vec((0..n).map(|_| (rng.normal() * std) as f32).collect::<Vec<f32>>(), shape.as_slice(), &Device::Cpu)?,
                     InitKind::One => Tensor::ones(shape.as_slice(), DType::F32, &Device::Cpu)?,
                     InitKind::Zero => Tensor::zeros(shape.as_slice(), DType::F32, &Device::Cpu)?,
-                    InitKind::Identity => Tensor::eye(shape[0], DType::F32, &Device::Cpu)?,
+                    InitKind::Identity => identity(&shape)?,
                 };
                 let var = candle_core::Var::from_tensor(&t)?;
                 tensors.insert(name.clone(), var.as_tensor().clone());
@@ -422,6 +446,38 @@ impl Vla {
         let mut params = self.named_parameters();
         params.push((LATENT_ADAPTER.to_string(), Tensor::eye(d, DType::F32, &Device::Cpu)?));
         Self::trainable(self.lm.config().clone(), cfg, params)
+    }
+
+    /// A trainable copy of this model with a foreign adapter ([`Vla::adapt_foreign`]) at
+    /// the identity, so until training moves it the copy fuses exactly as this model does.
+    /// Refused when the model already has one.
+    pub fn with_foreign_adapter(&self) -> Result<(Vla, VarMap)> {
+        if self.cfg.foreign_adapter {
+            return Err(ModelError::Input("the model already has a foreign adapter".into()));
+        }
+        let cfg = VlaConfig { foreign_adapter: true, ..self.cfg.clone() };
+        let mut params = self.named_parameters();
+        params.push((FOREIGN_ADAPTER.to_string(), identity(&foreign_adapter_shape(self.lm.config()))?));
+        Self::trainable(self.lm.config().clone(), cfg, params)
+    }
+
+    /// A received payload's keys and values as this model reads them: with a foreign
+    /// adapter, each fused layer's keys and values of each KV head go through that layer's
+    /// learnt map (`K A_k`, `V A_v`) before the ego attends to them; without, unchanged.
+    /// Only fused tokens pass through it, so ego-only driving never depends on it.
+    pub fn adapt_foreign(&self, f: &crate::cache::ForeignKv) -> Result<crate::cache::ForeignKv> {
+        let Some(a) = &self.foreign_adapter else { return Ok(f.clone()) };
+        let mut per_layer = Vec::with_capacity(f.per_layer.len());
+        for (l, kv) in f.per_layer.iter().enumerate() {
+            per_layer.push(match kv {
+                Some(kv) if !kv.is_empty() && l < a.dims()[0] => {
+                    let m = a.get(l)?.to_dtype(kv.k.dtype())?;
+                    Some(crate::cache::LayerKv::new(kv.k.matmul(&m.get(0)?)?, kv.v.matmul(&m.get(1)?)?)?)
+                }
+                other => other.clone(),
+            });
+        }
+        Ok(crate::cache::ForeignKv { per_layer })
     }
 
     /// ILD's learnt map after the realignment `W_a`, `[d, d]` (`h W_a A`, then rescaled):
@@ -828,9 +884,8 @@ fn parse_config(text: &str, path: &Path) -> Result<(ModelConfig, VlaConfig)> {
 }
 
 fn all_specs(lm: &ModelConfig, vc: &VlaConfig) -> Vec<TensorSpec> {
-    let d = lm.hidden_size;
     tensor_specs(lm)
-        .chain(vla_specs(vc, d).into_iter().map(|(name, shape, init, _)| TensorSpec { name, shape, init }))
+        .chain(vla_specs(vc, lm).into_iter().map(|(name, shape, init, _)| TensorSpec { name, shape, init }))
         .collect()
 }
 

@@ -55,7 +55,7 @@ impl Task {
     /// Whether this task's loss reaches the parameter `name`: descriptions end in the LM
     /// head and never read the motion head, driving the other way round.
     pub fn reaches(self, name: &str) -> bool {
-        if selects(super::LATENT_ADAPTER, name) {
+        if selects(super::LATENT_ADAPTER, name) || selects(super::FOREIGN_ADAPTER, name) {
             // Only latent steps read it, and only payloads carry them.
             return self == Task::DriveWithPayload;
         }

@@ -68,7 +68,7 @@ impl ModelMode for Laco {
     fn fuse(&self, agent: &CommAgent, tick: &Tick, received: &[(u32, Received)]) -> Result<Option<Suffix>> {
         let caches = kv_caches(received, self.mode())?;
         let depth = agent.options().sskd.then_some(agent.l_comm());
-        let fusion = fusion::fuse(&agent.vla().lm, &caches, depth, tick.prefix.prefix as u32)?;
+        let fusion = fusion::fuse_laco(agent.vla(), &caches, depth, tick.prefix.prefix as u32)?;
         Ok(Some(Suffix { fusion: Some(fusion), ..Suffix::default() }))
     }
 }
