@@ -95,6 +95,12 @@ pub struct RunArgs {
     /// MCAP file is written (a route that fails before that keeps it).
     #[arg(long, requires = "record")]
     pub record_jsonl: bool,
+    /// Serve the run live on a Foxglove WebSocket at ADDR (default 127.0.0.1:8765; port 0
+    /// picks a free one, printed on stderr): the channels of --record's MCAP file, route
+    /// after route, a tick or two behind the simulator. In Foxglove: Open connection →
+    /// Foxglove WebSocket → ws://ADDR.
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = laco_runtime::orchestrator::live::DEFAULT_ADDR)]
+    pub live: Option<String>,
     /// Leave wall-clock measurements out (payload generation times, wall time, process ids):
     /// the same seed then prints byte-identical results. Not with a measured latency.
     #[arg(long)]
@@ -226,6 +232,14 @@ pub(crate) fn options(args: &RunArgs) -> Result<(RunOptions, Suite)> {
         deterministic: args.deterministic,
         record: args.record.clone(),
         record_jsonl: args.record_jsonl,
+        live: match &args.live {
+            Some(addr) => {
+                let server = laco_runtime::orchestrator::live::LiveServer::start(addr)?;
+                eprintln!("live: Foxglove WebSocket on ws://{} (Foxglove: Open connection → Foxglove WebSocket)", server.addr());
+                Some(std::sync::Arc::new(server))
+            }
+            None => None,
+        },
         program: std::env::current_exe().context("finding the laco binary to spawn")?,
     };
     Ok((opts, suite))

@@ -57,7 +57,8 @@ pub fn write_route(dir: &Path, score: &impl Serialize, out: &Path) -> Result<(),
     let tick_s = session.episode.timing.tick_s();
     let ns = |tick: u64| (tick as f64 * tick_s * 1e9).round() as u64;
     let map = session.load_map().map_err(|e| FileError::new(&session_path, format!("its map: {e}")))?;
-    w.put("/scene", 0, &scene::map_update(&map)).map_err(fail)?;
+    let m = map_message(&map);
+    w.put(&m.topic, m.log_time, &m.body).map_err(fail)?;
     // The messages each tick shows: deliveries when they become readable, the others when sent.
     let mut shown: BTreeMap<u64, Vec<&V2vRecord>> = BTreeMap::new();
     for m in &v2v {
@@ -65,11 +66,13 @@ pub fn write_route(dir: &Path, score: &impl Serialize, out: &Path) -> Result<(),
     }
     for t in &ticks {
         let messages = shown.get(&t.tick).map_or(&[][..], Vec::as_slice);
-        w.put("/scene", ns(t.tick), &scene::tick_update(t, messages, &session.episode.rig, ns(t.tick))).map_err(fail)?;
-        w.tick(t, ns(t.tick)).map_err(fail)?;
+        for m in tick_messages(t, messages, &session.episode.rig, ns(t.tick)) {
+            w.put(&m.topic, m.log_time, &m.body).map_err(fail)?;
+        }
     }
     for m in &v2v {
-        w.put("/v2v", ns(m.tick), &serde_json::to_value(m).unwrap_or(Value::Null)).map_err(fail)?;
+        let m = v2v_message(m, ns(m.tick));
+        w.put(&m.topic, m.log_time, &m.body).map_err(fail)?;
     }
     w.put("/score", ns(ticks.last().map_or(0, |t| t.tick)), &score).map_err(fail)?;
     let meta = BTreeMap::from([
@@ -178,25 +181,19 @@ impl<W: Write + Seek> RouteWriter<W> {
     fn new(out: W, vehicles: usize) -> ::mcap::McapResult<Self> {
         let mut out = ::mcap::Writer::new(out)?;
         let mut schemas = BTreeMap::new();
-        for (name, schema) in schemas_json() {
-            let text = serde_json::to_vec(&schema).unwrap_or_default();
-            schemas.insert(name, out.add_schema(name, "jsonschema", &text)?);
-        }
-        let mut channels = BTreeMap::new();
-        for topic in topics(vehicles) {
-            let schema = match topic.as_str() {
-                "/scene" => "foxglove.SceneUpdate",
-                "/tf" => "foxglove.FrameTransforms",
-                "/v2v" => "laco.V2vEvent",
-                "/score" => "laco.RouteScore",
-                t if t.ends_with("/pose") => "foxglove.PoseInFrame",
-                t if t.ends_with("/decision") => "laco.Decision",
-                t if t.ends_with("/comm") => "laco.CommCounters",
-                _ => "laco.CavState",
+        let mut ids = BTreeMap::new();
+        for c in channels(vehicles) {
+            let schema = match schemas.get(c.schema_name) {
+                Some(&id) => id,
+                None => {
+                    let id = out.add_schema(c.schema_name, "jsonschema", c.schema.as_bytes())?;
+                    schemas.insert(c.schema_name, id);
+                    id
+                }
             };
-            channels.insert(topic.clone(), out.add_channel(schemas[schema], &topic, "json", &BTreeMap::new())?);
+            ids.insert(c.topic.clone(), out.add_channel(schema, &c.topic, "json", &BTreeMap::new())?);
         }
-        Ok(RouteWriter { out, channels, counts: BTreeMap::new() })
+        Ok(RouteWriter { out, channels: ids, counts: BTreeMap::new() })
     }
 
     /// One message on `topic` (a topic the file does not have is skipped).
@@ -206,33 +203,6 @@ impl<W: Write + Seek> RouteWriter<W> {
         let header = ::mcap::records::MessageHeader { channel_id, sequence: *n as u32, log_time, publish_time: log_time };
         *n += 1;
         self.out.write_to_known_channel(&header, msg.to_string().as_bytes())
-    }
-
-    fn tick(&mut self, t: &TickRecord, ns: u64) -> ::mcap::McapResult<()> {
-        let stamp = timestamp(ns);
-        let transforms: Vec<Value> = t
-            .cavs
-            .iter()
-            .map(|c| json!({"timestamp": stamp, "parent_frame_id": "map", "child_frame_id": format!("cav{}", c.id), "translation": position(c), "rotation": orientation(c)}))
-            .collect();
-        self.put("/tf", ns, &json!({ "transforms": transforms }))?;
-        for c in &t.cavs {
-            self.put(&format!("/cav{}/pose", c.id), ns, &json!({"timestamp": stamp, "frame_id": "map", "pose": {"position": position(c), "orientation": orientation(c)}}))?;
-            let state = json!({
-                "tick": t.tick, "time_s": t.time_s, "speed": c.speed, "active": c.active,
-                "detected": {"vehicles": c.detected[0], "pedestrians": c.detected[1], "cyclists": c.detected[2]},
-                "nearest_m": c.nearest_m, "hazards": c.hazards, "size": c.size,
-                "control": c.control.map(|[steer, throttle, brake]| json!({"steer": steer, "throttle": throttle, "brake": brake})),
-            });
-            self.put(&format!("/cav{}/state", c.id), ns, &state)?;
-            if let Some(d) = &c.decision {
-                self.put(&format!("/cav{}/decision", c.id), ns, &serde_json::to_value(d).unwrap_or(Value::Null))?;
-            }
-            if let Some(k) = &c.comm {
-                self.put(&format!("/cav{}/comm", c.id), ns, &serde_json::to_value(k).unwrap_or(Value::Null))?;
-            }
-        }
-        Ok(())
     }
 }
 
@@ -248,6 +218,92 @@ fn position(c: &CavRecord) -> Value {
 fn orientation(c: &CavRecord) -> Value {
     let h = c.pose[2] / 2.0;
     json!({"x": 0.0, "y": 0.0, "z": h.sin(), "w": h.cos()})
+}
+
+/// One message of a route's recording, in the MCAP file or live: its topic, its log time
+/// (simulation time, ns) and its JSON body.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Message {
+    pub topic: String,
+    pub log_time: u64,
+    pub body: Value,
+}
+
+impl Message {
+    fn new(topic: impl Into<String>, log_time: u64, body: Value) -> Message {
+        Message { topic: topic.into(), log_time, body }
+    }
+}
+
+/// One channel of a route's recording: its topic and its schema (a JSON Schema, as text).
+#[derive(Clone, Debug)]
+pub struct Channel {
+    pub topic: String,
+    pub schema_name: &'static str,
+    pub schema: String,
+}
+
+/// The channels of a route with `vehicles` connected vehicles, in [`topics`] order.
+pub fn channels(vehicles: usize) -> Vec<Channel> {
+    let schemas = schemas_json();
+    topics(vehicles)
+        .into_iter()
+        .map(|topic| {
+            let schema_name = match topic.as_str() {
+                "/scene" => "foxglove.SceneUpdate",
+                "/tf" => "foxglove.FrameTransforms",
+                "/v2v" => "laco.V2vEvent",
+                "/score" => "laco.RouteScore",
+                t if t.ends_with("/pose") => "foxglove.PoseInFrame",
+                t if t.ends_with("/decision") => "laco.Decision",
+                t if t.ends_with("/comm") => "laco.CommCounters",
+                _ => "laco.CavState",
+            };
+            let schema = schemas.iter().find(|(n, _)| *n == schema_name).map(|(_, v)| v.to_string()).unwrap_or_default();
+            Channel { topic, schema_name, schema }
+        })
+        .collect()
+}
+
+/// The map as the first `/scene` message (kept by the viewer: lifetime 0).
+pub fn map_message(map: &laco_sim::map::Map) -> Message {
+    Message::new("/scene", 0, scene::map_update(map))
+}
+
+/// A V2V event on `/v2v` at `ns` (its send tick).
+pub fn v2v_message(m: &V2vRecord, ns: u64) -> Message {
+    Message::new("/v2v", ns, serde_json::to_value(m).unwrap_or(Value::Null))
+}
+
+/// The messages of one tick at `ns`: the scene (with `shown`, the V2V messages readable at
+/// this tick, and each vehicle's coverage by `rig`), the frames, and per connected vehicle
+/// its pose, state, decision and receive counters (the last two where recorded).
+pub fn tick_messages(t: &TickRecord, shown: &[&V2vRecord], rig: &laco_sim::sensors::RigSpec, ns: u64) -> Vec<Message> {
+    let stamp = timestamp(ns);
+    let mut out = vec![Message::new("/scene", ns, scene::tick_update(t, shown, rig, ns))];
+    let transforms: Vec<Value> = t
+        .cavs
+        .iter()
+        .map(|c| json!({"timestamp": stamp, "parent_frame_id": "map", "child_frame_id": format!("cav{}", c.id), "translation": position(c), "rotation": orientation(c)}))
+        .collect();
+    out.push(Message::new("/tf", ns, json!({ "transforms": transforms })));
+    for c in &t.cavs {
+        out.push(Message::new(format!("/cav{}/pose", c.id), ns, json!({"timestamp": stamp, "frame_id": "map", "pose": {"position": position(c), "orientation": orientation(c)}})));
+        let state = json!({
+            "tick": t.tick, "time_s": t.time_s, "speed": c.speed, "active": c.active,
+            "detected": {"vehicles": c.detected[0], "pedestrians": c.detected[1], "cyclists": c.detected[2]},
+            "nearest_m": c.nearest_m, "hazards": c.hazards, "size": c.size,
+            "control": c.control.map(|[steer, throttle, brake]| json!({"steer": steer, "throttle": throttle, "brake": brake})),
+        });
+        out.push(Message::new(format!("/cav{}/state", c.id), ns, state));
+        if let Some(d) = &c.decision {
+            out.push(Message::new(format!("/cav{}/decision", c.id), ns, serde_json::to_value(d).unwrap_or(Value::Null)));
+        }
+        if let Some(k) = &c.comm {
+            out.push(Message::new(format!("/cav{}/comm", c.id), ns, serde_json::to_value(k).unwrap_or(Value::Null)));
+        }
+    }
+    out
 }
 
 /// Each schema's name and its JSON Schema.

@@ -6,6 +6,7 @@
 //! and the run's shared-memory files removed however the route ends.
 
 pub mod channel;
+pub mod live;
 pub mod profile;
 pub mod results;
 
@@ -59,6 +60,10 @@ pub struct RunOptions {
     /// configuration when false, so deterministic run ids stay as they were).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub record_jsonl: bool,
+    /// Serve every route's recording channels live on this Foxglove WebSocket server
+    /// (`laco run --live`, [`live`]); not part of the configuration.
+    #[serde(skip)]
+    pub live: Option<std::sync::Arc<live::LiveServer>>,
     /// Leave wall-clock measurements (payload generation times, wall time, the run's process
     /// id) out of the results, so the same seed and configuration give byte-identical output.
     pub deterministic: bool,
@@ -280,7 +285,9 @@ fn write_session(opts: &RunOptions, entry: &RouteEntry, run_id: &str, dir: &Path
         max_held_payloads: held,
         results: dir.join("sim_results.json"),
         model: opts.model.clone(),
-        record: opts.record.as_ref().map(|d| d.join(&entry.name)),
+        // A live view reads the simulator's tick records: recorded into the route's
+        // process folder when nothing else asks for them.
+        record: opts.record.as_ref().map(|d| d.join(&entry.name)).or_else(|| opts.live.as_ref().map(|_| dir.join("live-record"))),
         signal_offsets_s: Vec::new(),
     };
     session.signal_offsets_s = session.episode_signal_offsets()?;
@@ -360,6 +367,7 @@ struct Enforcer<'o> {
     faults_done: Vec<bool>,
     last_tick: u64,
     v2v_log: Option<laco_proto::record::LineWriter>,
+    live: Option<live::LiveFeed>,
 }
 
 impl<'o> Enforcer<'o> {
@@ -380,6 +388,7 @@ impl<'o> Enforcer<'o> {
             faults_done: vec![false; opts.faults.processes.len()],
             last_tick: 0,
             v2v_log,
+            live: None,
         }
     }
 
@@ -418,6 +427,9 @@ impl<'o> Enforcer<'o> {
                 finished |= self.on_truth(&t, ports, children)?;
             }
             read_counts(ports, &mut self.counts)?;
+            if let Some(l) = self.live.as_mut() {
+                l.pump();
+            }
             if sim_exited {
                 break;
             }
@@ -529,8 +541,14 @@ impl<'o> Enforcer<'o> {
                 let fate = self.channel.fate(m, tx, r as u32, [at_send[r].x, at_send[r].y]);
                 let latency_ms = (m.generation_s + if let Fate::Deliver { delay_s, .. } = &fate { *delay_s } else { 0.0 }) * 1e3;
                 self.stats[r].received(&fate, latency_ms);
-                if let Some(log) = self.v2v_log.as_mut() {
-                    log.write(&v2v_record(m, r as u32, &fate, latency_ms))?;
+                if self.v2v_log.is_some() || self.live.is_some() {
+                    let record = v2v_record(m, r as u32, &fate, latency_ms);
+                    if let Some(log) = self.v2v_log.as_mut() {
+                        log.write(&record)?;
+                    }
+                    if let Some(l) = self.live.as_mut() {
+                        l.v2v(&record);
+                    }
                 }
                 let (at, e) = permit_for(m, &fate, t.tick);
                 self.schedule[r].push((at, e));
@@ -650,8 +668,16 @@ fn drive_route(opts: &RunOptions, entry: &RouteEntry, started: Instant, guard: R
     let ctrl_wakeups: Vec<_> = ports.ctrl_subs.iter().map(|c| waiter.attach(c)).collect::<Result<_, _>>()?;
     handshake(&ports, &waiter, &mut children, dir)?;
     let mut enforcer = Enforcer::new(opts, held, v2v_log);
+    if let (Some(server), Some(rd)) = (&opts.live, &session.record) {
+        let map = session.load_map().map_err(|e| RunError::Setup(format!("--live: the session's map: {e}")))?;
+        server.begin_route(session.episode.vehicles, &map);
+        enforcer.live = Some(live::LiveFeed::new(server.clone(), &rd.join(laco_proto::record::TICKS), session.episode.rig.clone()));
+    }
     enforcer.tick_loop(&ports, &waiter, &mut children, dir)?;
     await_sim_exit(&mut children, dir)?;
+    if let Some(l) = enforcer.live.as_mut() {
+        l.pump();
+    }
     read_counts(&ports, &mut enforcer.counts)?;
     children.kill_all();
     if let Some(log) = enforcer.v2v_log.take() {
@@ -685,7 +711,7 @@ fn drive_route(opts: &RunOptions, entry: &RouteEntry, started: Instant, guard: R
         wall_s: started.elapsed().as_secs_f64(),
         ticks: last_tick,
     };
-    if let Some(rd) = &session.record {
+    if let (Some(rd), Some(_)) = (&session.record, &opts.record) {
         write_mcap(rd, &run)?;
         if !opts.record_jsonl
             && let Err(e) = std::fs::remove_dir_all(rd)
