@@ -680,6 +680,9 @@ fn write_plot(out: &std::path::Path, t: &Trainer, vals: &[Validation]) -> Result
         plot::Series { label: "payload drive (train)", rgb: (255, 127, 14), points: curve(Task::DriveWithPayload), dots: false, spread: Vec::new() },
         plot::Series { label: "drive (val)", rgb: (23, 60, 120), points: vals.iter().map(|v| (v.step as f64, v.drive as f64)).collect(), dots: true, spread: Vec::new() },
         plot::Series { label: "describe (val)", rgb: (140, 20, 20), points: vals.iter().map(|v| (v.step as f64, v.describe as f64)).collect(), dots: true, spread: Vec::new() },
+        plot::Series { label: "context drive (val)", rgb: (20, 100, 20), points: vals.iter().map(|v| (v.step as f64, v.drive_with_context as f64)).collect(), dots: true, spread: Vec::new() },
+        plot::Series { label: "late fusion drive (val)", rgb: (90, 60, 130), points: vals.iter().map(|v| (v.step as f64, v.drive_shared as f64)).collect(), dots: true, spread: Vec::new() },
+        plot::Series { label: "payload drive (val)", rgb: (170, 80, 0), points: vals.iter().map(|v| (v.step as f64, v.drive_with_payload as f64)).collect(), dots: true, spread: Vec::new() },
     ];
     plot::loss_png(&out.join("loss.png"), "laco train: loss", "training step", "loss (motion or description, per batch)", &series).map_err(anyhow::Error::msg)
 }

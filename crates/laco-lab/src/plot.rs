@@ -57,15 +57,29 @@ fn draw_err<E: std::fmt::Debug>(e: E) -> PlotError {
 
 /// Renders the series on a log-scale y axis (losses, points ≤ 0 left out) and writes `path`.
 pub fn loss_png(path: &std::path::Path, title: &str, x_label: &str, y_label: &str, series: &[Series]) -> Result<(), PlotError> {
+    // Series with nothing to draw (a task this run did not train) stay out of the legend.
     let positive: Vec<Series> = series
         .iter()
         .map(|s| Series { label: s.label, rgb: s.rgb, points: s.points.iter().copied().filter(|p| p.1 > 0.0 && p.0.is_finite() && p.1.is_finite()).collect(), dots: s.dots, spread: Vec::new() })
+        .filter(|s| !s.points.is_empty())
         .collect();
     let (x0, x1, y0, y1) = data_range(&positive, false).ok_or(PlotError::Empty)?;
     let (lo, hi) = (y0 / 1.25, y1 * 1.25);
+    let y_ticks = log_ticks(lo, hi);
     write_png(path, |area| {
-        let mut chart = builder(area, title).build_cartesian_2d(x0..x1, (lo..hi).log_scale()).map_err(draw_err)?;
-        chart.configure_mesh().x_desc(x_label).y_desc(y_label).label_style((FAMILY, 16)).axis_desc_style((FAMILY, 18)).light_line_style(TRANSPARENT).draw().map_err(draw_err)?;
+        let mut chart = builder(area, title).build_cartesian_2d(x0..x1, (lo..hi).log_scale().with_key_points(y_ticks)).map_err(draw_err)?;
+        let fmt = |v: &f64| fmt_tick(*v);
+        chart
+            .configure_mesh()
+            .x_desc(x_label)
+            .y_desc(y_label)
+            .label_style((FAMILY, 16))
+            .axis_desc_style((FAMILY, 18))
+            .x_label_formatter(&fmt)
+            .y_label_formatter(&|v: &f64| format!("{v:.3}").trim_end_matches('0').trim_end_matches('.').to_string())
+            .light_line_style(TRANSPARENT)
+            .draw()
+            .map_err(draw_err)?;
         for s in &positive {
             draw_series(&mut chart, s)?;
         }
@@ -168,6 +182,17 @@ fn data_range(series: &[Series], spread: bool) -> Option<(f64, f64, f64, f64)> {
         }
     }
     r.map(|(a, b, c, d)| if b - a < 1e-12 { (a - 0.5, b + 0.5, c, d) } else { (a, b, c, d) })
+}
+
+/// Labels of a log axis over `lo..hi`: 1, 2 and 5 times the powers of ten inside it, or
+/// every digit when that gives fewer than four (a range inside one decade).
+fn log_ticks(lo: f64, hi: f64) -> Vec<f64> {
+    let pick = |digits: &[f64]| -> Vec<f64> {
+        let (a, b) = (lo.log10().floor() as i32, hi.log10().ceil() as i32);
+        (a..=b).flat_map(|e| digits.iter().map(move |d| d * 10f64.powi(e))).filter(|v| (lo..=hi).contains(v)).collect()
+    };
+    let coarse = pick(&[1.0, 2.0, 5.0]);
+    if coarse.len() >= 4 { coarse } else { pick(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0]) }
 }
 
 fn fmt_tick(v: f64) -> String {
