@@ -136,6 +136,8 @@ fn a_recorded_route_is_one_mcap_file_with_foxglove_schemas() {
     let entity = |k: usize| &scene[k]["entities"][0];
     assert_eq!(entity(0)["id"], "map");
     assert!(entity(0)["lines"].as_array().unwrap().len() > 50 && !entity(0)["cubes"].as_array().unwrap().is_empty(), "lanes, crosswalks, buildings");
+    let stop_lines = entity(0)["lines"].as_array().unwrap().iter().filter(|l| l["thickness"].as_f64() == Some(0.4) && l["points"].as_array().unwrap().len() == 2).count();
+    assert!(stop_lines >= 8, "a stop line across every lane entering a junction: {stop_lines}");
     let boxes = |k: usize| entity(k)["cubes"].as_array().unwrap().len();
     assert!((1..scene.len()).all(|k| entity(k)["id"] == "road users" && boxes(k) >= 2), "both vehicles at every tick");
     let objects_at = |k: usize| ticks[k - 1]["objects"].as_array().unwrap().len();

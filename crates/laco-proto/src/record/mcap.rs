@@ -4,7 +4,7 @@
 //!
 //! | topic | schema | one message per |
 //! |---|---|---|
-//! | `/scene` | `foxglove.SceneUpdate` | the map once (lanes, crosswalks, buildings); then per tick every vehicle and road user as a box coloured by class (scenario hazards red, connected vehicles in their colours), each connected vehicle's sensor coverage (one fan per camera, in its colour) and a line from sender to receiver for every V2V message readable at that tick, coloured by its fate |
+//! | `/scene` | `foxglove.SceneUpdate` | the map once (lanes, stop lines, crosswalks, buildings); then per tick every vehicle and road user as a box coloured by class (scenario hazards red, connected vehicles in their colours), each connected vehicle's sensor coverage (one fan per camera, in its colour) and a line from sender to receiver for every V2V message readable at that tick, coloured by its fate |
 //! | `/tf` | `foxglove.FrameTransforms` | tick: every vehicle's frame `cav<id>` in `map` |
 //! | `/cav<id>/pose` | `foxglove.PoseInFrame` | tick: the vehicle's pose in `map` |
 //! | `/cav<id>/state` | `laco.CavState` | tick: speed, driving, detections, applied control |
@@ -369,6 +369,9 @@ mod scene {
     use laco_sim::map::Map;
     use laco_sim::sensors::RigSpec;
 
+    /// How thick a stop line is drawn, m.
+    pub(crate) const STOP_LINE_M: f64 = 0.4;
+
     fn rgba(r: f64, g: f64, b: f64, a: f64) -> Value {
         json!({"r": r, "g": g, "b": b, "a": a})
     }
@@ -393,10 +396,17 @@ mod scene {
         })
     }
 
-    /// The map, sent once and kept (lifetime 0): lane centre lines, crosswalk outlines,
-    /// buildings as 6 m blocks.
+    /// The map, sent once and kept (lifetime 0): lane centre lines, stop lines (across the
+    /// end of every lane that enters a junction), crosswalk outlines, buildings as 6 m
+    /// blocks.
     pub(super) fn map_update(map: &Map) -> Value {
         let lanes: Vec<Value> = map.lanes.iter().map(|l| line(&l.path.points().iter().map(|p| [p.x, p.y]).collect::<Vec<_>>(), 0.02, 0.15, rgba(0.55, 0.55, 0.55, 1.0))).collect();
+        let stop_lines = map.lanes.iter().filter(|l| l.approach.is_some()).map(|l| {
+            let across = l.heading().map_or(0.0, |h| h.yaw()) + std::f64::consts::FRAC_PI_2;
+            let (e, half) = (l.path.end(), 0.5 * map.lane_width);
+            let (dx, dy) = (half * across.cos(), half * across.sin());
+            line(&[[e.x - dx, e.y - dy], [e.x + dx, e.y + dy]], 0.04, STOP_LINE_M, rgba(0.95, 0.95, 0.95, 1.0))
+        });
         let outline = |r: &laco_sim::geom::Rect| [[r.min[0], r.min[1]], [r.max[0], r.min[1]], [r.max[0], r.max[1]], [r.min[0], r.max[1]], [r.min[0], r.min[1]]];
         let crosswalks = map.crosswalks.iter().map(|c| line(&outline(&c.area), 0.03, 0.3, rgba(0.95, 0.95, 0.95, 1.0)));
         let buildings: Vec<Value> = map
@@ -404,7 +414,7 @@ mod scene {
             .iter()
             .map(|b| cube(0.5 * (b.min[0] + b.max[0]), 0.5 * (b.min[1] + b.max[1]), 0.0, [b.max[0] - b.min[0], b.max[1] - b.min[1], 6.0], rgba(0.45, 0.42, 0.38, 1.0)))
             .collect();
-        json!({"deletions": [], "entities": [entity("map", 0, buildings, lanes.into_iter().chain(crosswalks).collect())]})
+        json!({"deletions": [], "entities": [entity("map", 0, buildings, lanes.into_iter().chain(stop_lines).chain(crosswalks).collect())]})
     }
 
     /// Each camera's field of view from a vehicle at `pose` as a closed outline: the sensor
