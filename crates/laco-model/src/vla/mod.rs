@@ -441,11 +441,8 @@ impl Vla {
         if self.cfg.latent_adapter {
             return Err(ModelError::Input("the model already has a latent adapter".into()));
         }
-        let cfg = VlaConfig { latent_adapter: true, ..self.cfg.clone() };
         let d = self.lm.config().hidden_size;
-        let mut params = self.named_parameters();
-        params.push((LATENT_ADAPTER.to_string(), Tensor::eye(d, DType::F32, &Device::Cpu)?));
-        Self::trainable(self.lm.config().clone(), cfg, params)
+        self.with_identity_param(VlaConfig { latent_adapter: true, ..self.cfg.clone() }, LATENT_ADAPTER, &[d, d])
     }
 
     /// A trainable copy of this model with a foreign adapter ([`Vla::adapt_foreign`]) at
@@ -455,9 +452,15 @@ impl Vla {
         if self.cfg.foreign_adapter {
             return Err(ModelError::Input("the model already has a foreign adapter".into()));
         }
-        let cfg = VlaConfig { foreign_adapter: true, ..self.cfg.clone() };
+        let shape = foreign_adapter_shape(self.lm.config());
+        self.with_identity_param(VlaConfig { foreign_adapter: true, ..self.cfg.clone() }, FOREIGN_ADAPTER, &shape)
+    }
+
+    /// A trainable copy of this model under `cfg` with one more parameter, `name`, of
+    /// identity matrices of `shape`.
+    fn with_identity_param(&self, cfg: VlaConfig, name: &str, shape: &[usize]) -> Result<(Vla, VarMap)> {
         let mut params = self.named_parameters();
-        params.push((FOREIGN_ADAPTER.to_string(), identity(&foreign_adapter_shape(self.lm.config()))?));
+        params.push((name.to_string(), identity(shape)?));
         Self::trainable(self.lm.config().clone(), cfg, params)
     }
 

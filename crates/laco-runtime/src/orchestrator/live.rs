@@ -14,7 +14,7 @@
 //! them otherwise. A client that stops reading or goes away is dropped; the run goes on.
 
 use std::collections::BTreeMap;
-use std::io::{Read, Seek, SeekFrom};
+use std::io::Read;
 use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -305,7 +305,8 @@ fn send_all(st: &mut State, msgs: &[Message]) {
 pub struct LiveFeed {
     server: Arc<LiveServer>,
     ticks: PathBuf,
-    offset: u64,
+    /// Opened once the simulator has created it; read on from where the last call ended.
+    file: Option<std::fs::File>,
     partial: Vec<u8>,
     rig: laco_sim::sensors::RigSpec,
     /// V2V events by the tick they show at (deliveries when readable, others when sent).
@@ -315,7 +316,7 @@ pub struct LiveFeed {
 impl LiveFeed {
     /// The feed of a route whose simulator writes its tick records to `ticks`.
     pub fn new(server: Arc<LiveServer>, ticks: &Path, rig: laco_sim::sensors::RigSpec) -> LiveFeed {
-        LiveFeed { server, ticks: ticks.to_path_buf(), offset: 0, partial: Vec::new(), rig, shown: BTreeMap::new() }
+        LiveFeed { server, ticks: ticks.to_path_buf(), file: None, partial: Vec::new(), rig, shown: BTreeMap::new() }
     }
 
     /// A V2V event as the channel decided it.
@@ -329,23 +330,19 @@ impl LiveFeed {
 
     /// Sends every tick record written since the last call.
     pub fn pump(&mut self) {
-        let Ok(mut f) = std::fs::File::open(&self.ticks) else { return };
-        if f.seek(SeekFrom::Start(self.offset)).is_err() {
+        if self.file.is_none() {
+            self.file = std::fs::File::open(&self.ticks).ok();
+        }
+        let Some(f) = self.file.as_mut() else { return };
+        if f.read_to_end(&mut self.partial).is_err() {
             return;
         }
-        let mut fresh = Vec::new();
-        let Ok(n) = f.read_to_end(&mut fresh) else { return };
-        self.offset += n as u64;
-        if !self.server.has_clients() {
-            // Keep only the unfinished line: nothing is built for no one.
-            self.partial.extend_from_slice(&fresh);
-            let cut = self.partial.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
-            self.partial.drain(..cut);
-            return;
-        }
-        self.partial.extend_from_slice(&fresh);
         let cut = self.partial.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
         let lines: Vec<u8> = self.partial.drain(..cut).collect();
+        if !self.server.has_clients() {
+            // Nothing is built for no one; the unfinished line waits for its end.
+            return;
+        }
         for line in lines.split(|&b| b == b'\n').filter(|l| !l.is_empty()) {
             let Ok(t) = serde_json::from_slice::<TickRecord>(line) else { continue };
             let shown = self.shown.remove(&t.tick).unwrap_or_default();
