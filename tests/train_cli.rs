@@ -67,6 +67,20 @@ fn a_tiny_model_trains_resumes_and_drives() {
     assert_eq!(&h2[..150], &h[..], "resuming keeps the history");
     let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("train.json")).unwrap()).unwrap();
     assert_eq!((report["time"]["from_step"].as_u64(), steps_timed(&report["time"])), (Some(150), 20), "the resumed part is timed");
+    // The checkpoint keeps every validation, those before the resume too (steps 75, 150, 170).
+    let state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("checkpoint/trainer.json")).unwrap()).unwrap();
+    let steps: Vec<u64> = state["validation"].as_array().expect("validation").iter().map(|v| v["step"].as_u64().unwrap()).collect();
+    assert_eq!(steps, [75, 150, 170]);
+    assert_eq!(state["validation"][2]["drive"], report["final_validation"]["drive"], "the last validation is the final one");
+
+    // `laco model loss-plot` redraws the curves from the checkpoint alone.
+    let png = tmp.path().join("again.png");
+    let r = laco(&["model", "loss-plot", "--checkpoint", out.join("checkpoint").to_str().unwrap(), "--out", png.to_str().unwrap()]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    assert!(String::from_utf8_lossy(&r.stderr).contains("170 steps, 3 validations"), "{}", String::from_utf8_lossy(&r.stderr));
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+    assert_eq!(bytes, std::fs::read(out.join("loss.png")).unwrap(), "the same figure as the run's own loss.png");
 
     // The trained folder loads and drives a route (badly: it trained for seconds).
     let model = out.join("model");
@@ -103,6 +117,20 @@ fn bad_training_arguments_are_named() {
         assert!(!r.status.success());
         let err = String::from_utf8_lossy(&r.stderr);
         assert!(err.contains(needle) && !err.contains("panicked"), "{err}");
+    }
+    // A checkpoint that is missing or not a trainer state is named with its file and field.
+    let bad = tmp.path().join("bad");
+    std::fs::create_dir_all(&bad).unwrap();
+    let png = tmp.path().join("p.png");
+    let (b, p) = (bad.to_str().unwrap(), png.to_str().unwrap());
+    for (text, needle) in [(None, "trainer.json"), (Some("{\"history\": [{\"step\": \"x\"}]}"), "history[0].step"), (Some("{\"history\": []}"), "no training steps")] {
+        if let Some(t) = text {
+            std::fs::write(bad.join("trainer.json"), t).unwrap();
+        }
+        let r = laco(&["model", "loss-plot", "--checkpoint", b, "--out", p]);
+        let err = String::from_utf8_lossy(&r.stderr);
+        assert!(!r.status.success() && err.contains(needle) && err.contains("--checkpoint") && !err.contains("panicked"), "{err}");
+        assert!(!png.exists());
     }
 }
 

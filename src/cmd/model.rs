@@ -16,6 +16,20 @@ pub enum ModelCommand {
     Describe(DescribeArgs),
     /// Print a driving model's configuration and size.
     Info(InfoArgs),
+    /// Draw the loss curves of a training run from its checkpoint (`OUT/checkpoint` of
+    /// `laco train`), as `laco train` draws `OUT/loss.png`.
+    LossPlot(LossPlotArgs),
+}
+
+/// Arguments of `laco model loss-plot`.
+#[derive(clap::Args, Debug)]
+pub struct LossPlotArgs {
+    /// A checkpoint folder of `laco train` (it holds `trainer.json`).
+    #[arg(long, value_name = "DIR")]
+    pub checkpoint: PathBuf,
+    /// The PNG to write.
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
 }
 
 /// Arguments of `laco model describe`.
@@ -90,7 +104,18 @@ pub fn run(cmd: ModelCommand) -> Result<ExitCode> {
         ModelCommand::Logits(args) => logits(args),
         ModelCommand::Describe(args) => describe(args),
         ModelCommand::Info(args) => info(args),
+        ModelCommand::LossPlot(args) => loss_plot(args),
     }
+}
+
+fn loss_plot(args: LossPlotArgs) -> Result<ExitCode> {
+    let run = laco_model::vla::TrainingHistory::read(&args.checkpoint).with_context(|| format!("--checkpoint {}", args.checkpoint.display()))?;
+    if run.history.is_empty() {
+        bail!("--checkpoint {}: the run has no training steps to draw", args.checkpoint.display());
+    }
+    crate::cmd::train::loss_plot(&args.out, &run.history, &run.validation).with_context(|| format!("--out {}", args.out.display()))?;
+    eprintln!("{}: {} steps, {} validations", args.out.display(), run.history.len(), run.validation.len());
+    Ok(ExitCode::SUCCESS)
 }
 
 fn logits(args: LogitsArgs) -> Result<ExitCode> {

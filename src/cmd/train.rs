@@ -249,16 +249,7 @@ impl TimeReport {
 }
 
 /// Losses on held-out routes.
-#[derive(Clone, Copy, Debug, Default, Serialize)]
-struct Validation {
-    step: usize,
-    drive: f32,
-    describe: f32,
-    drive_with_context: f32,
-    /// Late fusion and LACO payload tasks (0 without collaboration samples).
-    drive_shared: f32,
-    drive_with_payload: f32,
-}
+type Validation = laco_model::vla::ValidationRecord;
 
 /// The payloads of collaboration batches: each sample's collaborator view turned into its
 /// LACO payload by the model as it is, through the run-time code
@@ -619,7 +610,6 @@ fn train_loop(
 ) -> Result<(Vec<(usize, usize)>, TimeReport)> {
     let mut dagger_done = 0usize;
     let mut dagger_rounds: Vec<(usize, usize)> = Vec::new();
-    let mut vals: Vec<Validation> = Vec::new();
     let mut time = TimeReport { from_step: trainer.step, ..TimeReport::default() };
     let bar = Progress::new(trainer.config.steps as u64, "steps");
     while trainer.step < trainer.config.steps {
@@ -656,9 +646,9 @@ fn train_loop(
             let t_val = Instant::now();
             let v = validate(&trainer.vla, val, trainer.step, trainer.config.labels(), payloads)?;
             tracing::info!(?v, "validation");
-            vals.push(v);
+            trainer.validation.push(v);
             trainer.save_checkpoint(ck)?;
-            write_plot(&args.out, trainer, &vals)?;
+            loss_plot(&args.out.join("loss.png"), &trainer.history, &trainer.validation)?;
             time.validation_s += t_val.elapsed().as_secs_f64();
         }
     }
@@ -667,9 +657,12 @@ fn train_loop(
     Ok((dagger_rounds, time))
 }
 
-fn write_plot(out: &std::path::Path, t: &Trainer, vals: &[Validation]) -> Result<()> {
+/// Draws a run's loss curves (per task, smoothed to about 150 points) and its validation
+/// losses as dots into the PNG `path`: `laco train`'s `loss.png`, and `laco model
+/// loss-plot` from a checkpoint.
+pub(crate) fn loss_plot(path: &std::path::Path, history: &[laco_model::vla::StepRecord], vals: &[Validation]) -> Result<()> {
     let curve = |task: Task| -> Vec<(f64, f64)> {
-        let pts: Vec<(f64, f64)> = t.history.iter().filter(|h| h.task == task).map(|h| (h.step as f64, h.loss.total as f64)).collect();
+        let pts: Vec<(f64, f64)> = history.iter().filter(|h| h.task == task).map(|h| (h.step as f64, h.loss.total as f64)).collect();
         plot::smooth(&pts, (pts.len() / 150).max(1))
     };
     let series = [
@@ -684,7 +677,7 @@ fn write_plot(out: &std::path::Path, t: &Trainer, vals: &[Validation]) -> Result
         plot::Series { label: "late fusion drive (val)", rgb: (90, 60, 130), points: vals.iter().map(|v| (v.step as f64, v.drive_shared as f64)).collect(), dots: true, spread: Vec::new() },
         plot::Series { label: "payload drive (val)", rgb: (170, 80, 0), points: vals.iter().map(|v| (v.step as f64, v.drive_with_payload as f64)).collect(), dots: true, spread: Vec::new() },
     ];
-    plot::loss_png(&out.join("loss.png"), "laco train: loss", "training step", "loss (motion or description, per batch)", &series).map_err(anyhow::Error::msg)
+    plot::loss_png(path, "laco train: loss", "training step", "loss (motion or description, per batch)", &series).map_err(anyhow::Error::msg)
 }
 
 /// `--train-only` with the preset `describe` expanded for `vla` (see [`TrainArgs::train_only`]).

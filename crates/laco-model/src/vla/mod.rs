@@ -49,7 +49,7 @@ use crate::error::{ModelError, Result};
 use crate::io::{read_named_tensors, weights_from_bytes};
 use crate::model::{Exec, ForwardOptions, ForwardOutput, InitKind, Model, TensorSpec, tensor_specs};
 
-pub use train::{AdamW, Batch, CollabView, Labels, LossParts, PayloadFn, SHIFT_SAMPLE_M, Sample, StepRecord, Task, TrainConfig, TrainPayload, TrainedPart, Trainer};
+pub use train::{AdamW, Batch, CollabView, Labels, LossParts, PayloadFn, SHIFT_SAMPLE_M, Sample, StepRecord, Task, TrainConfig, TrainPayload, TrainedPart, Trainer, TrainingHistory, ValidationRecord};
 pub use vocab::{SPECIALS, Vocab, special};
 
 /// Width of the motion head's output (see [`Motion`]).

@@ -836,12 +836,47 @@ pub struct StepRecord {
     pub grad_norm: f32,
 }
 
+/// The losses on held-out samples at one step (the loss plot's dots). A task without
+/// samples of its kind reads 0.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ValidationRecord {
+    pub step: usize,
+    pub drive: f32,
+    pub describe: f32,
+    pub drive_with_context: f32,
+    /// Late fusion and LACO payload tasks (0 without collaboration samples).
+    pub drive_shared: f32,
+    pub drive_with_payload: f32,
+}
+
 #[derive(Serialize, Deserialize)]
 struct TrainerState {
     step: usize,
     rng: u64,
     config: TrainConfig,
     history: Vec<StepRecord>,
+    /// Absent from checkpoints written before validations were kept.
+    #[serde(default)]
+    validation: Vec<ValidationRecord>,
+}
+
+/// What a checkpoint holds of a run's course: the per-step records and the validations.
+#[derive(Deserialize)]
+pub struct TrainingHistory {
+    pub history: Vec<StepRecord>,
+    #[serde(default)]
+    pub validation: Vec<ValidationRecord>,
+}
+
+impl TrainingHistory {
+    /// Reads `dir/trainer.json` of a checkpoint written by [`Trainer::save_checkpoint`]
+    /// (the model and optimiser files are not read).
+    pub fn read(dir: &Path) -> Result<TrainingHistory> {
+        let path = dir.join(STATE);
+        let text = std::fs::read_to_string(&path).map_err(|error| ModelError::Io { path: path.clone(), error })?;
+        let de = &mut serde_json::Deserializer::from_str(&text);
+        serde_path_to_error::deserialize(de).map_err(|e| ModelError::Json { path: path.clone(), field: e.path().to_string(), message: e.inner().to_string() })
+    }
 }
 
 /// A training run: the model, its optimiser, the schedule and the history.
@@ -853,6 +888,9 @@ pub struct Trainer {
     rng: SplitMix64,
     pub step: usize,
     pub history: Vec<StepRecord>,
+    /// The validations the caller recorded (`laco train` adds one per checkpoint); kept
+    /// in the checkpoint, so a resumed run's loss plot still has the earlier ones.
+    pub validation: Vec<ValidationRecord>,
 }
 
 const STATE: &str = "trainer.json";
@@ -872,7 +910,7 @@ impl Trainer {
             return Err(ModelError::Input(format!("{task:?} batches (share above 0) would train none of the parameters trained ({}): give that task a share of 0", config.train_only.join(", "))));
         }
         let rng = SplitMix64(config.seed ^ 0x7261_696E);
-        Ok(Trainer { vla, varmap, opt, config, rng, step: 0, history: Vec::new() })
+        Ok(Trainer { vla, varmap, opt, config, rng, step: 0, history: Vec::new(), validation: Vec::new() })
     }
 
     /// Picks this step's task and samples (seeded), then takes one optimiser step.
@@ -936,7 +974,7 @@ impl Trainer {
         std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
         self.vla.save(tmp.join(MODEL_DIR))?;
         crate::io::write_safetensors(&tmp.join(OPTIMIZER), &self.opt.state_tensors())?;
-        let state = TrainerState { step: self.step, rng: self.rng.0, config: self.config.clone(), history: self.history.clone() };
+        let state = TrainerState { step: self.step, rng: self.rng.0, config: self.config.clone(), history: self.history.clone(), validation: self.validation.clone() };
         let path = tmp.join(STATE);
         let text = serde_json::to_string(&state).map_err(|e| ModelError::Json { path: path.clone(), field: ".".into(), message: e.to_string() })?;
         std::fs::write(&path, text).map_err(io(&path))?;
@@ -969,7 +1007,7 @@ impl Trainer {
         let mut opt = AdamW::masked(&varmap, state.config.weight_decay, &masks)?;
         opt.load_state(&dir.join(OPTIMIZER))?;
         opt.steps = state.step as u64;
-        Ok(Trainer { vla, varmap, opt, config: state.config, rng: SplitMix64(state.rng), step: state.step, history: state.history })
+        Ok(Trainer { vla, varmap, opt, config: state.config, rng: SplitMix64(state.rng), step: state.step, history: state.history, validation: state.validation })
     }
 
     /// How many parameter elements the optimiser updates ([`TrainConfig::train_only`]).
