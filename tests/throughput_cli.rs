@@ -268,3 +268,37 @@ fn a_peer_killed_mid_run_is_an_error_and_leaves_no_files() {
         assert!(left.is_empty(), "{transport}: left behind: {left:?}");
     }
 }
+
+#[test]
+fn zenoh_over_loopback_delivers_every_message_checked_and_leaves_nothing() {
+    let out = laco()
+        .args(["bench", "throughput", "--transports", "zenoh", "--sizes", "4KiB,64KiB", "--iters", "20", "--receivers", "1,3", "--touch", "all"])
+        .args(["--sustained-secs", "0.3", "--sustained-sizes", "14KB", "--json"])
+        .output()
+        .expect("laco runs");
+    assert!(out.status.success(), "stderr: {}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON on stdout");
+    let results = v["results"].as_array().expect("results");
+    let latency: Vec<_> = results.iter().filter(|r| r["part"] == "latency").collect();
+    assert_eq!(latency.len(), 2 * 2, "2 sizes x 2 receiver counts: {latency:?}");
+    for row in &latency {
+        assert_eq!((row["transport"].as_str(), row["touch"].as_str(), row["iters"].as_u64()), (Some("zenoh"), Some("all"), Some(20)), "{row}");
+        let (p50, p99) = (num(row, "p50_us"), num(row, "p99_us"));
+        assert!(p50 > 0.0 && p50 <= p99 && num(row, "rtt_p50_us") >= p50, "{row}");
+    }
+    let sustained: Vec<_> = results.iter().filter(|r| r["part"] == "sustained").collect();
+    assert_eq!(sustained.len(), 2, "1 and 3 receivers: {sustained:?}");
+    for row in sustained {
+        let (sent, received) = (count(row, "sent"), count(row, "received"));
+        // Reliable with congestion control Block: the sender is held back, nothing is lost.
+        assert!(received > 0 && sent == received && count(row, "dropped") == 0, "{row}");
+        assert_eq!(sent % count(row, "receivers"), 0, "{row}");
+    }
+    assert!(results.iter().all(|r| ["latency", "sustained", "memcpy", "crc32"].contains(&r["part"].as_str().unwrap_or("")) && (r["transport"] == "zenoh" || r["part"] != "latency")));
+    let run_id = v["run_id"].as_str().expect("run_id");
+    assert!(files_with_prefix(&format!("{run_id}.")).is_empty());
+    // Every transport name is accepted, and a wrong one is named with the ones there are.
+    let out = laco().args(["bench", "throughput", "--transports", "zenho"]).output().expect("laco runs");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("\"zenho\"") && err.contains("zenoh"), "{err}");
+}

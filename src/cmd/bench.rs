@@ -38,7 +38,8 @@ pub struct ThroughputArgs {
     /// minute and a half on a 2-vCPU machine.
     #[arg(long)]
     pub iters: Option<usize>,
-    /// Transports to measure (default: iceoryx2,uds,tcp).
+    /// Transports to measure (default: iceoryx2,uds,tcp; zenoh, Zenoh over TCP loopback, on
+    /// request).
     #[arg(long, value_delimiter = ',', value_parser = parse_transport)]
     pub transports: Vec<laco_lab::bench::transport::Transport>,
     /// How the latency receivers read each payload: none (the first, middle and last byte),

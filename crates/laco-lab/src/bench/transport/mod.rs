@@ -1,6 +1,8 @@
 //! Payload delivery between processes: iceoryx2 (zero-copy slice + event wake-up through a
 //! WaitSet, as the runtime uses it) against a Unix domain socket and TCP loopback (both
-//! copying: a length prefix and the bytes written, read back into a buffer).
+//! copying: a length prefix and the bytes written, read back into a buffer), and, on request
+//! (`--transports ...,zenoh`), Zenoh over TCP loopback ([`zenoh_link`]): the engine a scene
+//! split across hosts would use, and what a message costs there.
 //!
 //! The parent spawns peer processes (the caller says how: [`PeerCommand`]) and measures three
 //! parts, each a row kind of the [`BenchReport`] ([`Part`]):
@@ -49,6 +51,7 @@ mod process;
 mod report;
 mod shm;
 mod socket;
+mod zenoh_link;
 
 use std::ffi::OsString;
 use std::io;
@@ -116,16 +119,21 @@ pub enum Transport {
     Iceoryx2,
     Uds,
     Tcp,
+    /// Zenoh 1.x over TCP loopback (measured only when asked for).
+    Zenoh,
 }
 
 impl Transport {
-    pub const ALL: [Transport; 3] = [Transport::Iceoryx2, Transport::Uds, Transport::Tcp];
+    /// What `laco bench throughput` measures unless `--transports` says otherwise.
+    pub const DEFAULT: [Transport; 3] = [Transport::Iceoryx2, Transport::Uds, Transport::Tcp];
+    pub const ALL: [Transport; 4] = [Transport::Iceoryx2, Transport::Uds, Transport::Tcp, Transport::Zenoh];
 
     pub fn as_str(self) -> &'static str {
         match self {
             Transport::Iceoryx2 => "iceoryx2",
             Transport::Uds => "uds",
             Transport::Tcp => "tcp",
+            Transport::Zenoh => "zenoh",
         }
     }
 }
@@ -143,7 +151,8 @@ impl std::str::FromStr for Transport {
             "iceoryx2" => Ok(Transport::Iceoryx2),
             "uds" => Ok(Transport::Uds),
             "tcp" => Ok(Transport::Tcp),
-            other => Err(BenchError::Argument(format!("unknown transport {other:?} (expected iceoryx2, uds or tcp)"))),
+            "zenoh" => Ok(Transport::Zenoh),
+            other => Err(BenchError::Argument(format!("unknown transport {other:?} (expected iceoryx2, uds, tcp or zenoh)"))),
         }
     }
 }
@@ -334,7 +343,7 @@ impl BenchOptions {
         BenchOptions {
             sizes: DEFAULT_SIZES.to_vec(),
             iters: None,
-            transports: Transport::ALL.to_vec(),
+            transports: Transport::DEFAULT.to_vec(),
             touch: TouchChoice::Both,
             receivers: DEFAULT_RECEIVERS.to_vec(),
             sustained_secs: DEFAULT_SUSTAINED_SECS,
@@ -448,6 +457,7 @@ fn latency(node: &RunNode, t: Transport, r: usize, opts: &BenchOptions, plans: &
     match t {
         Transport::Iceoryx2 => shm::latency(node, r, opts, plans, crcs),
         Transport::Uds | Transport::Tcp => socket::latency(node, t, r, opts, plans, crcs),
+        Transport::Zenoh => zenoh_link::latency(node, r, opts, plans, crcs),
     }
 }
 
@@ -455,6 +465,7 @@ fn sustain(node: &RunNode, t: Transport, r: usize, opts: &BenchOptions, crcs: &C
     match t {
         Transport::Iceoryx2 => shm::sustained(node, r, opts, crcs),
         Transport::Uds | Transport::Tcp => socket::sustained(node, t, r, opts, crcs),
+        Transport::Zenoh => zenoh_link::sustained(node, r, opts, crcs),
     }
 }
 
@@ -571,7 +582,7 @@ pub struct PeerArgs {
     pub index: usize,
     /// Receivers of the measurement (names the iceoryx2 channels).
     pub receivers: usize,
-    /// The Unix socket path or TCP address to connect to (socket transports).
+    /// The Unix socket path, TCP address or Zenoh locator to connect to (all but iceoryx2).
     pub connect: Option<String>,
 }
 
@@ -587,7 +598,7 @@ pub fn run_peer(args: &PeerArgs) -> Result<(), BenchError> {
         Transport::Iceoryx2 => shm::peer(&node, args),
         t => {
             let addr = args.connect.as_deref().ok_or_else(|| BenchError::Options(format!("--connect is required for {t}")))?;
-            socket::peer(&node, t, args, addr)
+            if t == Transport::Zenoh { zenoh_link::peer(&node, args, addr) } else { socket::peer(&node, t, args, addr) }
         }
     }
 }

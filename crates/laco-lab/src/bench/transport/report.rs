@@ -227,11 +227,16 @@ impl BenchReport {
         let ice = Transport::Iceoryx2.as_str();
         let name = format!("iceoryx2 reading every byte / reading the checked bytes, {lo} receiver(s)");
         s += &self.ratio_line(&name, p50(ice, lo, Touch::All), p50(ice, lo, Touch::None)).unwrap_or_default();
-        for t in [Transport::Uds, Transport::Tcp] {
+        for t in [Transport::Uds, Transport::Tcp, Transport::Zenoh] {
             for touch in [Touch::All, Touch::None] {
                 let name = format!("{t} / iceoryx2, touch {}, {lo} receiver(s)", touch.as_str());
                 s += &self.ratio_line(&name, p50(t.as_str(), lo, touch), p50(ice, lo, touch)).unwrap_or_default();
             }
+        }
+        // What Zenoh (the engine between hosts) adds over a bare TCP connection.
+        for touch in [Touch::All, Touch::None] {
+            let name = format!("zenoh / tcp, touch {}, {lo} receiver(s)", touch.as_str());
+            s += &self.ratio_line(&name, p50(Transport::Zenoh.as_str(), lo, touch), p50(Transport::Tcp.as_str(), lo, touch)).unwrap_or_default();
         }
         if hi > lo {
             for t in Transport::ALL {

@@ -15,9 +15,9 @@ use super::process::Peers;
 use super::{BenchError, BenchOptions, BenchRow, IDLE_TIMEOUT, POLL_SOCKET, PeerArgs, PeerPart, Touch, Transport};
 
 /// seq, len, send_ns (u64), crc, flags (u32), little endian.
-const FRAME_HEADER: usize = 32;
+pub(super) const FRAME_HEADER: usize = 32;
 /// seq, recv_ns, received, missed (u64), index, ok (u32), little endian.
-const ACK_LEN: usize = 40;
+pub(super) const ACK_LEN: usize = 40;
 
 fn io_err(t: Transport, what: impl Into<String>) -> impl FnOnce(io::Error) -> BenchError {
     let what = what.into();
@@ -97,7 +97,7 @@ fn get_u32(buf: &[u8], at: usize) -> u32 {
     u32::from_le_bytes(b)
 }
 
-fn put_header(buf: &mut [u8], h: &ProbeHeader) {
+pub(super) fn put_header(buf: &mut [u8], h: &ProbeHeader) {
     put_u64(buf, 0, h.seq);
     put_u64(buf, 8, h.len);
     put_u64(buf, 16, h.send_ns);
@@ -105,11 +105,11 @@ fn put_header(buf: &mut [u8], h: &ProbeHeader) {
     put_u32(buf, 28, h.flags);
 }
 
-fn get_header(buf: &[u8]) -> ProbeHeader {
+pub(super) fn get_header(buf: &[u8]) -> ProbeHeader {
     ProbeHeader { seq: get_u64(buf, 0), len: get_u64(buf, 8), send_ns: get_u64(buf, 16), crc: get_u32(buf, 24), flags: get_u32(buf, 28) }
 }
 
-fn put_ack(buf: &mut [u8; ACK_LEN], a: &AckHeader) {
+pub(super) fn put_ack(buf: &mut [u8; ACK_LEN], a: &AckHeader) {
     put_u64(buf, 0, a.seq);
     put_u64(buf, 8, a.recv_ns);
     put_u64(buf, 16, a.received);
@@ -118,7 +118,7 @@ fn put_ack(buf: &mut [u8; ACK_LEN], a: &AckHeader) {
     put_u32(buf, 36, a.ok);
 }
 
-fn get_ack(buf: &[u8; ACK_LEN]) -> AckHeader {
+pub(super) fn get_ack(buf: &[u8; ACK_LEN]) -> AckHeader {
     AckHeader { seq: get_u64(buf, 0), recv_ns: get_u64(buf, 8), received: get_u64(buf, 16), missed: get_u64(buf, 24), index: get_u32(buf, 32), ok: get_u32(buf, 36) }
 }
 
