@@ -265,6 +265,27 @@ fn content_crc(scratch: &mut [u8], b: u8, write_payload: bool) -> u32 {
     c
 }
 
+/// One send buffer per payload size of a latency run's plans (`header` bytes and then the
+/// payload), allocated once.
+pub(crate) struct Frames(Vec<(usize, Vec<u8>)>);
+
+impl Frames {
+    pub(crate) fn new(plans: &[Plan], header: usize) -> Frames {
+        let mut out: Vec<(usize, Vec<u8>)> = Vec::new();
+        for p in plans {
+            if !out.iter().any(|(n, _)| *n == p.size) {
+                out.push((p.size, vec![0u8; header + p.size]));
+            }
+        }
+        Frames(out)
+    }
+
+    /// The buffer of payload size `size`.
+    pub(crate) fn get(&mut self, size: usize) -> Result<&mut Vec<u8>, super::BenchError> {
+        self.0.iter_mut().find(|(n, _)| *n == size).map(|(_, f)| f).ok_or_else(|| super::BenchError::Options(format!("no buffer for size {size}")))
+    }
+}
+
 /// One size and touch's share of a latency measurement.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Plan {

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use laco_bus::isolation::{RunNode, monotonic_ns};
 
-use super::payload::{AckHeader, Crcs, FLAG_TOUCH_ALL, Plan, ProbeHeader, Producer, Receiver, SEQ_END, SEQ_STOP, Taken};
+use super::payload::{AckHeader, Crcs, FLAG_TOUCH_ALL, Frames, Plan, ProbeHeader, Producer, Receiver, SEQ_END, SEQ_STOP, Taken};
 use super::process::Peers;
 use super::{BenchError, BenchOptions, BenchRow, IDLE_TIMEOUT, POLL_SOCKET, PeerArgs, PeerPart, Touch, Transport};
 
@@ -255,20 +255,11 @@ pub(crate) fn latency(node: &RunNode, t: Transport, receivers: usize, opts: &Ben
     let Connected { mut streams, mut peers, _file } = connect(node, t, opts, PeerPart::Latency, receivers)?;
     // One send buffer per size, its payload produced once up front (or before every send
     // with `write_payload`).
-    let mut frames: Vec<(usize, Vec<u8>)> = Vec::new();
-    for p in plans {
-        if !frames.iter().any(|(n, _)| *n == p.size) {
-            frames.push((p.size, vec![0u8; FRAME_HEADER + p.size]));
-        }
-    }
+    let mut frames = Frames::new(plans, FRAME_HEADER);
     let mut producer = Producer::new(opts.write_payload);
     let mut acks = Vec::with_capacity(receivers);
     let rows = super::measure(t, receivers, plans, |plan, seq| {
-        let frame = frames
-            .iter_mut()
-            .find(|(n, _)| *n == plan.size)
-            .map(|(_, f)| f)
-            .ok_or_else(|| BenchError::Options(format!("no buffer for size {}", plan.size)))?;
+        let frame = frames.get(plan.size)?;
         producer.write(&mut frame[FRAME_HEADER..], seq);
         let (crc, flags) = if plan.touch == Touch::All { (crcs.get(plan.size, seq), FLAG_TOUCH_ALL) } else { (0, 0) };
         let t0 = monotonic_ns();

@@ -21,7 +21,7 @@ use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::qos::CongestionControl;
 use zenoh::sample::Sample;
 
-use super::payload::{AckHeader, Crcs, FLAG_TOUCH_ALL, Plan, ProbeHeader, Producer, Receiver, SEQ_END, SEQ_READY, SEQ_STOP, Taken};
+use super::payload::{AckHeader, Crcs, FLAG_TOUCH_ALL, Frames, Plan, ProbeHeader, Producer, Receiver, SEQ_END, SEQ_READY, SEQ_STOP, Taken};
 use super::process::Peers;
 use super::socket::{ACK_LEN, FRAME_HEADER, get_ack, get_header, put_ack, put_header};
 use super::{BenchError, BenchOptions, BenchRow, IDLE_TIMEOUT, POLL_SOCKET, PeerArgs, PeerPart, Touch, Transport};
@@ -200,20 +200,11 @@ fn ack_of(s: &Sample) -> Result<AckHeader, BenchError> {
 /// The latency part with `receivers` receivers.
 pub(crate) fn latency(node: &RunNode, receivers: usize, opts: &BenchOptions, plans: &[Plan], crcs: &Crcs) -> Result<Vec<BenchRow>, BenchError> {
     let mut parent = Parent::start(node, opts, PeerPart::Latency, receivers)?;
-    let mut frames: Vec<(usize, Vec<u8>)> = Vec::new();
-    for p in plans {
-        if !frames.iter().any(|(n, _)| *n == p.size) {
-            frames.push((p.size, vec![0u8; FRAME_HEADER + p.size]));
-        }
-    }
+    let mut frames = Frames::new(plans, FRAME_HEADER);
     let mut producer = Producer::new(opts.write_payload);
     let mut acks = Vec::with_capacity(receivers);
     let rows = super::measure(T, receivers, plans, |plan, seq| {
-        let frame = frames
-            .iter_mut()
-            .find(|(n, _)| *n == plan.size)
-            .map(|(_, f)| f)
-            .ok_or_else(|| BenchError::Options(format!("no buffer for size {}", plan.size)))?;
+        let frame = frames.get(plan.size)?;
         producer.write(&mut frame[FRAME_HEADER..], seq);
         let (crc, flags) = if plan.touch == Touch::All { (crcs.get(plan.size, seq), FLAG_TOUCH_ALL) } else { (0, 0) };
         // Zenoh takes the buffer it sends: the copy is made before the clock starts.
