@@ -872,11 +872,16 @@ impl TrainingHistory {
     /// Reads `dir/trainer.json` of a checkpoint written by [`Trainer::save_checkpoint`]
     /// (the model and optimiser files are not read).
     pub fn read(dir: &Path) -> Result<TrainingHistory> {
-        let path = dir.join(STATE);
-        let text = std::fs::read_to_string(&path).map_err(|error| ModelError::Io { path: path.clone(), error })?;
-        let de = &mut serde_json::Deserializer::from_str(&text);
-        serde_path_to_error::deserialize(de).map_err(|e| ModelError::Json { path: path.clone(), field: e.path().to_string(), message: e.inner().to_string() })
+        read_state(dir)
     }
+}
+
+/// `dir/trainer.json` of a checkpoint as `T` (an error names the file and the field).
+fn read_state<T: serde::de::DeserializeOwned>(dir: &Path) -> Result<T> {
+    let path = dir.join(STATE);
+    let text = std::fs::read_to_string(&path).map_err(|error| ModelError::Io { path: path.clone(), error })?;
+    let de = &mut serde_json::Deserializer::from_str(&text);
+    serde_path_to_error::deserialize(de).map_err(|e| ModelError::Json { path: path.clone(), field: e.path().to_string(), message: e.inner().to_string() })
 }
 
 /// A training run: the model, its optimiser, the schedule and the history.
@@ -995,10 +1000,7 @@ impl Trainer {
 
     /// Resumes a checkpoint written by [`Trainer::save_checkpoint`]; `steps` may extend the run.
     pub fn resume(dir: &Path, steps: Option<usize>) -> Result<Trainer> {
-        let path = dir.join(STATE);
-        let text = std::fs::read_to_string(&path).map_err(|error| ModelError::Io { path: path.clone(), error })?;
-        let de = &mut serde_json::Deserializer::from_str(&text);
-        let mut state: TrainerState = serde_path_to_error::deserialize(de).map_err(|e| ModelError::Json { path: path.clone(), field: e.path().to_string(), message: e.inner().to_string() })?;
+        let mut state: TrainerState = read_state(dir)?;
         if let Some(s) = steps {
             state.config.steps = s;
         }
