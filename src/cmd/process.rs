@@ -1,6 +1,6 @@
 //! `laco process`: one process of a route, as `laco run` starts it. The orchestrator
 //! (`laco run`) spawns a simulator and one agent per connected vehicle from this same
-//! binary; started by hand (with the run id and the session the orchestrator wrote) they
+//! binary (and a bridge per host when the run is split across hosts); started by hand (with the run id and the session the orchestrator wrote) they
 //! join that run.
 
 use std::path::PathBuf;
@@ -17,6 +17,15 @@ pub enum ProcessCommand {
         /// Which connected vehicle (0-based).
         #[arg(long)]
         vehicle: u32,
+        #[command(flatten)]
+        run: RunRef,
+    },
+    /// The bridge of one host of a run split across hosts (`laco run --hosts`,
+    /// `laco_runtime::bridge`); `--run-id` is that host's iceoryx2 domain.
+    Bridge {
+        /// Which host (0: the orchestrator's, the hub the others link to).
+        #[arg(long)]
+        host: u32,
         #[command(flatten)]
         run: RunRef,
     },
@@ -40,6 +49,7 @@ pub fn run(cmd: ProcessCommand) -> Result<ExitCode> {
             let counts = laco_runtime::agent::run_agent(&run.session, &run.run_id, vehicle)?;
             tracing::info!(vehicle, ?counts, "route ended");
         }
+        ProcessCommand::Bridge { host, run } => laco_runtime::bridge::serve(&run.session, &run.run_id, host)?,
     }
     Ok(ExitCode::SUCCESS)
 }

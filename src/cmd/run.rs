@@ -101,6 +101,13 @@ pub struct RunArgs {
     /// Foxglove WebSocket → ws://ADDR.
     #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = laco_runtime::orchestrator::live::DEFAULT_ADDR)]
     pub live: Option<String>,
+    /// Split the run across hosts (comma-separated, host 0 first): each host an iceoryx2
+    /// domain of its own with a bridge process, vehicle v's agent on host v mod N, joined to
+    /// host 0 (the orchestrator, the simulator and the channel model) by Zenoh. Only
+    /// `local` hosts are built: domains on this machine, bridged over loopback
+    /// (`--hosts local,local`). The results are those of the same run on one host.
+    #[arg(long, value_delimiter = ',', value_name = "HOSTS")]
+    pub hosts: Vec<String>,
     /// Leave wall-clock measurements out (payload generation times, wall time, process ids):
     /// the same seed then prints byte-identical results. Not with a measured latency.
     #[arg(long)]
@@ -196,8 +203,17 @@ pub(crate) fn options(args: &RunArgs) -> Result<(RunOptions, Suite)> {
         Suite::plan_vehicles(&map, r, args.vehicles).map_err(|e| anyhow::anyhow!("route `{}`: {e}", r.name))?;
     }
     let profile = load_channel(&args.channel)?;
+    for (k, h) in args.hosts.iter().enumerate() {
+        if h != "local" {
+            bail!("--hosts: host {k} is `{h}`; only `local` hosts (iceoryx2 domains on this machine, bridged over loopback) are built so far");
+        }
+    }
+    let hosts = args.hosts.len().max(1);
+    if hosts > args.vehicles {
+        bail!("--hosts: {hosts} hosts for {} vehicles; every host needs a vehicle (vehicle v runs on host v mod {hosts})", args.vehicles);
+    }
     let faults = match &args.faults {
-        Some(p) => load_faults(p, args.vehicles)?,
+        Some(p) => load_faults(p, args.vehicles, hosts)?,
         None => Faults::default(),
     };
     let overrides = ChannelOverrides { range_m: args.range_m, latency: args.latency, drop: args.drop, bandwidth_mbps: args.bandwidth_mbps };
@@ -241,6 +257,7 @@ pub(crate) fn options(args: &RunArgs) -> Result<(RunOptions, Suite)> {
             None => None,
         },
         program: std::env::current_exe().context("finding the laco binary to spawn")?,
+        hosts,
     };
     Ok((opts, suite))
 }

@@ -72,6 +72,9 @@ pub enum BusError {
     MissingAttribute { channel: String, run: String, key: &'static str },
     #[error("invalid capacity for channel {channel:?}: {reason}")]
     InvalidCapacity { channel: String, reason: String },
+    /// A Zenoh session or port between hosts ([`crate::net`]).
+    #[error("{what}: {reason}")]
+    Net { what: String, reason: String },
     #[error("removing {path}")]
     Cleanup {
         path: PathBuf,

@@ -3,6 +3,7 @@
 //! - [`isolation`]: run isolation. A [`Run`] has its own iceoryx2 prefix, derived from a [`RunId`]
 //!   that children get on their command line; [`Run::cleanup`] and [`RunGuard`] remove
 //!   every file the run left in `/dev/shm` and `/tmp/iceoryx2`.
+//! - [`net`]: Zenoh sessions between hosts, where a run is split across iceoryx2 domains.
 //! - [`shm`]: zero-copy shared-memory `[u8]` slice channels with a `#[repr(C)]` header
 //!   ([`SliceChannel`]), event wake-ups ([`Wakeup`]) and wait sets ([`Waiter`]).
 //!
@@ -23,6 +24,7 @@
 
 pub mod error;
 pub mod isolation;
+pub mod net;
 pub mod shm;
 
 pub use shm::{

@@ -10,11 +10,14 @@
 //! - [`ports`]: the catalogue of a route's channels: how each is sized, who creates,
 //!   publishes and subscribes, and each process's ends of them.
 //! - [`payload`]: the versioned header of every V2V payload ([`PayloadHeader`]) and its checks.
+//! - [`bridge`]: the frames that carry those samples between hosts when a run is split
+//!   across iceoryx2 domains (`laco run --hosts`).
 //! - [`record`]: what `laco run --record` writes per route (the session, every tick, every
 //!   V2V message's fate) and reads back.
 //!
 //! The transport (iceoryx2 services, run isolation) is `laco-bus`; what goes over it is here.
 
+pub mod bridge;
 pub mod mode;
 pub mod options;
 pub mod payload;

@@ -40,7 +40,7 @@ impl DType {
 }
 
 /// The header of every V2V payload.
-#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 #[type_name("laco::PayloadHeader/1")]
 pub struct PayloadHeader {

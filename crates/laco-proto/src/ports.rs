@@ -14,6 +14,20 @@
 //! child and keeps them until the route is over; the simulator ([`SimulatorEnds::open`])
 //! and each agent ([`AgentEnds::open`]) open the ends the table gives them, with the
 //! creator's capacities. What travels on each service, and when, is [`crate::wire`]'s.
+//!
+//! ## A run split across hosts
+//!
+//! With `laco run --hosts`, each host is an iceoryx2 domain of its own (its own prefix) and
+//! [`Session::placement`] says on which host each vehicle's agent runs. The orchestrator,
+//! the simulator and host 0's agents share domain 0, which has every service above. A
+//! bridge process per host joins its domain to the others over Zenoh
+//! ([`BridgeEnds`]):
+//! - host 0's bridge, the hub, opens in domain 0 the agent's ends of every vehicle placed
+//!   elsewhere ([`BridgeEnds::open_hub`]);
+//! - host k's bridge creates, in domain k, the services its own agents open: `sim/obs/<v>`,
+//!   `agent/ctrl/<v>` and `orch/deliver/<v>` of its vehicles, and every `v2v/out/<u>`
+//!   ([`BridgeEnds::create_host`]); it publishes what comes from the hub and takes out what
+//!   its agents publish.
 
 use laco_bus::{BusError, RunNode, SliceChannel, SliceChannelConfig, SlicePublisher, SliceSubscriber};
 
@@ -175,5 +189,104 @@ impl AgentEnds {
             Vec::new()
         };
         Ok(AgentEnds { obs_sub, permit_sub, ctrl_pub, v2v_pub, v2v_subs })
+    }
+}
+
+/// A bridge's ends in its domain (`laco_runtime::bridge`): the subscribers whose samples it
+/// sends to the other hosts, and the publishers on which it republishes theirs. Each list
+/// pairs a vehicle with its port.
+pub struct BridgeEnds {
+    /// The services a host's bridge created (none for the hub, which opens domain 0's).
+    _created: Created,
+    pub obs_subs: Vec<(u32, SliceSubscriber<ObsHeader>)>,
+    pub obs_pubs: Vec<(u32, SlicePublisher<ObsHeader>)>,
+    pub ctrl_subs: Vec<(u32, SliceSubscriber<ControlMsg>)>,
+    pub ctrl_pubs: Vec<(u32, SlicePublisher<ControlMsg>)>,
+    pub permit_subs: Vec<(u32, SliceSubscriber<PermitHeader>)>,
+    pub permit_pubs: Vec<(u32, SlicePublisher<PermitHeader>)>,
+    /// Payloads published in this domain (by its own agents), by sender.
+    pub v2v_subs: Vec<(u32, SliceSubscriber<PayloadHeader>)>,
+    /// Payloads of senders placed elsewhere, republished here, by sender.
+    pub v2v_pubs: Vec<(u32, SlicePublisher<PayloadHeader>)>,
+}
+
+/// The services a host's bridge created, kept until it exits.
+#[derive(Default)]
+struct Created {
+    _obs: Vec<SliceChannel<ObsHeader>>,
+    _ctrl: Vec<SliceChannel<ControlMsg>>,
+    _permits: Vec<SliceChannel<PermitHeader>>,
+    _v2v: Vec<SliceChannel<PayloadHeader>>,
+}
+
+impl BridgeEnds {
+    fn empty() -> BridgeEnds {
+        BridgeEnds {
+            _created: Created::default(),
+            obs_subs: Vec::new(),
+            obs_pubs: Vec::new(),
+            ctrl_subs: Vec::new(),
+            ctrl_pubs: Vec::new(),
+            permit_subs: Vec::new(),
+            permit_pubs: Vec::new(),
+            v2v_subs: Vec::new(),
+            v2v_pubs: Vec::new(),
+        }
+    }
+
+    /// The hub's ends in domain 0 (which the orchestrator created): for every vehicle placed
+    /// on another host, the ends its agent would hold (observations and permits to send
+    /// out, controls and payloads to publish); the payloads of host 0's own agents.
+    pub fn open_hub(node: &RunNode, placement: &[u32], sends: bool) -> Result<BridgeEnds, BusError> {
+        let mut e = BridgeEnds::empty();
+        for (v, &host) in placement.iter().enumerate() {
+            let v = v as u32;
+            if host != 0 {
+                e.obs_subs.push((v, SliceChannel::<ObsHeader>::open(node, &service::obs(v))?.subscriber()?));
+                e.permit_subs.push((v, SliceChannel::<PermitHeader>::open(node, &service::deliver(v))?.subscriber()?));
+                e.ctrl_pubs.push((v, SliceChannel::<ControlMsg>::open(node, &service::ctrl(v))?.publisher()?));
+            }
+            if sends {
+                let ch = SliceChannel::<PayloadHeader>::open(node, &service::v2v(v))?;
+                if host == 0 {
+                    e.v2v_subs.push((v, ch.subscriber()?));
+                } else {
+                    e.v2v_pubs.push((v, ch.publisher()?));
+                }
+            }
+        }
+        Ok(e)
+    }
+
+    /// Host `host`'s ends, creating its domain's services (sized by `s` as domain 0's are):
+    /// observations and permits to publish and controls to take out for its own vehicles;
+    /// every vehicle's payload service, taken out for its own vehicles and republished for
+    /// the others.
+    pub fn create_host(node: &RunNode, host: u32, placement: &[u32], s: &Sizing) -> Result<BridgeEnds, BusError> {
+        let mut e = BridgeEnds::empty();
+        for (v, &at) in placement.iter().enumerate() {
+            let v = v as u32;
+            if at == host {
+                let obs = SliceChannel::<ObsHeader>::create(node, &service::obs(v), &observations())?;
+                e.obs_pubs.push((v, obs.publisher()?));
+                let ctrl = SliceChannel::<ControlMsg>::create(node, &service::ctrl(v), &header_only(1))?;
+                e.ctrl_subs.push((v, ctrl.subscriber()?));
+                let permits = SliceChannel::<PermitHeader>::create(node, &service::deliver(v), &header_only(1))?;
+                e.permit_pubs.push((v, permits.publisher()?));
+                e._created._obs.push(obs);
+                e._created._ctrl.push(ctrl);
+                e._created._permits.push(permits);
+            }
+            if s.sends {
+                let ch = SliceChannel::<PayloadHeader>::create(node, &service::v2v(v), &payloads(s))?;
+                if at == host {
+                    e.v2v_subs.push((v, ch.subscriber()?));
+                } else {
+                    e.v2v_pubs.push((v, ch.publisher()?));
+                }
+                e._created._v2v.push(ch);
+            }
+        }
+        Ok(e)
     }
 }

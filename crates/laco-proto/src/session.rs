@@ -50,6 +50,14 @@ pub struct Session {
     /// ([`Session::episode_signal_offsets`]).
     #[serde(default)]
     pub signal_offsets_s: Vec<f64>,
+    /// The host of each vehicle's agent when the run is split across hosts (`laco run
+    /// --hosts`; empty: one host, and left out of the file). Host 0 is the orchestrator's.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub placement: Vec<u32>,
+    /// Where host 0's bridge listens for the other hosts' bridges (a Zenoh endpoint,
+    /// `tcp/HOST:PORT`), when the run is split.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hub: Option<String>,
 }
 
 impl Session {
@@ -144,6 +152,8 @@ mod tests {
             model: None,
             record: None,
             signal_offsets_s: Vec::new(),
+            placement: Vec::new(),
+            hub: None,
         }
     }
 

@@ -84,7 +84,7 @@ pub mod sim_to_agent {
     use super::*;
 
     /// An observation for one vehicle and tick.
-    #[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+    #[derive(Debug, Default, Clone, Copy, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
     #[repr(C)]
     #[type_name("laco::ObsHeader/1")]
     pub struct ObsHeader {
@@ -103,7 +103,7 @@ pub mod agent_to_sim {
     use super::*;
 
     /// A control decision (CARLA convention: steer in [-1, 1], positive right).
-    #[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+    #[derive(Debug, Default, Clone, Copy, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
     #[repr(C)]
     #[type_name("laco::ControlMsg/3")]
     pub struct ControlMsg {
@@ -124,7 +124,7 @@ pub mod agent_to_sim {
     }
 
     /// A driver's decision ([`laco_sim::driver::Decision`]) in fixed-size form.
-    #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+    #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
     #[repr(C)]
     #[type_name("laco::DecisionMsg/1")]
     pub struct DecisionMsg {
@@ -155,7 +155,7 @@ pub mod agent_to_sim {
     }
 
     /// Payloads addressed to one vehicle so far.
-    #[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+    #[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
     #[repr(C)]
     #[type_name("laco::ReceiveCounts/1")]
     pub struct ReceiveCounts {
@@ -238,7 +238,7 @@ pub mod orch_to_agent {
     }
 
     /// The orchestrator's decision on one message for one receiver.
-    #[derive(Debug, Default, Clone, Copy, ZeroCopySend)]
+    #[derive(Debug, Default, Clone, Copy, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
     #[repr(C)]
     pub struct PermitEntry {
         pub sender: u32,
@@ -253,7 +253,7 @@ pub mod orch_to_agent {
     }
 
     /// Which messages a receiver may consume at a tick.
-    #[derive(Debug, Clone, Copy, ZeroCopySend)]
+    #[derive(Debug, Clone, Copy, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
     #[repr(C)]
     #[type_name("laco::PermitHeader/1")]
     pub struct PermitHeader {

@@ -70,6 +70,12 @@ pub struct RunOptions {
     /// The binary to spawn children from (normally `std::env::current_exe()`).
     #[serde(skip)]
     pub program: PathBuf,
+    /// Hosts the run is split across (`laco run --hosts`; 1: one host, 0 counts as 1): an
+    /// iceoryx2 domain each, joined by a bridge per host ([`crate::bridge`]), vehicle v's
+    /// agent on host v mod hosts. Where agents run changes no result, so it is not part of
+    /// the configuration (a split run prints what the same run on one host prints).
+    #[serde(skip)]
+    pub hosts: usize,
 }
 
 /// One vehicle's result on one route, with what the channel did to its messages.
@@ -179,11 +185,13 @@ fn deterministic_id(opts: &RunOptions) -> String {
 struct Children {
     sim: Option<Child>,
     agents: Vec<Option<Child>>,
+    /// Host k's bridge, when the run is split across hosts.
+    bridges: Vec<Option<Child>>,
 }
 
 impl Children {
     fn kill_all(&mut self) {
-        for c in self.agents.iter_mut().chain(std::iter::once(&mut self.sim)).flatten() {
+        for c in self.agents.iter_mut().chain(std::iter::once(&mut self.sim)).chain(self.bridges.iter_mut()).flatten() {
             // SIGCONT first: a stopped (hung) child cannot die otherwise until continued.
             unsafe {
                 libc::kill(c.id() as i32, libc::SIGCONT);
@@ -192,7 +200,7 @@ impl Children {
             let _ = c.wait();
         }
         self.sim = None;
-        for a in &mut self.agents {
+        for a in self.agents.iter_mut().chain(self.bridges.iter_mut()) {
             *a = None;
         }
     }
@@ -227,6 +235,13 @@ fn child_failed(children: &mut Children, dir: &Path) -> Option<RunError> {
         if let Some(c) = slot {
             if let Ok(Some(status)) = c.try_wait() {
                 return Some(RunError::Setup(format!("agent {v} exited during start-up ({status}): {}", log(&format!("agent{v}.log")).trim())));
+            }
+        }
+    }
+    for (k, slot) in children.bridges.iter_mut().enumerate() {
+        if let Some(c) = slot {
+            if let Ok(Some(status)) = c.try_wait() {
+                return Some(RunError::Setup(format!("the bridge of host {k} exited during start-up ({status}): {}", log(&format!("bridge{k}.log")).trim())));
             }
         }
     }
@@ -273,6 +288,8 @@ fn read_counts(ports: &OrchestratorEnds, counts: &mut [(u64, u64, u64)]) -> Resu
 /// Phase 1: the session every child reads (and, with `--record`, the route's recording
 /// folder with a copy of it).
 fn write_session(opts: &RunOptions, entry: &RouteEntry, run_id: &str, dir: &Path, held: usize) -> Result<(Session, PathBuf), RunError> {
+    let hosts = opts.hosts.max(1);
+    let split = hosts > 1;
     let mut session = Session {
         run_id: run_id.to_string(),
         map: opts.map.clone(),
@@ -289,6 +306,8 @@ fn write_session(opts: &RunOptions, entry: &RouteEntry, run_id: &str, dir: &Path
         // process folder when nothing else asks for them.
         record: opts.record.as_ref().map(|d| d.join(&entry.name)).or_else(|| opts.live.as_ref().map(|_| dir.join("live-record"))),
         signal_offsets_s: Vec::new(),
+        placement: if split { (0..opts.episode.vehicles).map(|v| (v % hosts) as u32).collect() } else { Vec::new() },
+        hub: if split { Some(laco_bus::net::free_loopback_endpoint()?) } else { None },
     };
     session.signal_offsets_s = session.episode_signal_offsets()?;
     let path = dir.join("session.json");
@@ -300,17 +319,48 @@ fn write_session(opts: &RunOptions, entry: &RouteEntry, run_id: &str, dir: &Path
     Ok((session, path))
 }
 
-/// Phase 2: the simulator and one agent per vehicle, from the same binary.
-fn spawn_children(opts: &RunOptions, run_id: &str, session_path: &Path, dir: &Path) -> Result<Children, RunError> {
+/// Phase 2: the simulator, the bridges of a run split across hosts (host 0's first, each
+/// linked before the next starts), and one agent per vehicle in its host's domain, from
+/// the same binary. `run_ids[k]` is host k's iceoryx2 run (`run_ids[0]`: domain 0's).
+fn spawn_children(opts: &RunOptions, session: &Session, run_ids: &[String], session_path: &Path, dir: &Path) -> Result<Children, RunError> {
     let sp = session_path.display().to_string();
-    let mut children = Children { sim: None, agents: Vec::new() };
-    let sim_args = ["process".into(), "simulator".into(), "--run-id".into(), run_id.to_string(), "--session".into(), sp.clone()];
+    let mut children = Children { sim: None, agents: Vec::new(), bridges: Vec::new() };
+    let sim_args = ["process".into(), "simulator".into(), "--run-id".into(), run_ids[0].clone(), "--session".into(), sp.clone()];
     children.sim = Some(spawn(&opts.program, &sim_args, &dir.join("sim.log"))?);
+    if !session.placement.is_empty() {
+        for (k, id) in run_ids.iter().enumerate() {
+            let args = ["process".into(), "bridge".into(), "--host".into(), k.to_string(), "--run-id".into(), id.clone(), "--session".into(), sp.clone()];
+            let log = dir.join(format!("bridge{k}.log"));
+            children.bridges.push(Some(spawn(&opts.program, &args, &log)?));
+            await_bridge(&mut children, k, session_path, &log)?;
+        }
+    }
     for v in 0..opts.episode.vehicles {
-        let args = ["process".into(), "agent".into(), "--vehicle".into(), v.to_string(), "--run-id".into(), run_id.to_string(), "--session".into(), sp.clone()];
+        let host = session.placement.get(v).copied().unwrap_or(0) as usize;
+        let id = run_ids.get(host).ok_or_else(|| RunError::Setup(format!("vehicle {v} is placed on host {host}, but the run has {} host(s)", run_ids.len())))?;
+        let args = ["process".into(), "agent".into(), "--vehicle".into(), v.to_string(), "--run-id".into(), id.clone(), "--session".into(), sp.clone()];
         children.agents.push(Some(spawn(&opts.program, &args, &dir.join(format!("agent{v}.log")))?));
     }
     Ok(children)
+}
+
+/// Waits until host `k`'s bridge is linked and has its ports ([`crate::bridge::ready_file`]).
+fn await_bridge(children: &mut Children, k: usize, session_path: &Path, log: &Path) -> Result<(), RunError> {
+    let ready = crate::bridge::ready_file(session_path, k as u32);
+    let since = Instant::now();
+    while !ready.exists() {
+        if let Some(Some(c)) = children.bridges.get_mut(k) {
+            if let Ok(Some(status)) = c.try_wait() {
+                let text = std::fs::read_to_string(log).unwrap_or_default();
+                return Err(RunError::Setup(format!("the bridge of host {k} exited during start-up ({status}): {}", text.trim())));
+            }
+        }
+        if since.elapsed() > Duration::from_secs(60) {
+            return Err(RunError::Setup(format!("the bridge of host {k} was not linked within 60 s (its log: {})", log.display())));
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    Ok(())
 }
 
 /// Phase 3, the start-up handshake: waits until the simulator and every agent have their
@@ -441,6 +491,13 @@ impl<'o> Enforcer<'o> {
     /// simulator is told). One that exits successfully has read its vehicle's end from the
     /// simulator, whose truth saying so may simply not have been read here yet: not a crash.
     fn reap_agents(&mut self, ports: &OrchestratorEnds, children: &mut Children) -> Result<(), RunError> {
+        for (k, slot) in children.bridges.iter_mut().enumerate() {
+            let Some(c) = slot else { continue };
+            if let Ok(Some(status)) = c.try_wait() {
+                *slot = None;
+                tracing::warn!(host = k, "the bridge of host {k} exited ({status}): its vehicles will end with a communication timeout");
+            }
+        }
         let mut ended = OrchToSimHeader::vehicles_ended();
         for (v, slot) in children.agents.iter_mut().enumerate() {
             let Some(c) = slot else { continue };
@@ -487,12 +544,17 @@ impl<'o> Enforcer<'o> {
                 continue;
             }
             self.faults_done[k] = true;
-            if let Some(Some(c)) = children.agents.get(f.vehicle as usize) {
+            let target = match (f.vehicle, f.host) {
+                (Some(v), _) => children.agents.get(v as usize),
+                (None, Some(h)) => children.bridges.get(h as usize),
+                (None, None) => None,
+            };
+            if let Some(Some(c)) = target {
                 let sig = match f.kind {
                     ProcessFaultKind::Kill => libc::SIGKILL,
                     ProcessFaultKind::Hang => libc::SIGSTOP,
                 };
-                tracing::info!(vehicle = f.vehicle, ?f.kind, at_s = t.time_s, "injecting a process fault");
+                tracing::info!(vehicle = f.vehicle, host = f.host, ?f.kind, at_s = t.time_s, "injecting a process fault");
                 unsafe {
                     libc::kill(c.id() as i32, sig);
                 }
@@ -662,7 +724,11 @@ fn drive_route(opts: &RunOptions, entry: &RouteEntry, started: Instant, guard: R
         Some(rd) => Some(laco_proto::record::LineWriter::create(&rd.join(laco_proto::record::V2V))?),
         None => None,
     };
-    let mut children = spawn_children(opts, &run_id, &session_path, dir)?;
+    // The other hosts' domains, removed with the route however it ends (after the children,
+    // which are dropped first).
+    let hosts: Vec<RunGuard> = (1..session.placement.iter().max().map_or(1, |&h| h as usize + 1)).map(|_| RunGuard::generate()).collect::<Result<_, _>>()?;
+    let run_ids: Vec<String> = std::iter::once(run_id.clone()).chain(hosts.iter().map(|g| g.run().id().to_string())).collect();
+    let mut children = spawn_children(opts, &session, &run_ids, &session_path, dir)?;
     let waiter = Waiter::new(&node)?;
     let truth_wakeup = waiter.attach(&ports.truth_sub)?;
     let ctrl_wakeups: Vec<_> = ports.ctrl_subs.iter().map(|c| waiter.attach(c)).collect::<Result<_, _>>()?;
@@ -693,6 +759,9 @@ fn drive_route(opts: &RunOptions, entry: &RouteEntry, started: Instant, guard: R
     drop(ports);
     drop(node);
     guard.cleanup()?;
+    for g in hosts {
+        g.cleanup()?;
+    }
     let troubled = vehicles.iter().any(|v| matches!(v.result.termination, Termination::AgentCrashed | Termination::CommTimeout));
     if troubled {
         tracing::warn!(dir = %dir.display(), "a vehicle's agent crashed or timed out: its log is kept");

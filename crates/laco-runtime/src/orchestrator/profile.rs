@@ -30,7 +30,12 @@ pub enum ProcessFaultKind {
 #[serde(deny_unknown_fields)]
 pub struct ProcessFault {
     pub kind: ProcessFaultKind,
-    pub vehicle: u32,
+    /// The vehicle whose agent it hits (a fault names a vehicle or a host).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vehicle: Option<u32>,
+    /// The host whose bridge it hits, in a run split across hosts (`laco run --hosts`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub host: Option<u32>,
     /// Simulation time at which it happens.
     pub at_s: f64,
 }
@@ -71,13 +76,25 @@ pub fn load_channel(name_or_path: &str) -> Result<ChannelConfig, ConfigError> {
     Ok(cfg)
 }
 
-/// A fault file; `vehicles` bounds the vehicle ids it may name.
-pub fn load_faults(path: &Path, vehicles: usize) -> Result<Faults, ConfigError> {
+/// A fault file; `vehicles` and `hosts` bound the vehicle and host ids it may name.
+pub fn load_faults(path: &Path, vehicles: usize, hosts: usize) -> Result<Faults, ConfigError> {
     let doc = ConfigDoc::read(path)?;
     let f: Faults = doc.parse()?;
     for (k, p) in f.processes.iter().enumerate() {
-        if p.vehicle as usize >= vehicles {
-            return Err(doc.error(format!("process[{k}].vehicle"), format!("the run has {vehicles} vehicles (0 to {})", vehicles.saturating_sub(1))));
+        match (p.vehicle, p.host) {
+            (Some(v), None) if v as usize >= vehicles => {
+                return Err(doc.error(format!("process[{k}].vehicle"), format!("the run has {vehicles} vehicles (0 to {})", vehicles.saturating_sub(1))));
+            }
+            (None, Some(h)) if hosts < 2 => {
+                return Err(doc.error(format!("process[{k}].host"), format!("names the bridge of host {h}, but the run is not split across hosts (--hosts)")));
+            }
+            (None, Some(h)) if h as usize >= hosts => {
+                return Err(doc.error(format!("process[{k}].host"), format!("the run has {hosts} hosts (0 to {})", hosts - 1)));
+            }
+            (Some(_), Some(_)) | (None, None) => {
+                return Err(doc.error(format!("process[{k}]"), "names the vehicle whose agent it hits or the host whose bridge it hits: one of `vehicle` and `host`"));
+            }
+            _ => {}
         }
         if !(p.at_s.is_finite() && p.at_s >= 0.0) {
             return Err(doc.error(format!("process[{k}].at_s"), "must be a non-negative time in seconds"));
@@ -164,11 +181,19 @@ mod tests {
     #[test]
     fn a_bad_fault_file_names_file_line_and_field() {
         let p = write("bad_faults.toml", "[[process]]\nkind = \"kill\"\nvehicle = 7\nat_s = 1.0\n");
-        let e = load_faults(&p, 2).unwrap_err().to_string();
+        let e = load_faults(&p, 2, 1).unwrap_err().to_string();
         assert!(e.contains("bad_faults.toml:3:") && e.contains("process[0].vehicle"), "{e}");
         let p = write("bad_faults2.toml", "[[process]]\nkind = \"explode\"\nvehicle = 0\nat_s = 1.0\n");
-        let e = load_faults(&p, 2).unwrap_err().to_string();
+        let e = load_faults(&p, 2, 1).unwrap_err().to_string();
         assert!(e.contains("process[0].kind"), "{e}");
+        let p = write("bad_faults3.toml", "[[process]]\nkind = \"kill\"\nhost = 1\nat_s = 1.0\n");
+        let e = load_faults(&p, 2, 1).unwrap_err().to_string();
+        assert!(e.contains("process[0].host") && e.contains("not split across hosts"), "{e}");
+        let e = load_faults(&p, 2, 2).map(|f| f.processes[0].host);
+        assert_eq!(e, Ok(Some(1)), "a bridge of a split run");
+        let p = write("bad_faults4.toml", "[[process]]\nkind = \"kill\"\nat_s = 1.0\n");
+        let e = load_faults(&p, 2, 2).unwrap_err().to_string();
+        assert!(e.contains("process[0]") && e.contains("one of `vehicle` and `host`"), "{e}");
     }
 
     #[test]

@@ -1,9 +1,9 @@
 //! Zenoh over TCP loopback, the engine that would carry a scene across hosts
 //! (`zenoh` 1.x, reliable, congestion control `Block`).
 //!
-//! The parent's session listens on `tcp/127.0.0.1:0`; every receiver's session connects to
-//! it and to nothing else (peer mode, multicast scouting off, only loopback listeners: no
-//! traffic leaves loopback). The parent puts each frame (the sockets' header and the payload) on one key,
+//! The parent's session listens on a free port of `127.0.0.1`; every receiver's session
+//! connects to it and to nothing else (`laco_bus::net`: peer mode, multicast scouting off,
+//! only loopback listeners: no traffic leaves loopback). The parent puts each frame (the sockets' header and the payload) on one key,
 //! and Zenoh delivers it to every receiver's subscriber; a receiver checks the payload in
 //! the buffer Zenoh hands it (a copy only where Zenoh split it into several slices) and
 //! puts its ack on its own key. With `Block`, a receiver that falls behind holds the sender
@@ -35,44 +35,6 @@ fn zerr(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> BenchError {
     move |e| BenchError::Protocol { transport: T, what: format!("{what}: {e}") }
 }
 
-/// A session that listens on `listen` and connects to `connect` only: peer mode, no
-/// multicast scouting. (Gossip stays on: it only tells directly connected sessions of each
-/// other's listening locators, here the parent's loopback one.)
-fn session(listen: &[&str], connect: &[&str]) -> Result<zenoh::Session, BenchError> {
-    let list = |v: &[&str]| format!("[{}]", v.iter().map(|e| format!("{e:?}")).collect::<Vec<_>>().join(","));
-    let mut c = zenoh::Config::default();
-    for (key, value) in [
-        ("mode", "\"peer\"".to_string()),
-        ("scouting/multicast/enabled", "false".to_string()),
-        ("listen/endpoints", list(listen)),
-        ("connect/endpoints", list(connect)),
-        // Opening does not wait for the other side: the readiness probe does.
-        ("open/return_conditions/connect_scouted", "false".to_string()),
-    ] {
-        c.insert_json5(key, &value).map_err(|e| BenchError::Options(format!("zenoh configuration {key} = {value}: {e}")))?;
-    }
-    zenoh::open(c).wait().map_err(zerr("opening a session"))
-}
-
-/// A session listening on a free loopback port, and its locator. (Zenoh's stable API does
-/// not tell which port `:0` got, so a port the kernel just handed out is taken, and another
-/// one if something took it meanwhile.)
-fn listening_session() -> Result<(zenoh::Session, String), BenchError> {
-    let mut last = None;
-    for _ in 0..5 {
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .and_then(|l| l.local_addr())
-            .map_err(|source| BenchError::Io { transport: T, what: "finding a free loopback port".into(), source })?
-            .port();
-        let locator = format!("tcp/127.0.0.1:{port}");
-        match session(&[&locator], &[]) {
-            Ok(s) => return Ok((s, locator)),
-            Err(e) => last = Some(e),
-        }
-    }
-    Err(last.unwrap_or_else(|| BenchError::Protocol { transport: T, what: "no loopback port to listen on".into() }))
-}
-
 fn data_key(run: &str) -> String {
     format!("laco/bench/{run}/data")
 }
@@ -97,7 +59,7 @@ impl Parent {
     /// still joining.
     fn start(node: &RunNode, opts: &BenchOptions, part: PeerPart, receivers: usize) -> Result<Parent, BenchError> {
         let run = node.run().id();
-        let (session, locator) = listening_session()?;
+        let (session, locator) = laco_bus::net::listening_session()?;
         let publisher = session
             .declare_publisher(data_key(run.as_str()))
             .congestion_control(CongestionControl::Block)
@@ -275,11 +237,11 @@ impl Stream<'_> {
 /// A receiver: connects to the parent's locator, checks every frame in the buffer Zenoh
 /// delivers, and answers as its part says.
 pub(crate) fn peer(node: &RunNode, args: &PeerArgs, connect: &str) -> Result<(), BenchError> {
-    if !connect.starts_with("tcp/127.0.0.1:") {
+    if !laco_bus::net::is_loopback(connect) {
         return Err(BenchError::Options(format!("--connect {connect:?}: the zenoh benchmark connects over loopback only (tcp/127.0.0.1:PORT)")));
     }
     let run = node.run().id();
-    let session = session(&[], &[connect])?;
+    let session = laco_bus::net::session(&[], &[connect])?;
     let data = session.declare_subscriber(data_key(run.as_str())).wait().map_err(zerr("declaring the payload subscriber"))?;
     let acks = session
         .declare_publisher(ack_key(run.as_str(), &args.index.to_string()))

@@ -1,0 +1,263 @@
+//! The bridge of one host of a run split across hosts (`laco process bridge --host k`,
+//! `laco run --hosts`): it joins its host's iceoryx2 domain to the others over Zenoh.
+//!
+//! The hosts form a star around host 0, the orchestrator's, whose bridge (the hub) listens
+//! at the session's [`Session::hub`]; host k's bridge connects to it. Each bridge holds its
+//! domain's [`BridgeEnds`] and, per pass:
+//! 1. publishes in its domain what the other side sent (observations and permits for its
+//!    own agents, controls and payloads for domain 0, payloads of the other hosts' agents);
+//!    the hub also passes each payload from host j on to every other host k ≠ j;
+//! 2. sends out the payloads its domain's agents published (the hub: to every other host;
+//!    host k: to the hub);
+//! 3. sends out the observations of vehicles placed elsewhere (the hub);
+//! 4. sends out permits (the hub) and controls (host k), after taking its domain's payloads
+//!    once more: a permit names payloads the orchestrator has read, and a control follows
+//!    its agent's payload of the tick, so those payloads are already queued here and go
+//!    first. Frames travel on one Zenoh key per direction and host, in order, so a
+//!    receiver has every payload its permit names, and the orchestrator every payload of a
+//!    tick before that tick's truth: the split run decides exactly as one host does.
+//!
+//! The orchestrator, the simulator and the channel model stay in domain 0, the one
+//! authority over what is delivered; a bridge only carries samples
+//! ([`laco_proto::bridge`]). It runs until it is stopped (SIGTERM, SIGINT) or killed; a
+//! bridge that dies leaves its host's vehicles without observations, and the simulator
+//! ends them with a communication timeout.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use laco_bus::{Run, RunId, SlicePublisher, WaitOutcome, Waiter, net};
+use laco_proto::bridge::Frame;
+use laco_proto::ports::{BridgeEnds, Sizing};
+use laco_proto::{CommMode, Session};
+use zenoh::Wait;
+use zenoh::handlers::FifoChannelHandler;
+use zenoh::pubsub::{Publisher, Subscriber};
+use zenoh::qos::CongestionControl;
+use zenoh::sample::Sample;
+
+use crate::error::RunError;
+
+/// How often host k's bridge probes the hub until it answers.
+const PROBE_EVERY: Duration = Duration::from_millis(20);
+/// How long host k's bridge waits for the hub's answer.
+const LINK_TIMEOUT: Duration = Duration::from_secs(60);
+/// How long a pass that moved nothing sleeps on its domain's ports (what the other side
+/// sends waits at most this long).
+const IDLE_WAIT: Duration = Duration::from_micros(500);
+
+/// The file a bridge writes once it is linked and its ports exist, beside the session.
+pub fn ready_file(session_path: &Path, host: u32) -> PathBuf {
+    session_path.with_file_name(format!("bridge{host}.ready"))
+}
+
+/// The Zenoh key of frames from the hub to host `k`.
+fn to_host(run: &str, k: u32) -> String {
+    format!("laco/bridge/{run}/to/{k}")
+}
+
+/// The Zenoh key of frames from host `k` to the hub (`*`: from any host).
+fn from_host(run: &str, k: &str) -> String {
+    format!("laco/bridge/{run}/from/{k}")
+}
+
+/// One bridge: its host, where every vehicle runs, its domain's ends and its Zenoh link.
+struct Bridge {
+    host: u32,
+    hosts: u32,
+    placement: Vec<u32>,
+    ends: BridgeEnds,
+    /// Per host it sends to (the hub: every other host; host k: the hub), its publisher.
+    out: Vec<(u32, Publisher<'static>)>,
+    /// Frames for this host.
+    inbox: Subscriber<FifoChannelHandler<Sample>>,
+}
+
+fn zerr(host: u32, what: &str) -> impl FnOnce(zenoh::Error) -> RunError + '_ {
+    move |e| RunError::Setup(format!("bridge of host {host}: {what}: {e}"))
+}
+
+/// The port of `vehicle` in `ports`, or an error naming the frame that asked for it.
+fn port<'p, P>(ports: &'p [(u32, P)], vehicle: u32, host: u32, what: &str) -> Result<&'p P, RunError> {
+    ports
+        .iter()
+        .find(|(v, _)| *v == vehicle)
+        .map(|(_, p)| p)
+        .ok_or_else(|| RunError::Setup(format!("bridge of host {host}: a {what} frame for vehicle {vehicle}, which has no {what} service on this host")))
+}
+
+fn republish<H: laco_bus::SliceHeader>(p: &SlicePublisher<H>, header: H, body: &[u8]) -> Result<(), RunError> {
+    p.publish(header, body)?;
+    Ok(())
+}
+
+impl Bridge {
+    /// Sends `frame` to host `k`.
+    fn send(&self, k: u32, frame: &[u8]) -> Result<(), RunError> {
+        let Some((_, p)) = self.out.iter().find(|(h, _)| *h == k) else {
+            return Err(RunError::Setup(format!("bridge of host {}: no link to host {k}", self.host)));
+        };
+        p.put(frame.to_vec()).wait().map_err(zerr(self.host, &format!("sending to host {k}")))
+    }
+
+    /// Where frames about `vehicle` go from here: the host of its agent (the hub), the hub
+    /// (host k).
+    fn toward(&self, vehicle: u32) -> u32 {
+        if self.host == 0 { self.placement.get(vehicle as usize).copied().unwrap_or(0) } else { 0 }
+    }
+
+    /// Host k: probes the hub until it answers, so nothing is sent before the link is up.
+    fn wait_for_hub(&self, hub: &str) -> Result<(), RunError> {
+        let since = Instant::now();
+        let probe = Frame::Probe { host: self.host }.encode();
+        loop {
+            self.send(0, &probe)?;
+            match self.inbox.recv_timeout(PROBE_EVERY) {
+                Ok(Some(s)) => {
+                    if let Ok(Frame::Probe { .. }) = Frame::decode(&s.payload().to_bytes()) {
+                        return Ok(());
+                    }
+                }
+                Ok(None) => {}
+                Err(e) => return Err(RunError::Setup(format!("bridge of host {}: the link to the hub closed: {e}", self.host))),
+            }
+            if since.elapsed() > LINK_TIMEOUT {
+                return Err(RunError::Setup(format!("bridge of host {}: no answer from the hub at {hub} within {} s", self.host, LINK_TIMEOUT.as_secs())));
+            }
+        }
+    }
+
+    /// One frame from the other side, published in this domain (and, at the hub, a
+    /// payload passed on to the other hosts).
+    fn arrived(&self, bytes: &[u8]) -> Result<(), RunError> {
+        let h = self.host;
+        let frame = Frame::decode(bytes).map_err(|e| RunError::Setup(format!("bridge of host {h}: {e}")))?;
+        match frame {
+            Frame::Probe { host } if h == 0 => self.send(host, &Frame::Probe { host }.encode())?,
+            Frame::Probe { .. } => {}
+            Frame::Obs { vehicle, header, body } => republish(port(&self.ends.obs_pubs, vehicle, h, "observation")?, header, body)?,
+            Frame::Ctrl { vehicle, header } => republish(port(&self.ends.ctrl_pubs, vehicle, h, "control")?, header, &[])?,
+            Frame::Permit { vehicle, header } => republish(port(&self.ends.permit_pubs, vehicle, h, "permit")?, header, &[])?,
+            Frame::Payload { sender, header, body } => {
+                republish(port(&self.ends.v2v_pubs, sender, h, "payload")?, header, body)?;
+                if h == 0 {
+                    let from = self.toward(sender);
+                    for k in (1..self.hosts).filter(|&k| k != from) {
+                        self.send(k, bytes)?;
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Sends out every payload this domain's agents published; returns how many.
+    fn payloads_out(&self) -> Result<usize, RunError> {
+        let mut frames = Vec::new();
+        for (sender, sub) in &self.ends.v2v_subs {
+            sub.drain(|s| {
+                if s.header().sender == *sender {
+                    frames.push(Frame::Payload { sender: *sender, header: *s.header(), body: s.payload() }.encode());
+                }
+            })?;
+        }
+        let targets: Vec<u32> = if self.host == 0 { (1..self.hosts).collect() } else { vec![0] };
+        for f in &frames {
+            for &k in &targets {
+                self.send(k, f)?;
+            }
+        }
+        Ok(frames.len())
+    }
+
+    /// One pass (the module docs' steps 1 to 4); returns how many samples it moved.
+    fn pass(&self) -> Result<usize, RunError> {
+        let mut moved = 0;
+        loop {
+            match self.inbox.try_recv() {
+                Ok(Some(s)) => {
+                    self.arrived(&s.payload().to_bytes())?;
+                    moved += 1;
+                }
+                Ok(None) => break,
+                Err(e) => return Err(RunError::Setup(format!("bridge of host {}: the link closed: {e}", self.host))),
+            }
+        }
+        moved += self.payloads_out()?;
+        let mut frames: Vec<(u32, Vec<u8>)> = Vec::new();
+        for (v, sub) in &self.ends.obs_subs {
+            sub.drain(|s| frames.push((*v, Frame::Obs { vehicle: *v, header: *s.header(), body: s.payload() }.encode())))?;
+        }
+        let observations = frames.len();
+        for (v, sub) in &self.ends.permit_subs {
+            sub.drain(|s| frames.push((*v, Frame::Permit { vehicle: *v, header: *s.header() }.encode())))?;
+        }
+        for (v, sub) in &self.ends.ctrl_subs {
+            sub.drain(|s| frames.push((*v, Frame::Ctrl { vehicle: *v, header: *s.header() }.encode())))?;
+        }
+        if frames.len() > observations {
+            // Permits and controls only after the payloads queued before them.
+            moved += self.payloads_out()?;
+        }
+        for (v, f) in &frames {
+            self.send(self.toward(*v), f)?;
+        }
+        Ok(moved + frames.len())
+    }
+}
+
+/// Runs the bridge of host `host` for session `session_path`, in the iceoryx2 run `run_id`
+/// of its domain, until it is stopped: its domain's ends, the link (host k: once the hub
+/// answers), the ready file, then passes.
+pub fn serve(session_path: &Path, run_id: &str, host: u32) -> Result<(), RunError> {
+    let session = Session::load(session_path)?;
+    let placement = session.placement.clone();
+    let hosts = placement.iter().max().map_or(0, |&h| h + 1);
+    if host >= hosts.max(1) || placement.is_empty() {
+        return Err(RunError::Setup(format!("bridge of host {host}: the session {} places its vehicles on {hosts} host(s)", session_path.display())));
+    }
+    let Some(hub) = session.hub.clone() else {
+        return Err(RunError::Setup(format!("bridge of host {host}: the session {} names no hub to link to", session_path.display())));
+    };
+    let run = Run::new(RunId::parse(run_id)?)?;
+    let node = run.node(&format!("bridge{host}"))?;
+    let sends = session.comm != CommMode::Noncollab;
+    let ends = if host == 0 { BridgeEnds::open_hub(&node, &placement, sends)? } else { BridgeEnds::create_host(&node, host, &placement, &Sizing::of(&session))? };
+    let zs = if host == 0 { net::session(&[&hub], &[])? } else { net::session(&[], &[&hub])? };
+    let run0 = session.run_id.as_str();
+    let block = |key: String| zs.declare_publisher(key).congestion_control(CongestionControl::Block).wait().map_err(zerr(host, "declaring a publisher"));
+    let (out, inbox_key) = if host == 0 {
+        ((1..hosts).map(|k| Ok((k, block(to_host(run0, k))?))).collect::<Result<Vec<_>, RunError>>()?, from_host(run0, "*"))
+    } else {
+        (vec![(0, block(from_host(run0, &host.to_string()))?)], to_host(run0, host))
+    };
+    let inbox = zs.declare_subscriber(inbox_key).wait().map_err(zerr(host, "declaring the subscriber"))?;
+    let bridge = Bridge { host, hosts, placement, ends, out, inbox };
+    if host != 0 {
+        bridge.wait_for_hub(&hub)?;
+    }
+    let ready = ready_file(session_path, host);
+    std::fs::write(&ready, b"").map_err(|e| RunError::Io { what: format!("{}", ready.display()), source: e })?;
+    tracing::info!(host, hub, "bridge linked");
+
+    let waiter = Waiter::new(&node)?;
+    let e = &bridge.ends;
+    let mut attached = Vec::new();
+    for (_, s) in &e.obs_subs {
+        attached.push(waiter.attach(s)?);
+    }
+    for (_, s) in &e.permit_subs {
+        attached.push(waiter.attach(s)?);
+    }
+    for (_, s) in &e.ctrl_subs {
+        attached.push(waiter.attach(s)?);
+    }
+    for (_, s) in &e.v2v_subs {
+        attached.push(waiter.attach(s)?);
+    }
+    loop {
+        if bridge.pass()? == 0 && waiter.wait(IDLE_WAIT)? == WaitOutcome::Interrupted {
+            return Ok(());
+        }
+    }
+}

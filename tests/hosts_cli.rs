@@ -1,0 +1,133 @@
+//! A run split across hosts (`laco run --hosts local,local`): each host an iceoryx2 domain
+//! of its own, joined by Zenoh bridges over loopback. It prints what the same run on one
+//! host prints, in every communication mode; a bridge that dies ends its host's vehicles
+//! with a communication timeout and leaves nothing behind.
+
+use std::path::PathBuf;
+
+use serde_json::Value;
+
+mod common;
+use common::{laco, run_json};
+
+/// `laco run --suite smoke --seed 3 --comm MODE --deterministic --json`, with `extra`; stdout.
+fn smoke(mode: &str, extra: &[&str]) -> Vec<u8> {
+    let out = laco()
+        .args(["--threads", "1", "run", "--suite", "smoke", "--seed", "3", "--comm", mode, "--deterministic", "--json"])
+        .args(extra)
+        .output()
+        .expect("laco runs");
+    assert!(out.status.success(), "--comm {mode} {extra:?}: {}", String::from_utf8_lossy(&out.stderr));
+    out.stdout
+}
+
+fn split_equals_one_host(mode: &str) {
+    let one = smoke(mode, &[]);
+    let split = smoke(mode, &["--hosts", "local,local"]);
+    assert!(one == split, "--comm {mode}: the split run differs from the one on one host:\n{}\n---\n{}", String::from_utf8_lossy(&one), String::from_utf8_lossy(&split));
+    let v: Value = serde_json::from_slice(&split).unwrap();
+    let ticks = v["routes"][0]["ticks"].as_u64().unwrap_or(0);
+    assert!(ticks > 100, "--comm {mode}: the route ran ({ticks} ticks)");
+}
+
+#[test]
+fn noncollab_split_across_two_hosts_prints_the_one_host_json() {
+    split_equals_one_host("noncollab");
+}
+
+#[test]
+fn perception_split_across_two_hosts_prints_the_one_host_json() {
+    split_equals_one_host("perception");
+}
+
+#[test]
+fn language_split_across_two_hosts_prints_the_one_host_json() {
+    split_equals_one_host("language");
+}
+
+#[test]
+fn visual_split_across_two_hosts_prints_the_one_host_json() {
+    split_equals_one_host("visual");
+}
+
+#[test]
+fn naive_kv_split_across_two_hosts_prints_the_one_host_json() {
+    split_equals_one_host("naive-kv");
+}
+
+#[test]
+fn laco_split_across_two_hosts_prints_the_one_host_json() {
+    split_equals_one_host("laco");
+}
+
+#[test]
+fn three_vehicles_on_three_hosts_relay_payloads_between_the_other_hosts() {
+    // Host 1's payloads reach host 2 through the hub, before the permits that name them.
+    let one = smoke("laco", &["--vehicles", "3"]);
+    let split = smoke("laco", &["--vehicles", "3", "--hosts", "local,local,local"]);
+    assert!(one == split, "three hosts differ from one");
+    let v: Value = serde_json::from_slice(&split).unwrap();
+    for veh in v["routes"][0]["vehicles"].as_array().unwrap() {
+        assert!(veh["comm"]["delivered"].as_u64().unwrap_or(0) > 100, "vehicle {} received payloads: {}", veh["id"], veh["comm"]);
+        assert_eq!(veh["comm"]["rejected_corrupt"].as_u64(), Some(0));
+    }
+}
+
+/// Files iceoryx2 left in any domain of the orchestrator whose route ran as `run_id`
+/// (`laco_<pid>_<n>`: every host's domain has the orchestrator's pid).
+fn leftovers_of(run_id: &str) -> Vec<PathBuf> {
+    let prefix = match run_id.rfind('_') {
+        Some(i) => run_id[..=i].to_string(),
+        None => panic!("run id {run_id:?}"),
+    };
+    let mut out = Vec::new();
+    for dir in ["/dev/shm", "/tmp/iceoryx2", "/tmp/iceoryx2/services", "/tmp/iceoryx2/nodes"] {
+        if let Ok(rd) = std::fs::read_dir(dir) {
+            out.extend(rd.flatten().filter(|e| e.file_name().to_string_lossy().starts_with(&prefix)).map(|e| e.path()));
+        }
+    }
+    out
+}
+
+#[test]
+fn a_bridge_killed_mid_run_ends_its_hosts_vehicle_with_a_timeout_and_leaves_nothing() {
+    let dir = std::env::temp_dir().join(format!("laco-hosts-kill-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let f = dir.join("kill_bridge.toml");
+    std::fs::write(&f, "[[process]]\nkind = \"kill\"\nhost = 1\nat_s = 2.0\n").unwrap();
+    let out = dir.join("out");
+    let v = run_json(&["--suite", "smoke", "--hosts", "local,local", "--faults", f.to_str().unwrap(), "--comm-timeout-s", "1", "--out", out.to_str().unwrap()]);
+    let route = &v["routes"][0];
+    let vs = route["vehicles"].as_array().unwrap();
+    assert_eq!(vs[1]["termination"].as_str(), Some("comm_timeout"), "vehicle 1 runs on host 1: {}", vs[1]);
+    assert!(vs[1]["duration_s"].as_f64().unwrap() < 4.0, "it ended soon after the bridge died: {}", vs[1]["duration_s"]);
+    assert_eq!(vs[0]["termination"].as_str(), Some("completed"), "vehicle 0 runs on host 0: {}", vs[0]);
+    let id = route["run_id"].as_str().unwrap();
+    assert!(leftovers_of(id).is_empty(), "left behind: {:?}", leftovers_of(id));
+    // The route's process folder keeps the logs, the bridges' among them.
+    let logs = out.join("processes").join(id);
+    assert!(logs.join("bridge1.log").exists() && logs.join("agent1.log").exists(), "{} keeps the logs", logs.display());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn hosts_and_faults_that_cannot_be_used_are_named_before_anything_starts() {
+    let fail = |args: &[&str]| {
+        let out = laco().arg("run").args(args).output().expect("laco runs");
+        assert!(!out.status.success(), "{args:?} succeeded");
+        String::from_utf8_lossy(&out.stderr).to_string()
+    };
+    let e = fail(&["--hosts", "local,gpu-box"]);
+    assert!(e.contains("--hosts: host 1 is `gpu-box`") && e.contains("only `local` hosts"), "{e}");
+    let e = fail(&["--hosts", "local,local,local"]);
+    assert!(e.contains("3 hosts for 2 vehicles"), "{e}");
+    let dir = std::env::temp_dir().join(format!("laco-hosts-faults-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let f = dir.join("kill_bridge.toml");
+    std::fs::write(&f, "[[process]]\nkind = \"kill\"\nhost = 1\nat_s = 2.0\n").unwrap();
+    let e = fail(&["--faults", f.to_str().unwrap()]);
+    assert!(e.contains("process[0].host") && e.contains("not split across hosts"), "{e}");
+    let e = fail(&["--faults", f.to_str().unwrap(), "--hosts", "local,local", "--vehicles", "2", "--suite", "nowhere"]);
+    assert!(!e.contains("process[0]"), "a fault naming host 1 of two is valid: {e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
