@@ -26,7 +26,9 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use laco_bus::{Run, RunId, SlicePublisher, WaitOutcome, Waiter, net};
+use std::sync::mpsc;
+
+use laco_bus::{Run, RunId, SlicePublisher, WaitOutcome, Waiter, Wakeup, net};
 use laco_proto::bridge::Frame;
 use laco_proto::ports::{BridgeEnds, Sizing};
 use laco_proto::{CommMode, Session};
@@ -42,9 +44,9 @@ use crate::error::RunError;
 const PROBE_EVERY: Duration = Duration::from_millis(20);
 /// How long host k's bridge waits for the hub's answer.
 const LINK_TIMEOUT: Duration = Duration::from_secs(60);
-/// How long a pass that moved nothing sleeps on its domain's ports (what the other side
-/// sends waits at most this long).
-const IDLE_WAIT: Duration = Duration::from_micros(500);
+/// How long a pass that moved nothing sleeps at most. It wakes as soon as a port of its
+/// domain or the link has something (the link's thread rings the bridge's wake-up).
+const IDLE_WAIT: Duration = Duration::from_millis(50);
 
 /// The file a bridge writes once it is linked and its ports exist, beside the session.
 pub fn ready_file(session_path: &Path, host: u32) -> PathBuf {
@@ -69,8 +71,29 @@ struct Bridge {
     ends: BridgeEnds,
     /// Per host it sends to (the hub: every other host; host k: the hub), its publisher.
     out: Vec<(u32, Publisher<'static>)>,
-    /// Frames for this host.
-    inbox: Subscriber<FifoChannelHandler<Sample>>,
+    /// Frames for this host, from the link's thread ([`listen`]); an error ends the bridge.
+    inbox: mpsc::Receiver<Result<Vec<u8>, String>>,
+}
+
+/// The link's thread: hands every frame Zenoh delivers for this host to the bridge and
+/// rings the bridge's wake-up `wake` (an iceoryx2 event of its domain), so a bridge asleep
+/// on its domain's ports wakes for the other side too.
+fn listen(run: Run, host: u32, wake: String, frames: Subscriber<FifoChannelHandler<Sample>>, to_bridge: mpsc::Sender<Result<Vec<u8>, String>>) {
+    let ring = run.node(&format!("bridge{host}-link")).and_then(|node| Wakeup::open_or_create(&node, &wake)?.notifier().map(|n| (node, n)));
+    let (_node, ring) = match ring {
+        Ok(r) => r,
+        Err(e) => {
+            let _ = to_bridge.send(Err(format!("the link's wake-up: {e}")));
+            return;
+        }
+    };
+    loop {
+        let item = frames.recv().map(|s| s.payload().to_bytes().into_owned()).map_err(|e| format!("the link closed: {e}"));
+        let last = item.is_err();
+        if to_bridge.send(item).is_err() || ring.notify().is_err() || last {
+            return;
+        }
+    }
 }
 
 fn zerr(host: u32, what: &str) -> impl FnOnce(zenoh::Error) -> RunError + '_ {
@@ -113,13 +136,14 @@ impl Bridge {
         loop {
             self.send(0, &probe)?;
             match self.inbox.recv_timeout(PROBE_EVERY) {
-                Ok(Some(s)) => {
-                    if let Ok(Frame::Probe { .. }) = Frame::decode(&s.payload().to_bytes()) {
+                Ok(Ok(bytes)) => {
+                    if let Ok(Frame::Probe { .. }) = Frame::decode(&bytes) {
                         return Ok(());
                     }
                 }
-                Ok(None) => {}
-                Err(e) => return Err(RunError::Setup(format!("bridge of host {}: the link to the hub closed: {e}", self.host))),
+                Ok(Err(e)) => return Err(RunError::Setup(format!("bridge of host {}: {e}", self.host))),
+                Err(mpsc::RecvTimeoutError::Timeout) => {}
+                Err(mpsc::RecvTimeoutError::Disconnected) => return Err(RunError::Setup(format!("bridge of host {}: the link's thread ended", self.host))),
             }
             if since.elapsed() > LINK_TIMEOUT {
                 return Err(RunError::Setup(format!("bridge of host {}: no answer from the hub at {hub} within {} s", self.host, LINK_TIMEOUT.as_secs())));
@@ -175,12 +199,13 @@ impl Bridge {
         let mut moved = 0;
         loop {
             match self.inbox.try_recv() {
-                Ok(Some(s)) => {
-                    self.arrived(&s.payload().to_bytes())?;
+                Ok(Ok(bytes)) => {
+                    self.arrived(&bytes)?;
                     moved += 1;
                 }
-                Ok(None) => break,
-                Err(e) => return Err(RunError::Setup(format!("bridge of host {}: the link closed: {e}", self.host))),
+                Ok(Err(e)) => return Err(RunError::Setup(format!("bridge of host {}: {e}", self.host))),
+                Err(mpsc::TryRecvError::Empty) => break,
+                Err(mpsc::TryRecvError::Disconnected) => return Err(RunError::Setup(format!("bridge of host {}: the link's thread ended", self.host))),
             }
         }
         moved += self.payloads_out()?;
@@ -231,7 +256,17 @@ pub fn serve(session_path: &Path, run_id: &str, host: u32) -> Result<(), RunErro
     } else {
         (vec![(0, block(from_host(run0, &host.to_string()))?)], to_host(run0, host))
     };
-    let inbox = zs.declare_subscriber(inbox_key).wait().map_err(zerr(host, "declaring the subscriber"))?;
+    let frames = zs.declare_subscriber(inbox_key).wait().map_err(zerr(host, "declaring the subscriber"))?;
+    // The wake-up exists before the link's thread rings it.
+    let wake_name = format!("laco/bridge/{host}/link");
+    let wake = Wakeup::open_or_create(&node, &wake_name)?;
+    let woken = wake.listener()?;
+    let (to_bridge, inbox) = mpsc::channel();
+    let link_run = run.clone();
+    std::thread::Builder::new()
+        .name("bridge-link".into())
+        .spawn(move || listen(link_run, host, wake_name, frames, to_bridge))
+        .map_err(|e| RunError::Io { what: format!("bridge of host {host}: starting the link's thread"), source: e })?;
     let bridge = Bridge { host, hosts, placement, ends, out, inbox };
     if host != 0 {
         bridge.wait_for_hub(&hub)?;
@@ -242,7 +277,7 @@ pub fn serve(session_path: &Path, run_id: &str, host: u32) -> Result<(), RunErro
 
     let waiter = Waiter::new(&node)?;
     let e = &bridge.ends;
-    let mut attached = Vec::new();
+    let mut attached = vec![waiter.attach(&woken)?];
     for (_, s) in &e.obs_subs {
         attached.push(waiter.attach(s)?);
     }
@@ -256,8 +291,12 @@ pub fn serve(session_path: &Path, run_id: &str, host: u32) -> Result<(), RunErro
         attached.push(waiter.attach(s)?);
     }
     loop {
-        if bridge.pass()? == 0 && waiter.wait(IDLE_WAIT)? == WaitOutcome::Interrupted {
-            return Ok(());
+        if bridge.pass()? == 0 {
+            woken.clear()?;
+            // Rung between the pass and the clear: look again before sleeping.
+            if bridge.pass()? == 0 && waiter.wait(IDLE_WAIT)? == WaitOutcome::Interrupted {
+                return Ok(());
+            }
         }
     }
 }
