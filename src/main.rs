@@ -28,6 +28,9 @@ enum Command {
     /// One process of a route: the simulator or a vehicle's agent (`laco run` starts them).
     #[command(subcommand)]
     Process(cmd::process::ProcessCommand),
+    /// This machine as one host of a run split across machines (`laco run --hosts FILE`):
+    /// runs the agents placed on it, route after route.
+    Host(cmd::host::HostArgs),
     /// Score episode summaries with the paper's protocol (or a CARLA preset).
     Score(cmd::score::ScoreArgs),
     /// Collect expert demonstrations and train the driving model.
@@ -51,6 +54,7 @@ fn main() -> std::process::ExitCode {
         Command::Run(args) => cmd::run::run(args),
         Command::Sim(args) => cmd::sim::run(args),
         Command::Process(cmd) => cmd::process::run(cmd),
+        Command::Host(args) => cmd::host::run(args),
         Command::Score(args) => cmd::score::run(args),
         Command::Train(args) => cmd::train::run(args),
         Command::Model(cmd) => cmd::model::run(cmd),

@@ -118,7 +118,9 @@ fn hosts_and_faults_that_cannot_be_used_are_named_before_anything_starts() {
         String::from_utf8_lossy(&out.stderr).to_string()
     };
     let e = fail(&["--hosts", "local,gpu-box"]);
-    assert!(e.contains("--hosts: host 1 is `gpu-box`") && e.contains("only `local` hosts"), "{e}");
+    assert!(e.contains("--hosts: host 1 is `gpu-box`") && e.contains("a host is `local`"), "{e}");
+    let e = fail(&["--hosts", "local,remote"]);
+    assert!(e.contains("host 1 is remote") && e.contains("hosts file"), "{e}");
     let e = fail(&["--hosts", "local,local,local"]);
     assert!(e.contains("3 hosts for 2 vehicles"), "{e}");
     let dir = std::env::temp_dir().join(format!("laco-hosts-faults-{}", std::process::id()));
@@ -129,5 +131,54 @@ fn hosts_and_faults_that_cannot_be_used_are_named_before_anything_starts() {
     assert!(e.contains("process[0].host") && e.contains("not split across hosts"), "{e}");
     let e = fail(&["--faults", f.to_str().unwrap(), "--hosts", "local,local", "--vehicles", "2", "--suite", "nowhere"]);
     assert!(!e.contains("process[0]"), "a fault naming host 1 of two is valid: {e}");
+    let hosts = dir.join("hosts.toml");
+    std::fs::write(&hosts, "hub = \"tcp/127.0.0.1:1\"\nhosts = [\"local\", \"remote\"]\n").unwrap();
+    let e = fail(&["--faults", f.to_str().unwrap(), "--hosts", hosts.to_str().unwrap()]);
+    assert!(e.contains("process[0] hits a process of host 1, another machine"), "{e}");
+    std::fs::write(&hosts, "hub = \"127.0.0.1:7447\"\nhosts = [\"local\", \"remote\"]\n").unwrap();
+    let e = fail(&["--hosts", hosts.to_str().unwrap()]);
+    assert!(e.contains("hosts.toml:1") && e.contains("tcp/HOST:PORT"), "{e}");
+    let host = |args: &[&str]| {
+        let out = laco().arg("host").args(args).output().expect("laco runs");
+        assert!(!out.status.success(), "{args:?} succeeded");
+        String::from_utf8_lossy(&out.stderr).to_string()
+    };
+    let e = host(&["--hub", "127.0.0.1:7447", "--host", "1"]);
+    assert!(e.contains("--hub \"127.0.0.1:7447\": a Zenoh TCP endpoint"), "{e}");
+    let e = host(&["--hub", "tcp/127.0.0.1:7447", "--host", "0"]);
+    assert!(e.contains("--host 0 is the orchestrator's"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A free port of 127.0.0.1 (the kernel's pick, released at once).
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+#[test]
+fn a_host_joining_as_another_machine_runs_its_agents_and_the_results_are_unchanged() {
+    // Host 1 as if on another machine: `laco host` started on its own, which receives the
+    // route's session from host 0's bridge and spawns its agents itself.
+    let dir = std::env::temp_dir().join(format!("laco-hosts-remote-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let hub = format!("tcp/127.0.0.1:{}", free_port());
+    let hosts = dir.join("hosts.toml");
+    std::fs::write(&hosts, format!("hub = {hub:?}\nhosts = [\"local\", \"remote\"]\n")).unwrap();
+    let mut host = laco()
+        .args(["--threads", "1", "host", "--hub", &hub, "--host", "1", "--routes", "1", "--wait-s", "120", "--work-dir"])
+        .arg(dir.join("host1"))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("laco host starts");
+    let split = smoke("laco", &["--hosts", hosts.to_str().unwrap()]);
+    let status = host.wait().expect("laco host ends");
+    let mut err = String::new();
+    std::io::Read::read_to_string(host.stderr.as_mut().unwrap(), &mut err).unwrap();
+    assert!(status.success() && err.contains("host 1: served 1 route(s)"), "laco host: {status}: {err}");
+    let one = smoke("laco", &[]);
+    assert!(one == split, "the run with a joining host differs from the one on one host");
+    let left = leftovers_of(&format!("laco_{}_0", host.id()));
+    assert!(left.is_empty(), "the joining host left behind: {left:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -1,6 +1,7 @@
 //! One module per subcommand.
 
 pub mod bench;
+pub mod host;
 pub mod model;
 pub mod process;
 pub mod render;

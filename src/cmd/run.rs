@@ -6,7 +6,8 @@ use std::process::ExitCode;
 use anyhow::{Context, Result, bail};
 use laco_proto::CommMode;
 use laco_runtime::orchestrator::channel::Latency;
-use laco_runtime::orchestrator::profile::{ChannelOverrides, Faults, assemble, load_channel, load_faults};
+use laco_runtime::orchestrator::profile::{ChannelOverrides, Faults, assemble, load_channel, load_faults, load_hosts};
+use laco_runtime::orchestrator::{HostKind, Hosts};
 use laco_runtime::orchestrator::{RunOptions, RunReport, run_route};
 use laco_sim::episode::EpisodeConfig;
 use laco_sim::expert::DriverKind;
@@ -101,12 +102,13 @@ pub struct RunArgs {
     /// Foxglove WebSocket → ws://ADDR.
     #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = laco_runtime::orchestrator::live::DEFAULT_ADDR)]
     pub live: Option<String>,
-    /// Split the run across hosts (comma-separated, host 0 first): each host an iceoryx2
-    /// domain of its own with a bridge process, vehicle v's agent on host v mod N, joined to
-    /// host 0 (the orchestrator, the simulator and the channel model) by Zenoh. Only
-    /// `local` hosts are built: domains on this machine, bridged over loopback
-    /// (`--hosts local,local`). The results are those of the same run on one host.
-    #[arg(long, value_delimiter = ',', value_name = "HOSTS")]
+    /// Split the run across hosts: each host an iceoryx2 domain of its own with a bridge
+    /// process, vehicle v's agent on host v mod N, joined to host 0 (this machine: the
+    /// orchestrator, the simulator and the channel model) by Zenoh. `local,local`: domains
+    /// on this machine, bridged over loopback. A hosts file (config/hosts/) names where host
+    /// 0's bridge listens and which hosts are other machines (`remote`), each of which runs
+    /// `laco host --hub ENDPOINT --host K`. The results are those of the run on one host.
+    #[arg(long, value_delimiter = ',', value_name = "local,local|FILE")]
     pub hosts: Vec<String>,
     /// Leave wall-clock measurements out (payload generation times, wall time, process ids):
     /// the same seed then prints byte-identical results. Not with a measured latency.
@@ -203,19 +205,33 @@ pub(crate) fn options(args: &RunArgs) -> Result<(RunOptions, Suite)> {
         Suite::plan_vehicles(&map, r, args.vehicles).map_err(|e| anyhow::anyhow!("route `{}`: {e}", r.name))?;
     }
     let profile = load_channel(&args.channel)?;
-    for (k, h) in args.hosts.iter().enumerate() {
-        if h != "local" {
-            bail!("--hosts: host {k} is `{h}`; only `local` hosts (iceoryx2 domains on this machine, bridged over loopback) are built so far");
+    let hosts = match args.hosts.as_slice() {
+        [file] if file.ends_with(".toml") || std::path::Path::new(file).is_file() => load_hosts(std::path::Path::new(file))?,
+        list => {
+            for (k, h) in list.iter().enumerate() {
+                match h.as_str() {
+                    "local" => {}
+                    "remote" => bail!("--hosts: host {k} is remote; other machines need to know where host 0's bridge listens: give --hosts a hosts file (config/hosts/two-machines.toml)"),
+                    _ => bail!("--hosts: host {k} is `{h}`: a host is `local` (an iceoryx2 domain on this machine), or give a hosts file"),
+                }
+            }
+            Hosts { hosts: list.iter().map(|_| HostKind::Local).collect(), hub: None }
         }
-    }
-    let hosts = args.hosts.len().max(1);
-    if hosts > args.vehicles {
-        bail!("--hosts: {hosts} hosts for {} vehicles; every host needs a vehicle (vehicle v runs on host v mod {hosts})", args.vehicles);
+    };
+    let host_count = hosts.count();
+    if host_count > args.vehicles {
+        bail!("--hosts: {host_count} hosts for {} vehicles; every host needs a vehicle (vehicle v runs on host v mod {host_count})", args.vehicles);
     }
     let faults = match &args.faults {
-        Some(p) => load_faults(p, args.vehicles, hosts)?,
+        Some(p) => load_faults(p, args.vehicles, host_count)?,
         None => Faults::default(),
     };
+    for (k, f) in faults.processes.iter().enumerate() {
+        let host = f.host.map_or_else(|| hosts.of_vehicle(f.vehicle.unwrap_or(0) as usize), |h| h as usize);
+        if hosts.kind(host) == HostKind::Remote {
+            bail!("--faults: process[{k}] hits a process of host {host}, another machine; faults reach this machine's processes only");
+        }
+    }
     let overrides = ChannelOverrides { range_m: args.range_m, latency: args.latency, drop: args.drop, bandwidth_mbps: args.bandwidth_mbps };
     let channel = assemble(profile, &faults, &overrides).map_err(anyhow::Error::msg)?;
     if args.deterministic && !channel.is_deterministic() {

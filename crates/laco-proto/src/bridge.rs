@@ -5,10 +5,10 @@
 //!
 //! | byte | field |
 //! |---|---|
-//! | 0 | kind: 0 link probe, 1 observation, 2 control, 3 permit, 4 V2V payload |
-//! | 1..5 | the vehicle (probe: the host), little-endian `u32` |
-//! | 5.. | the header ([`ObsHeader`], [`ControlMsg`], [`PermitHeader`], [`PayloadHeader`]; none for a probe) |
-//! | then | the body (observations and payloads; empty otherwise) |
+//! | 0 | kind: 0 link probe, 1 observation, 2 control, 3 permit, 4 V2V payload, 5 session |
+//! | 1..5 | the vehicle (probe and session: the host), little-endian `u32` |
+//! | 5.. | the header ([`ObsHeader`], [`ControlMsg`], [`PermitHeader`], [`PayloadHeader`]; none for a probe or a session) |
+//! | then | the body (observations and payloads; the session's JSON; empty otherwise) |
 //!
 //! Frames travel on one Zenoh key per direction and host, so each direction keeps the
 //! order in which its bridge sent them (`laco_runtime::bridge`).
@@ -29,6 +29,9 @@ pub enum Frame<'a> {
     Ctrl { vehicle: u32, header: ControlMsg },
     Permit { vehicle: u32, header: PermitHeader },
     Payload { sender: u32, header: PayloadHeader, body: &'a [u8] },
+    /// The hub's answer to host k's probe: the route's session, as JSON (a host that joins
+    /// from another machine runs its agents from it).
+    Session { host: u32, json: &'a [u8] },
 }
 
 /// Why bytes are not a frame.
@@ -36,7 +39,7 @@ pub enum Frame<'a> {
 pub enum FrameError {
     #[error("a bridge frame of {len} bytes is shorter than its 5-byte prefix")]
     Short { len: usize },
-    #[error("a bridge frame of kind {kind} (known: 0 to 4)")]
+    #[error("a bridge frame of kind {kind} (known: 0 to 5)")]
     UnknownKind { kind: u8 },
     #[error("a bridge frame of kind {kind} has {len} bytes after its prefix; its header takes {header}")]
     Truncated { kind: &'static str, len: usize, header: usize },
@@ -79,6 +82,7 @@ impl<'a> Frame<'a> {
             Frame::Ctrl { vehicle, header } => put(2, *vehicle, header, &[]),
             Frame::Permit { vehicle, header } => put(3, *vehicle, header, &[]),
             Frame::Payload { sender, header, body } => put(4, *sender, header, body),
+            Frame::Session { host, json } => put(5, *host, &(), json),
         }
     }
 
@@ -113,6 +117,7 @@ impl<'a> Frame<'a> {
                 let (header, body) = take("payload", rest)?;
                 Frame::Payload { sender: id, header, body }
             }
+            5 => Frame::Session { host: id, json: rest },
             kind => return Err(FrameError::UnknownKind { kind }),
         })
     }
@@ -135,6 +140,7 @@ mod tests {
             Frame::Ctrl { vehicle: 1, header: ctrl }.encode(),
             Frame::Permit { vehicle: 1, header: permit }.encode(),
             Frame::Payload { sender: 0, header: payload, body: b"wxyz" }.encode(),
+            Frame::Session { host: 1, json: b"{}" }.encode(),
         ];
         // Zenoh's buffers need not be aligned: read every frame at an odd offset.
         let shifted: Vec<Vec<u8>> = frames.iter().map(|f| [&[0u8][..], f].concat()).collect();
@@ -144,12 +150,14 @@ mod tests {
         assert!(matches!(read[2], Frame::Ctrl { vehicle: 1, header } if header.steer == -0.25));
         assert!(matches!(read[3], Frame::Permit { vehicle: 1, header } if header.count == 1 && header.entries[0].seq == 42));
         assert!(matches!(read[4], Frame::Payload { sender: 0, header, body: b"wxyz" } if header == payload));
+        assert!(matches!(read[5], Frame::Session { host: 1, json: b"{}" }));
     }
 
     #[test]
     fn malformed_frames_are_named() {
         assert_eq!(Frame::decode(&[1, 0]).unwrap_err(), FrameError::Short { len: 2 });
         assert_eq!(Frame::decode(&[9, 0, 0, 0, 0]).unwrap_err(), FrameError::UnknownKind { kind: 9 });
+        assert_eq!(Frame::decode(&[9, 0, 0, 0, 0]).unwrap_err().to_string(), "a bridge frame of kind 9 (known: 0 to 5)");
         let e = Frame::decode(&[2, 0, 0, 0, 0, 1, 2]).unwrap_err();
         assert_eq!(e.to_string(), format!("a bridge frame of kind control has 2 bytes after its prefix; its header takes {}", std::mem::size_of::<ControlMsg>()));
         let mut permit = Frame::Permit { vehicle: 0, header: bytemuck::Zeroable::zeroed() }.encode();

@@ -28,7 +28,7 @@ use std::time::{Duration, Instant};
 
 use std::sync::mpsc;
 
-use laco_bus::{Run, RunId, SlicePublisher, WaitOutcome, Waiter, Wakeup, net};
+use laco_bus::{Run, RunGuard, RunId, SlicePublisher, WaitOutcome, Waiter, Wakeup, WakeupListener, net};
 use laco_proto::bridge::Frame;
 use laco_proto::ports::{BridgeEnds, Sizing};
 use laco_proto::{CommMode, Session};
@@ -53,26 +53,39 @@ pub fn ready_file(session_path: &Path, host: u32) -> PathBuf {
     session_path.with_file_name(format!("bridge{host}.ready"))
 }
 
-/// The Zenoh key of frames from the hub to host `k`.
-fn to_host(run: &str, k: u32) -> String {
-    format!("laco/bridge/{run}/to/{k}")
+/// The Zenoh key of frames from the hub to host `k`. (A hub serves one route at a time,
+/// on its own endpoint, so the keys need not name the run.)
+fn to_host(k: u32) -> String {
+    format!("laco/bridge/to/{k}")
 }
 
 /// The Zenoh key of frames from host `k` to the hub (`*`: from any host).
-fn from_host(run: &str, k: &str) -> String {
-    format!("laco/bridge/{run}/from/{k}")
+fn from_host(k: &str) -> String {
+    format!("laco/bridge/from/{k}")
 }
 
-/// One bridge: its host, where every vehicle runs, its domain's ends and its Zenoh link.
+/// A bridge's Zenoh side: its session, a publisher per host it sends to (the hub: every
+/// other host; host k: the hub), the frames for it and the wake-up its thread rings.
+struct Link {
+    host: u32,
+    _session: zenoh::Session,
+    out: Vec<(u32, Publisher<'static>)>,
+    /// Frames for this host, from the link's thread ([`listen`]); an error ends the bridge.
+    inbox: mpsc::Receiver<Result<Vec<u8>, String>>,
+    woken: WakeupListener,
+}
+
+/// One bridge: its host, where every vehicle runs, its domain's ends and its link.
 struct Bridge {
     host: u32,
     hosts: u32,
     placement: Vec<u32>,
     ends: BridgeEnds,
-    /// Per host it sends to (the hub: every other host; host k: the hub), its publisher.
-    out: Vec<(u32, Publisher<'static>)>,
-    /// Frames for this host, from the link's thread ([`listen`]); an error ends the bridge.
-    inbox: mpsc::Receiver<Result<Vec<u8>, String>>,
+    link: Link,
+    /// The hub: the session, sent to every host that probes. Host k: its vehicles that
+    /// the simulator has ended (an observation marked inactive passed through).
+    session_json: Vec<u8>,
+    ended: std::cell::RefCell<Vec<u32>>,
 }
 
 /// The link's thread: hands every frame Zenoh delivers for this host to the bridge and
@@ -114,7 +127,30 @@ fn republish<H: laco_bus::SliceHeader>(p: &SlicePublisher<H>, header: H, body: &
     Ok(())
 }
 
-impl Bridge {
+impl Link {
+    /// Opens host `host`'s side of the link in its domain `run`: the hub listens at `hub`,
+    /// host k connects to it.
+    fn open(run: &Run, node: &laco_bus::RunNode, host: u32, hosts: u32, hub: &str) -> Result<Link, RunError> {
+        let zs = if host == 0 { net::session(&[hub], &[])? } else { net::session(&[], &[hub])? };
+        let block = |key: String| zs.declare_publisher(key).congestion_control(CongestionControl::Block).wait().map_err(zerr(host, "declaring a publisher"));
+        let (out, inbox_key) = if host == 0 {
+            ((1..hosts).map(|k| Ok((k, block(to_host(k))?))).collect::<Result<Vec<_>, RunError>>()?, from_host("*"))
+        } else {
+            (vec![(0, block(from_host(&host.to_string()))?)], to_host(host))
+        };
+        let frames = zs.declare_subscriber(inbox_key).wait().map_err(zerr(host, "declaring the subscriber"))?;
+        // The wake-up exists before the link's thread rings it.
+        let wake_name = format!("laco/bridge/{host}/link");
+        let woken = Wakeup::open_or_create(node, &wake_name)?.listener()?;
+        let (to_bridge, inbox) = mpsc::channel();
+        let link_run = run.clone();
+        std::thread::Builder::new()
+            .name("bridge-link".into())
+            .spawn(move || listen(link_run, host, wake_name, frames, to_bridge))
+            .map_err(|e| RunError::Io { what: format!("bridge of host {host}: starting the link's thread"), source: e })?;
+        Ok(Link { host, _session: zs, out, inbox, woken })
+    }
+
     /// Sends `frame` to host `k`.
     fn send(&self, k: u32, frame: &[u8]) -> Result<(), RunError> {
         let Some((_, p)) = self.out.iter().find(|(h, _)| *h == k) else {
@@ -123,32 +159,42 @@ impl Bridge {
         p.put(frame.to_vec()).wait().map_err(zerr(self.host, &format!("sending to host {k}")))
     }
 
-    /// Where frames about `vehicle` go from here: the host of its agent (the hub), the hub
-    /// (host k).
-    fn toward(&self, vehicle: u32) -> u32 {
-        if self.host == 0 { self.placement.get(vehicle as usize).copied().unwrap_or(0) } else { 0 }
-    }
-
-    /// Host k: probes the hub until it answers, so nothing is sent before the link is up.
-    fn wait_for_hub(&self, hub: &str) -> Result<(), RunError> {
+    /// Host k: probes the hub until it answers with the route's session (its JSON), so
+    /// nothing is sent before the link is up; gives up after `timeout`.
+    fn probe_hub(&self, node: &laco_bus::RunNode, hub: &str, timeout: Duration) -> Result<Vec<u8>, RunError> {
         let since = Instant::now();
         let probe = Frame::Probe { host: self.host }.encode();
         loop {
             self.send(0, &probe)?;
             match self.inbox.recv_timeout(PROBE_EVERY) {
                 Ok(Ok(bytes)) => {
-                    if let Ok(Frame::Probe { .. }) = Frame::decode(&bytes) {
-                        return Ok(());
+                    if let Ok(Frame::Session { json, .. }) = Frame::decode(&bytes) {
+                        return Ok(json.to_vec());
                     }
                 }
                 Ok(Err(e)) => return Err(RunError::Setup(format!("bridge of host {}: {e}", self.host))),
                 Err(mpsc::RecvTimeoutError::Timeout) => {}
                 Err(mpsc::RecvTimeoutError::Disconnected) => return Err(RunError::Setup(format!("bridge of host {}: the link's thread ended", self.host))),
             }
-            if since.elapsed() > LINK_TIMEOUT {
-                return Err(RunError::Setup(format!("bridge of host {}: no answer from the hub at {hub} within {} s", self.host, LINK_TIMEOUT.as_secs())));
+            if node.termination_requested() {
+                return Err(RunError::Interrupted);
+            }
+            if since.elapsed() > timeout {
+                return Err(RunError::Setup(format!("bridge of host {}: no answer from the hub at {hub} within {} s", self.host, timeout.as_secs())));
             }
         }
+    }
+}
+
+impl Bridge {
+    fn send(&self, k: u32, frame: &[u8]) -> Result<(), RunError> {
+        self.link.send(k, frame)
+    }
+
+    /// Where frames about `vehicle` go from here: the host of its agent (the hub), the hub
+    /// (host k).
+    fn toward(&self, vehicle: u32) -> u32 {
+        if self.host == 0 { self.placement.get(vehicle as usize).copied().unwrap_or(0) } else { 0 }
     }
 
     /// One frame from the other side, published in this domain (and, at the hub, a
@@ -157,9 +203,17 @@ impl Bridge {
         let h = self.host;
         let frame = Frame::decode(bytes).map_err(|e| RunError::Setup(format!("bridge of host {h}: {e}")))?;
         match frame {
-            Frame::Probe { host } if h == 0 => self.send(host, &Frame::Probe { host }.encode())?,
-            Frame::Probe { .. } => {}
-            Frame::Obs { vehicle, header, body } => republish(port(&self.ends.obs_pubs, vehicle, h, "observation")?, header, body)?,
+            Frame::Probe { host } if h == 0 => self.send(host, &Frame::Session { host, json: &self.session_json }.encode())?,
+            Frame::Probe { .. } | Frame::Session { .. } => {}
+            Frame::Obs { vehicle, header, body } => {
+                republish(port(&self.ends.obs_pubs, vehicle, h, "observation")?, header, body)?;
+                if header.active == 0 {
+                    let mut ended = self.ended.borrow_mut();
+                    if !ended.contains(&vehicle) {
+                        ended.push(vehicle);
+                    }
+                }
+            }
             Frame::Ctrl { vehicle, header } => republish(port(&self.ends.ctrl_pubs, vehicle, h, "control")?, header, &[])?,
             Frame::Permit { vehicle, header } => republish(port(&self.ends.permit_pubs, vehicle, h, "permit")?, header, &[])?,
             Frame::Payload { sender, header, body } => {
@@ -198,7 +252,7 @@ impl Bridge {
     fn pass(&self) -> Result<usize, RunError> {
         let mut moved = 0;
         loop {
-            match self.inbox.try_recv() {
+            match self.link.inbox.try_recv() {
                 Ok(Ok(bytes)) => {
                     self.arrived(&bytes)?;
                     moved += 1;
@@ -229,74 +283,187 @@ impl Bridge {
         }
         Ok(moved + frames.len())
     }
+
+    /// Whether every vehicle placed on this host has ended (host k).
+    fn all_ended(&self) -> bool {
+        let ended = self.ended.borrow();
+        self.placement.iter().enumerate().filter(|(_, h)| **h == self.host).all(|(v, _)| ended.contains(&(v as u32)))
+    }
+
+    /// Passes until `done` says so after a pass, or the bridge is stopped (SIGTERM,
+    /// SIGINT), sleeping on its domain's ports and its link in between.
+    fn run(&self, node: &laco_bus::RunNode, done: impl Fn(&Bridge, Duration) -> bool) -> Result<(), RunError> {
+        let waiter = Waiter::new(node)?;
+        let e = &self.ends;
+        let mut attached = vec![waiter.attach(&self.link.woken)?];
+        for (_, s) in &e.obs_subs {
+            attached.push(waiter.attach(s)?);
+        }
+        for (_, s) in &e.permit_subs {
+            attached.push(waiter.attach(s)?);
+        }
+        for (_, s) in &e.ctrl_subs {
+            attached.push(waiter.attach(s)?);
+        }
+        for (_, s) in &e.v2v_subs {
+            attached.push(waiter.attach(s)?);
+        }
+        let mut last_heard = Instant::now();
+        loop {
+            let mut moved = self.pass()?;
+            if moved == 0 {
+                self.link.woken.clear()?;
+                // Rung between the pass and the clear: look again before sleeping.
+                moved = self.pass()?;
+            }
+            if moved > 0 {
+                last_heard = Instant::now();
+            }
+            if done(self, last_heard.elapsed()) {
+                return Ok(());
+            }
+            if moved == 0 && waiter.wait(IDLE_WAIT)? == WaitOutcome::Interrupted {
+                return Err(RunError::Interrupted);
+            }
+        }
+    }
 }
 
-/// Runs the bridge of host `host` for session `session_path`, in the iceoryx2 run `run_id`
-/// of its domain, until it is stopped: its domain's ends, the link (host k: once the hub
-/// answers), the ready file, then passes.
+/// The session's placement checked for host `host`: the number of hosts.
+fn hosts_of(session: &Session, host: u32, what: &str) -> Result<u32, RunError> {
+    let hosts = session.placement.iter().max().map_or(0, |&h| h + 1);
+    if session.placement.is_empty() || host >= hosts {
+        return Err(RunError::Setup(format!("bridge of host {host}: {what} places its vehicles on {hosts} host(s)")));
+    }
+    Ok(hosts)
+}
+
+/// Runs the bridge that `laco run` starts for host `host` of session `session_path`, in
+/// the iceoryx2 run `run_id` of its domain, until it is stopped: its domain's ends, the
+/// link (host k: once the hub answers), the ready file, then passes.
 pub fn serve(session_path: &Path, run_id: &str, host: u32) -> Result<(), RunError> {
     let session = Session::load(session_path)?;
-    let placement = session.placement.clone();
-    let hosts = placement.iter().max().map_or(0, |&h| h + 1);
-    if host >= hosts.max(1) || placement.is_empty() {
-        return Err(RunError::Setup(format!("bridge of host {host}: the session {} places its vehicles on {hosts} host(s)", session_path.display())));
-    }
+    let hosts = hosts_of(&session, host, &format!("the session {}", session_path.display()))?;
     let Some(hub) = session.hub.clone() else {
         return Err(RunError::Setup(format!("bridge of host {host}: the session {} names no hub to link to", session_path.display())));
     };
     let run = Run::new(RunId::parse(run_id)?)?;
     let node = run.node(&format!("bridge{host}"))?;
     let sends = session.comm != CommMode::Noncollab;
-    let ends = if host == 0 { BridgeEnds::open_hub(&node, &placement, sends)? } else { BridgeEnds::create_host(&node, host, &placement, &Sizing::of(&session))? };
-    let zs = if host == 0 { net::session(&[&hub], &[])? } else { net::session(&[], &[&hub])? };
-    let run0 = session.run_id.as_str();
-    let block = |key: String| zs.declare_publisher(key).congestion_control(CongestionControl::Block).wait().map_err(zerr(host, "declaring a publisher"));
-    let (out, inbox_key) = if host == 0 {
-        ((1..hosts).map(|k| Ok((k, block(to_host(run0, k))?))).collect::<Result<Vec<_>, RunError>>()?, from_host(run0, "*"))
-    } else {
-        (vec![(0, block(from_host(run0, &host.to_string()))?)], to_host(run0, host))
-    };
-    let frames = zs.declare_subscriber(inbox_key).wait().map_err(zerr(host, "declaring the subscriber"))?;
-    // The wake-up exists before the link's thread rings it.
-    let wake_name = format!("laco/bridge/{host}/link");
-    let wake = Wakeup::open_or_create(&node, &wake_name)?;
-    let woken = wake.listener()?;
-    let (to_bridge, inbox) = mpsc::channel();
-    let link_run = run.clone();
-    std::thread::Builder::new()
-        .name("bridge-link".into())
-        .spawn(move || listen(link_run, host, wake_name, frames, to_bridge))
-        .map_err(|e| RunError::Io { what: format!("bridge of host {host}: starting the link's thread"), source: e })?;
-    let bridge = Bridge { host, hosts, placement, ends, out, inbox };
+    let ends = if host == 0 { BridgeEnds::open_hub(&node, &session.placement, sends)? } else { BridgeEnds::create_host(&node, host, &session.placement, &Sizing::of(&session))? };
+    let link = Link::open(&run, &node, host, hosts, &hub)?;
     if host != 0 {
-        bridge.wait_for_hub(&hub)?;
+        link.probe_hub(&node, &hub, LINK_TIMEOUT)?;
     }
+    let session_json = std::fs::read(session_path).map_err(|e| RunError::Io { what: format!("{}", session_path.display()), source: e })?;
+    let bridge = Bridge { host, hosts, placement: session.placement.clone(), ends, link, session_json, ended: Default::default() };
     let ready = ready_file(session_path, host);
     std::fs::write(&ready, b"").map_err(|e| RunError::Io { what: format!("{}", ready.display()), source: e })?;
     tracing::info!(host, hub, "bridge linked");
+    match bridge.run(&node, |_, _| false) {
+        Err(RunError::Interrupted) => Ok(()),
+        other => other,
+    }
+}
 
-    let waiter = Waiter::new(&node)?;
-    let e = &bridge.ends;
-    let mut attached = vec![waiter.attach(&woken)?];
-    for (_, s) in &e.obs_subs {
-        attached.push(waiter.attach(s)?);
+/// What `laco host` does (see [`join`]).
+#[derive(Clone, Debug)]
+pub struct JoinOptions {
+    /// The hub's endpoint, as this machine reaches it (`tcp/HOST:PORT`).
+    pub hub: String,
+    /// This host's index in the run's hosts (1, 2, …).
+    pub host: u32,
+    /// Where each route's session copy and agent logs go.
+    pub work_dir: PathBuf,
+    /// Routes to serve before returning (`None`: until stopped).
+    pub routes: Option<usize>,
+    /// How long to wait for a route's hub.
+    pub wait: Duration,
+    /// The binary to spawn agents from.
+    pub program: PathBuf,
+}
+
+/// How long a joined host waits with nothing from the hub before it gives a route up.
+const HUB_SILENCE: Duration = Duration::from_secs(120);
+
+/// A host that joins a run from another machine (`laco host`): route after route, it links
+/// to the hub, receives the route's session, creates its own domain with the services its
+/// agents open, spawns the agents of the vehicles placed on it, and bridges until they have
+/// all ended; then it removes its domain and waits for the next route. The orchestrator
+/// on host 0 stays the one authority; this host only runs agents.
+pub fn join(o: &JoinOptions) -> Result<usize, RunError> {
+    if o.host == 0 {
+        return Err(RunError::Setup("--host 0 is the orchestrator's (laco run); a joining host is 1 or more".into()));
     }
-    for (_, s) in &e.permit_subs {
-        attached.push(waiter.attach(s)?);
+    let mut served = 0;
+    let mut last = None;
+    while o.routes.is_none_or(|n| served < n) {
+        last = Some(join_route(o, last.as_deref())?);
+        served += 1;
     }
-    for (_, s) in &e.ctrl_subs {
-        attached.push(waiter.attach(s)?);
-    }
-    for (_, s) in &e.v2v_subs {
-        attached.push(waiter.attach(s)?);
-    }
-    loop {
-        if bridge.pass()? == 0 {
-            woken.clear()?;
-            // Rung between the pass and the clear: look again before sleeping.
-            if bridge.pass()? == 0 && waiter.wait(IDLE_WAIT)? == WaitOutcome::Interrupted {
-                return Ok(());
-            }
+    Ok(served)
+}
+
+/// One route of [`join`], after the route whose domain-0 run id is `last`; returns this
+/// route's.
+fn join_route(o: &JoinOptions, last: Option<&str>) -> Result<String, RunError> {
+    let guard = RunGuard::generate()?;
+    let run = guard.run().clone();
+    let node = run.node(&format!("bridge{}", o.host))?;
+    let since = Instant::now();
+    let (link, mut session) = loop {
+        // The link's host count is the hub's business: this side sends to the hub only.
+        let link = Link::open(&run, &node, o.host, o.host + 1, &o.hub)?;
+        let json = link.probe_hub(&node, &o.hub, o.wait.saturating_sub(since.elapsed()))?;
+        let session: Session = serde_json::from_slice(&json).map_err(|e| RunError::Setup(format!("host {}: the hub at {} sent a session that cannot be read: {e}", o.host, o.hub)))?;
+        // The last route's hub answers until `laco run` stops it: wait for the next one.
+        if last != Some(session.run_id.as_str()) {
+            break (link, session);
         }
+        drop(link);
+        std::thread::sleep(PROBE_EVERY);
+    };
+    let hosts = hosts_of(&session, o.host, &format!("the session from {}", o.hub))?;
+    let dir = o.work_dir.join(guard.run().id().to_string());
+    std::fs::create_dir_all(&dir).map_err(|e| RunError::Io { what: format!("{}", dir.display()), source: e })?;
+    // Results and recordings are the simulator's, on host 0.
+    session.record = None;
+    let session_path = dir.join("session.json");
+    session.save(&session_path)?;
+    let ends = BridgeEnds::create_host(&node, o.host, &session.placement, &Sizing::of(&session))?;
+    let placement = session.placement.clone();
+    let bridge = Bridge { host: o.host, hosts, placement: placement.clone(), ends, link, session_json: Vec::new(), ended: Default::default() };
+    let mut agents = Vec::new();
+    for (v, _) in placement.iter().enumerate().filter(|(_, h)| **h == o.host) {
+        let log = dir.join(format!("agent{v}.log"));
+        let err = std::fs::File::create(&log).map_err(|e| RunError::Io { what: format!("{}", log.display()), source: e })?;
+        let args = ["process".to_string(), "agent".into(), "--vehicle".into(), v.to_string(), "--run-id".into(), run.id().to_string(), "--session".into(), session_path.display().to_string()];
+        let child = std::process::Command::new(&o.program)
+            .args(&args)
+            .stdin(std::process::Stdio::null())
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::from(err))
+            .spawn()
+            .map_err(|e| RunError::Io { what: format!("spawning {} {}", o.program.display(), args.join(" ")), source: e })?;
+        agents.push(child);
     }
+    tracing::info!(host = o.host, hub = o.hub, route = session.route.name, agents = agents.len(), "joined a route");
+    let result = bridge.run(&node, |b, silent| b.all_ended() || silent > HUB_SILENCE);
+    if result.is_ok() && !bridge.all_ended() {
+        tracing::warn!(host = o.host, "nothing from the hub for {} s: giving the route up", HUB_SILENCE.as_secs());
+    }
+    // Agents end with their vehicles; any still running (a route given up) is stopped.
+    let deadline = Instant::now() + Duration::from_secs(5);
+    for c in &mut agents {
+        while matches!(c.try_wait(), Ok(None)) && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let _ = c.kill();
+        let _ = c.wait();
+    }
+    drop(bridge);
+    drop(node);
+    guard.cleanup()?;
+    let _ = std::fs::remove_dir_all(&dir);
+    result.map(|()| session.run_id)
 }

@@ -70,12 +70,50 @@ pub struct RunOptions {
     /// The binary to spawn children from (normally `std::env::current_exe()`).
     #[serde(skip)]
     pub program: PathBuf,
-    /// Hosts the run is split across (`laco run --hosts`; 1: one host, 0 counts as 1): an
-    /// iceoryx2 domain each, joined by a bridge per host ([`crate::bridge`]), vehicle v's
-    /// agent on host v mod hosts. Where agents run changes no result, so it is not part of
-    /// the configuration (a split run prints what the same run on one host prints).
+    /// The hosts the run is split across (`laco run --hosts`; none: one host). Where agents
+    /// run changes no result, so it is not part of the configuration (a split run prints
+    /// what the same run on one host prints).
     #[serde(skip)]
-    pub hosts: usize,
+    pub hosts: Hosts,
+}
+
+/// Where a run's agents run (`laco run --hosts`): an iceoryx2 domain per host, joined by a
+/// bridge per host ([`crate::bridge`]), vehicle v's agent on host v mod N. Host 0 is this
+/// machine: the orchestrator, the simulator, the channel model and host 0's agents.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Hosts {
+    /// Every host, host 0 first (empty: one host).
+    pub hosts: Vec<HostKind>,
+    /// Where host 0's bridge listens for the others (`tcp/HOST:PORT`; `None`: a free port
+    /// of 127.0.0.1, for local hosts only).
+    pub hub: Option<String>,
+}
+
+/// How a host of a split run runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HostKind {
+    /// A domain of its own on this machine: `laco run` starts its bridge and agents.
+    Local,
+    /// Another machine, which joins each route with `laco host --hub ENDPOINT --host K`.
+    Remote,
+}
+
+impl Hosts {
+    /// How many hosts (1 for a run on one host).
+    pub fn count(&self) -> usize {
+        self.hosts.len().max(1)
+    }
+
+    /// Host `k`'s kind (host 0 and hosts past the list: local).
+    pub fn kind(&self, k: usize) -> HostKind {
+        self.hosts.get(k).copied().unwrap_or(HostKind::Local)
+    }
+
+    /// The host vehicle `v` of `vehicles` runs on.
+    pub fn of_vehicle(&self, v: usize) -> usize {
+        v % self.count()
+    }
 }
 
 /// One vehicle's result on one route, with what the channel did to its messages.
@@ -288,7 +326,7 @@ fn read_counts(ports: &OrchestratorEnds, counts: &mut [(u64, u64, u64)]) -> Resu
 /// Phase 1: the session every child reads (and, with `--record`, the route's recording
 /// folder with a copy of it).
 fn write_session(opts: &RunOptions, entry: &RouteEntry, run_id: &str, dir: &Path, held: usize) -> Result<(Session, PathBuf), RunError> {
-    let hosts = opts.hosts.max(1);
+    let hosts = opts.hosts.count();
     let split = hosts > 1;
     let mut session = Session {
         run_id: run_id.to_string(),
@@ -306,8 +344,12 @@ fn write_session(opts: &RunOptions, entry: &RouteEntry, run_id: &str, dir: &Path
         // process folder when nothing else asks for them.
         record: opts.record.as_ref().map(|d| d.join(&entry.name)).or_else(|| opts.live.as_ref().map(|_| dir.join("live-record"))),
         signal_offsets_s: Vec::new(),
-        placement: if split { (0..opts.episode.vehicles).map(|v| (v % hosts) as u32).collect() } else { Vec::new() },
-        hub: if split { Some(laco_bus::net::free_loopback_endpoint()?) } else { None },
+        placement: if split { (0..opts.episode.vehicles).map(|v| opts.hosts.of_vehicle(v) as u32).collect() } else { Vec::new() },
+        hub: match (&opts.hosts.hub, split) {
+            (_, false) => None,
+            (Some(hub), true) => Some(hub.clone()),
+            (None, true) => Some(laco_bus::net::free_loopback_endpoint()?),
+        },
     };
     session.signal_offsets_s = session.episode_signal_offsets()?;
     let path = dir.join("session.json");
@@ -321,7 +363,8 @@ fn write_session(opts: &RunOptions, entry: &RouteEntry, run_id: &str, dir: &Path
 
 /// Phase 2: the simulator, the bridges of a run split across hosts (host 0's first, each
 /// linked before the next starts), and one agent per vehicle in its host's domain, from
-/// the same binary. `run_ids[k]` is host k's iceoryx2 run (`run_ids[0]`: domain 0's).
+/// the same binary. `run_ids[k]` is host k's iceoryx2 run (`run_ids[0]`: domain 0's). A
+/// remote host starts its own bridge and agents (`laco host`): nothing is spawned for it.
 fn spawn_children(opts: &RunOptions, session: &Session, run_ids: &[String], session_path: &Path, dir: &Path) -> Result<Children, RunError> {
     let sp = session_path.display().to_string();
     let mut children = Children { sim: None, agents: Vec::new(), bridges: Vec::new() };
@@ -329,6 +372,10 @@ fn spawn_children(opts: &RunOptions, session: &Session, run_ids: &[String], sess
     children.sim = Some(spawn(&opts.program, &sim_args, &dir.join("sim.log"))?);
     if !session.placement.is_empty() {
         for (k, id) in run_ids.iter().enumerate() {
+            if opts.hosts.kind(k) == HostKind::Remote {
+                children.bridges.push(None);
+                continue;
+            }
             let args = ["process".into(), "bridge".into(), "--host".into(), k.to_string(), "--run-id".into(), id.clone(), "--session".into(), sp.clone()];
             let log = dir.join(format!("bridge{k}.log"));
             children.bridges.push(Some(spawn(&opts.program, &args, &log)?));
@@ -337,6 +384,10 @@ fn spawn_children(opts: &RunOptions, session: &Session, run_ids: &[String], sess
     }
     for v in 0..opts.episode.vehicles {
         let host = session.placement.get(v).copied().unwrap_or(0) as usize;
+        if opts.hosts.kind(host) == HostKind::Remote {
+            children.agents.push(None);
+            continue;
+        }
         let id = run_ids.get(host).ok_or_else(|| RunError::Setup(format!("vehicle {v} is placed on host {host}, but the run has {} host(s)", run_ids.len())))?;
         let args = ["process".into(), "agent".into(), "--vehicle".into(), v.to_string(), "--run-id".into(), id.clone(), "--session".into(), sp.clone()];
         children.agents.push(Some(spawn(&opts.program, &args, &dir.join(format!("agent{v}.log")))?));
@@ -382,7 +433,9 @@ fn handshake(ports: &OrchestratorEnds, waiter: &Waiter, children: &mut Children,
             return Err(e);
         }
         if since.elapsed() > Duration::from_secs(60) {
-            return Err(RunError::Setup(format!("processes did not come up within 60 s (simulator ready: {ready_sim}, agents: {ready_agents:?})")));
+            let elsewhere: Vec<usize> = (0..ready_agents.len()).filter(|&v| !ready_agents[v] && children.agents.get(v).is_some_and(|c| c.is_none())).collect();
+            let hint = if elsewhere.is_empty() { String::new() } else { format!("; vehicles {elsewhere:?} run on another host: has `laco host` joined there?") };
+            return Err(RunError::Setup(format!("processes did not come up within 60 s (simulator ready: {ready_sim}, agents: {ready_agents:?}){hint}")));
         }
         if waiter.wait(Duration::from_millis(100))? == WaitOutcome::Interrupted {
             return Err(RunError::Interrupted);
@@ -726,7 +779,7 @@ fn drive_route(opts: &RunOptions, entry: &RouteEntry, started: Instant, guard: R
     };
     // The other hosts' domains, removed with the route however it ends (after the children,
     // which are dropped first).
-    let hosts: Vec<RunGuard> = (1..session.placement.iter().max().map_or(1, |&h| h as usize + 1)).map(|_| RunGuard::generate()).collect::<Result<_, _>>()?;
+    let hosts: Vec<RunGuard> = (1..opts.hosts.count()).map(|_| RunGuard::generate()).collect::<Result<_, _>>()?;
     let run_ids: Vec<String> = std::iter::once(run_id.clone()).chain(hosts.iter().map(|g| g.run().id().to_string())).collect();
     let mut children = spawn_children(opts, &session, &run_ids, &session_path, dir)?;
     let waiter = Waiter::new(&node)?;

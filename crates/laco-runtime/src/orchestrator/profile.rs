@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 use laco_sim::config::{ConfigDoc, ConfigError};
 
 use crate::orchestrator::channel::{ChannelConfig, Corruption, Latency, Loss, Outage};
+use crate::orchestrator::{HostKind, Hosts};
 
 /// Channel profiles built into the binary.
 pub const BUILTIN_CHANNELS: [(&str, &str); 2] = [
@@ -113,6 +114,29 @@ pub fn load_faults(path: &Path, vehicles: usize, hosts: usize) -> Result<Faults,
     Ok(f)
 }
 
+/// A hosts file (`laco run --hosts FILE`, see `config/hosts/`): where host 0's bridge
+/// listens, and every host's kind, host 0 (this machine) first.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct HostsFile {
+    hub: String,
+    hosts: Vec<HostKind>,
+}
+
+/// A hosts file, checked: host 0 is this machine (`local`), the hub a TCP endpoint.
+pub fn load_hosts(path: &Path) -> Result<Hosts, ConfigError> {
+    let doc = ConfigDoc::read(path)?;
+    let f: HostsFile = doc.parse()?;
+    if f.hosts.first() != Some(&HostKind::Local) {
+        return Err(doc.error("hosts", "host 0 is this machine, where `laco run` runs the orchestrator and the simulator: it must be \"local\""));
+    }
+    let port = f.hub.strip_prefix("tcp/").and_then(|a| a.rsplit_once(':')).map(|(_, p)| p.parse::<u16>());
+    if !matches!(port, Some(Ok(p)) if p > 0) {
+        return Err(doc.error("hub", format!("{:?} is not a Zenoh TCP endpoint (tcp/HOST:PORT, e.g. tcp/0.0.0.0:7447)", f.hub)));
+    }
+    Ok(Hosts { hosts: f.hosts, hub: Some(f.hub) })
+}
+
 /// The channel of a run: the profile, then the fault file's outages and corruption, then the overrides.
 pub fn assemble(cfg: ChannelConfig, faults: &Faults, o: &ChannelOverrides) -> Result<ChannelConfig, crate::orchestrator::channel::ChannelSpecError> {
     assembled(cfg, faults, o).map_err(crate::orchestrator::channel::ChannelSpecError)
@@ -194,6 +218,22 @@ mod tests {
         let p = write("bad_faults4.toml", "[[process]]\nkind = \"kill\"\nat_s = 1.0\n");
         let e = load_faults(&p, 2, 2).unwrap_err().to_string();
         assert!(e.contains("process[0]") && e.contains("one of `vehicle` and `host`"), "{e}");
+    }
+
+    #[test]
+    fn a_hosts_file_names_what_is_wrong() {
+        let p = write("hosts.toml", "hub = \"tcp/0.0.0.0:7447\"\nhosts = [\"local\", \"remote\"]\n");
+        let h = load_hosts(&p).unwrap();
+        assert_eq!((h.count(), h.kind(1), h.hub.as_deref()), (2, HostKind::Remote, Some("tcp/0.0.0.0:7447")));
+        let p = write("bad_hosts.toml", "hub = \"0.0.0.0:7447\"\nhosts = [\"local\", \"remote\"]\n");
+        let e = load_hosts(&p).unwrap_err().to_string();
+        assert!(e.contains("bad_hosts.toml:1:") && e.contains("hub") && e.contains("tcp/HOST:PORT"), "{e}");
+        let p = write("bad_hosts2.toml", "hub = \"tcp/0.0.0.0:7447\"\nhosts = [\"remote\", \"local\"]\n");
+        let e = load_hosts(&p).unwrap_err().to_string();
+        assert!(e.contains("bad_hosts2.toml:2:") && e.contains("must be \"local\""), "{e}");
+        let p = write("bad_hosts3.toml", "hub = \"tcp/0.0.0.0:7447\"\nhosts = [\"local\", \"cloud\"]\n");
+        let e = load_hosts(&p).unwrap_err().to_string();
+        assert!(e.contains("bad_hosts3.toml") && e.contains("hosts"), "{e}");
     }
 
     #[test]
