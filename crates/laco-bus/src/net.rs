@@ -29,6 +29,9 @@ pub fn session(listen: &[&str], connect: &[&str]) -> Result<zenoh::Session, BusE
         ("listen/endpoints", list(listen)),
         ("connect/endpoints", list(connect)),
         ("open/return_conditions/connect_scouted", "false".to_string()),
+        // A peer that is not listening yet (the next route's hub) is tried again every 50 ms
+        // to 0.5 s, not Zenoh's 1 s to 4 s.
+        ("connect/retry", "{period_init_ms: 50, period_max_ms: 500, period_increase_factor: 2}".to_string()),
     ] {
         c.insert_json5(key, &value).map_err(|e| BusError::Net { what: format!("zenoh configuration {key} = {value}"), reason: e.to_string() })?;
     }

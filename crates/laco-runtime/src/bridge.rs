@@ -186,6 +186,22 @@ impl Link {
     }
 }
 
+impl Link {
+    /// Host k after its route: probes until the route's hub (which `laco run` stops once
+    /// the simulator is done) no longer answers, at most `limit`, so that the next route's
+    /// link meets the next route's hub only.
+    fn await_hub_gone(&self, limit: Duration) {
+        let since = Instant::now();
+        let probe = Frame::Probe { host: self.host }.encode();
+        while since.elapsed() < limit && self.send(0, &probe).is_ok() {
+            match self.inbox.recv_timeout(Duration::from_millis(100)) {
+                Ok(Ok(_)) => while self.inbox.try_recv().is_ok() {},
+                _ => return,
+            }
+        }
+    }
+}
+
 impl Bridge {
     fn send(&self, k: u32, frame: &[u8]) -> Result<(), RunError> {
         self.link.send(k, frame)
@@ -411,16 +427,16 @@ fn join_route(o: &JoinOptions, last: Option<&str>) -> Result<String, RunError> {
     let run = guard.run().clone();
     let node = run.node(&format!("bridge{}", o.host))?;
     let since = Instant::now();
-    let (link, mut session) = loop {
-        // The link's host count is the hub's business: this side sends to the hub only.
-        let link = Link::open(&run, &node, o.host, o.host + 1, &o.hub)?;
+    // The link's host count is the hub's business: this side sends to the hub only.
+    let link = Link::open(&run, &node, o.host, o.host + 1, &o.hub)?;
+    let mut session = loop {
         let json = link.probe_hub(&node, &o.hub, o.wait.saturating_sub(since.elapsed()))?;
         let session: Session = serde_json::from_slice(&json).map_err(|e| RunError::Setup(format!("host {}: the hub at {} sent a session that cannot be read: {e}", o.host, o.hub)))?;
-        // The last route's hub answers until `laco run` stops it: wait for the next one.
+        // The last route's hub answers until `laco run` stops it: wait for the next one
+        // (Zenoh connects again to the endpoint when the next route's hub listens there).
         if last != Some(session.run_id.as_str()) {
-            break (link, session);
+            break session;
         }
-        drop(link);
         std::thread::sleep(PROBE_EVERY);
     };
     let hosts = hosts_of(&session, o.host, &format!("the session from {}", o.hub))?;
@@ -461,6 +477,7 @@ fn join_route(o: &JoinOptions, last: Option<&str>) -> Result<String, RunError> {
         let _ = c.kill();
         let _ = c.wait();
     }
+    bridge.link.await_hub_gone(Duration::from_secs(10));
     drop(bridge);
     drop(node);
     guard.cleanup()?;
