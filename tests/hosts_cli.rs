@@ -76,17 +76,10 @@ fn three_vehicles_on_three_hosts_relay_payloads_between_the_other_hosts() {
 /// Files iceoryx2 left in any domain of the orchestrator whose route ran as `run_id`
 /// (`laco_<pid>_<n>`: every host's domain has the orchestrator's pid).
 fn leftovers_of(run_id: &str) -> Vec<PathBuf> {
-    let prefix = match run_id.rfind('_') {
-        Some(i) => run_id[..=i].to_string(),
+    match run_id.rfind('_') {
+        Some(i) => common::iceoryx2_files(&run_id[..=i]),
         None => panic!("run id {run_id:?}"),
-    };
-    let mut out = Vec::new();
-    for dir in ["/dev/shm", "/tmp/iceoryx2", "/tmp/iceoryx2/services", "/tmp/iceoryx2/nodes"] {
-        if let Ok(rd) = std::fs::read_dir(dir) {
-            out.extend(rd.flatten().filter(|e| e.file_name().to_string_lossy().starts_with(&prefix)).map(|e| e.path()));
-        }
     }
-    out
 }
 
 #[test]

@@ -13,18 +13,7 @@ use common::{laco, run_json};
 
 /// Files iceoryx2 left for a run prefix (none may stay).
 fn leftovers(run_id: &str) -> Vec<PathBuf> {
-    let prefix = format!("{run_id}.");
-    let mut out = Vec::new();
-    for dir in ["/dev/shm", "/tmp/iceoryx2", "/tmp/iceoryx2/services", "/tmp/iceoryx2/nodes"] {
-        if let Ok(rd) = std::fs::read_dir(dir) {
-            for e in rd.flatten() {
-                if e.file_name().to_string_lossy().starts_with(&prefix) {
-                    out.push(e.path());
-                }
-            }
-        }
-    }
-    out
+    common::iceoryx2_files(&format!("{run_id}."))
 }
 
 /// The process directory (session, logs) of each route of a run without `--out`.

@@ -14,3 +14,15 @@ pub fn run_json(args: &[&str]) -> serde_json::Value {
     assert!(out.status.success(), "laco run {args:?} failed: {}", String::from_utf8_lossy(&out.stderr));
     serde_json::from_slice(&out.stdout).expect("JSON on stdout")
 }
+
+/// Files iceoryx2 keeps for runs whose prefix starts with `prefix` (none may stay once a
+/// run is over).
+pub fn iceoryx2_files(prefix: &str) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    for dir in ["/dev/shm", "/tmp/iceoryx2", "/tmp/iceoryx2/services", "/tmp/iceoryx2/nodes"] {
+        if let Ok(rd) = std::fs::read_dir(dir) {
+            out.extend(rd.flatten().filter(|e| e.file_name().to_string_lossy().starts_with(prefix)).map(|e| e.path()));
+        }
+    }
+    out
+}
