@@ -234,7 +234,7 @@ fn a_process_started_by_hand_names_what_it_cannot_use() {
     let bad = dir.path().join("bad-session.json");
     std::fs::write(&bad, "{\"run_id\": 3}").unwrap();
     for session in [&missing, &bad] {
-        for role in [&["process", "simulator"][..], &["process", "agent", "--vehicle", "0"][..]] {
+        for role in [&["process", "simulator"][..], &["process", "agent", "--vehicle", "0"][..], &["process", "bridge", "--host", "1"][..]] {
             let out = laco().args(role).args(["--run-id", "laco-test-by-hand"]).arg("--session").arg(session).output().unwrap();
             assert!(!out.status.success(), "{role:?} with {}", session.display());
             let err = String::from_utf8_lossy(&out.stderr);
