@@ -146,6 +146,12 @@ pub struct TrainArgs {
     /// sample, drawn evenly.
     #[arg(long, value_delimiter = ',', value_name = "LAYERS", default_value = "1,2,3,6")]
     pub collab_depths: Vec<usize>,
+    /// ILD latent steps m the payloads of collaboration batches are made with, one per
+    /// sample, drawn evenly (apart from the depth). A model trained with one m reads
+    /// payloads of that m only (`laco run --latent-steps`; docs/collaboration-log.md);
+    /// several make it read any of them.
+    #[arg(long, value_delimiter = ',', value_name = "M", default_value = "10")]
+    pub collab_latent_steps: Vec<usize>,
     /// Collaboration batches draw a sample where the collaborators' detections change the
     /// sensor expert's decision this many times as often as the others.
     #[arg(long, default_value_t = 4)]
@@ -253,17 +259,25 @@ type Validation = laco_model::vla::ValidationRecord;
 
 /// The payloads of collaboration batches: each sample's collaborator view turned into its
 /// LACO payload by the model as it is, through the run-time code
-/// ([`laco_agent::comm::training_payload`]), cut to one of `depths` (picked by a hash of
-/// the sample, so a resumed run picks the same); with `grad` attached to the sender's
-/// latent steps (`--payload-grad`).
-fn payload_maker(depths: Vec<usize>, grad: bool) -> impl Fn(&Vla, &Sample, usize) -> laco_model::Result<Option<laco_model::vla::TrainPayload>> {
+/// ([`laco_agent::comm::training_payload`]), made with one of `steps` latent steps and cut
+/// to one of `depths` (picked by a hash of the sample, so a resumed run picks the same);
+/// with `grad` attached to the sender's latent steps (`--payload-grad`).
+fn payload_maker(depths: Vec<usize>, steps: Vec<usize>, grad: bool) -> impl Fn(&Vla, &Sample, usize) -> laco_model::Result<Option<laco_model::vla::TrainPayload>> {
     move |vla, s, prefix| {
         let Some(view) = &s.collab else { return Ok(None) };
-        let h = laco_common::hash::fnv1a(s.frame.state.iter().chain(&view.frame.state).map(|x| u64::from(x.to_bits())));
-        let depth = depths[(h % depths.len() as u64) as usize].min(vla.lm.num_layers());
-        let opts = laco_proto::CommOptions { sskd_depth: laco_proto::Depth::Layers(depth), ..Default::default() };
+        let opts = payload_options(s, view, &depths, &steps, vla.lm.num_layers());
         laco_agent::comm::training_payload(vla, view, &opts, prefix, grad)
     }
+}
+
+/// The LACO options of sample `s`'s payload: its depth and its latent steps, each picked
+/// from its list by a hash of the sample (the depth as before there were latent steps to
+/// pick, so one m gives the payloads of earlier runs).
+fn payload_options(s: &Sample, view: &laco_model::vla::CollabView, depths: &[usize], steps: &[usize], layers: usize) -> laco_proto::CommOptions {
+    let h = laco_common::hash::fnv1a(s.frame.state.iter().chain(&view.frame.state).map(|x| u64::from(x.to_bits())));
+    let depth = depths[(h % depths.len() as u64) as usize].min(layers);
+    let latent_steps = steps[((h / depths.len() as u64) % steps.len() as u64) as usize];
+    laco_proto::CommOptions { sskd_depth: laco_proto::Depth::Layers(depth), latent_steps, ..Default::default() }
 }
 
 /// Validation losses at `step`, against the labels the driving tasks train on.
@@ -302,7 +316,7 @@ fn validate(vla: &Vla, data: &[Sample], step: usize, labels: laco_model::vla::La
 pub fn run(args: TrainArgs) -> Result<ExitCode> {
     check_args(&args)?;
     let collab = args.collab_mix.iter().any(|m| *m > 0.0);
-    let payloads = payload_maker(args.collab_depths.clone(), args.payload_grad);
+    let payloads = payload_maker(args.collab_depths.clone(), args.collab_latent_steps.clone(), args.payload_grad);
     let dagger_at = dagger_steps(&args)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("--out: cannot create {}", args.out.display()))?;
     let ck = args.out.join("checkpoint");
@@ -387,6 +401,9 @@ fn check_args(args: &TrainArgs) -> Result<()> {
     }
     if args.collab_depths.is_empty() || args.collab_depths.contains(&0) {
         bail!("--collab-depths: give one or more layer counts, each at least 1 (got {:?})", args.collab_depths);
+    }
+    if args.collab_latent_steps.is_empty() || args.collab_latent_steps.iter().any(|&m| m == 0 || m > 256) {
+        bail!("--collab-latent-steps: give one or more latent step counts, each 1 to 256 (got {:?})", args.collab_latent_steps);
     }
     let collab = args.collab_mix.iter().any(|m| *m > 0.0);
     if args.train_only.iter().any(|p| p == "describe") && (args.mix[0] > 0.0 || args.mix[2] > 0.0 || collab) {
@@ -741,6 +758,24 @@ mod tests {
     struct Line {
         #[command(flatten)]
         args: super::TrainArgs,
+    }
+
+    #[test]
+    fn payloads_draw_their_latent_steps_and_keep_the_depth_one_m_gives() {
+        use laco_model::vla::{CollabView, Frame, Sample};
+        let mut drawn = std::collections::BTreeSet::new();
+        for k in 0..64 {
+            let s = Sample { frame: Frame { state: vec![k as f32, 1.0], ..Frame::default() }, ..Sample::default() };
+            let view = CollabView { frame: Frame { state: vec![2.0 * k as f32], ..Frame::default() }, ..CollabView::default() };
+            let one = super::payload_options(&s, &view, &[1, 2, 3, 6], &[10], 6);
+            assert_eq!(one.latent_steps, laco_proto::CommOptions::default().latent_steps, "one m: the payloads of earlier runs");
+            let several = super::payload_options(&s, &view, &[1, 2, 3, 6], &[5, 10, 20], 6);
+            assert_eq!(several.sskd_depth, one.sskd_depth, "the depth a sample gets does not depend on the list of m");
+            drawn.insert(several.latent_steps);
+        }
+        assert_eq!(drawn, [5, 10, 20].into_iter().collect(), "every m is drawn");
+        let e = Line::try_parse_from(["train", "--out", "x", "--collab-latent-steps", "0,10"]).map(|l| super::check_args(&l.args).map_err(|e| e.to_string()));
+        assert!(matches!(&e, Ok(Err(m)) if m.contains("--collab-latent-steps")), "{e:?}");
     }
 
     #[test]
