@@ -35,8 +35,7 @@ pub fn run(args: HostArgs) -> Result<ExitCode> {
     if !(args.wait_s.is_finite() && args.wait_s > 0.0) {
         bail!("--wait-s must be positive");
     }
-    let port = args.hub.strip_prefix("tcp/").and_then(|a| a.rsplit_once(':')).map(|(_, p)| p.parse::<u16>());
-    if !matches!(port, Some(Ok(p)) if p > 0) {
+    if !laco_bus::net::is_tcp_endpoint(&args.hub) {
         bail!("--hub {:?}: a Zenoh TCP endpoint, tcp/HOST:PORT", args.hub);
     }
     let o = laco_runtime::bridge::JoinOptions {

@@ -63,9 +63,26 @@ pub fn free_loopback_endpoint() -> Result<String, BusError> {
     Ok(format!("tcp/127.0.0.1:{port}"))
 }
 
+/// Whether `endpoint` is a Zenoh TCP endpoint, `tcp/HOST:PORT` with a port from 1 up.
+pub fn is_tcp_endpoint(endpoint: &str) -> bool {
+    endpoint
+        .strip_prefix("tcp/")
+        .and_then(|a| a.rsplit_once(':'))
+        .is_some_and(|(_, port)| port.parse::<u16>().is_ok_and(|p| p > 0))
+}
+
 /// Whether `endpoint` is a TCP endpoint on loopback (`tcp/127.0.0.1:PORT`).
 pub fn is_loopback(endpoint: &str) -> bool {
-    endpoint
-        .strip_prefix("tcp/127.0.0.1:")
-        .is_some_and(|port| port.parse::<u16>().is_ok_and(|p| p > 0))
+    endpoint.starts_with("tcp/127.0.0.1:") && is_tcp_endpoint(endpoint)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn endpoints_are_told_apart() {
+        use super::{is_loopback, is_tcp_endpoint};
+        assert!(is_tcp_endpoint("tcp/0.0.0.0:7447") && is_tcp_endpoint("tcp/host-b:1"));
+        assert!(!is_tcp_endpoint("0.0.0.0:7447") && !is_tcp_endpoint("tcp/0.0.0.0:0") && !is_tcp_endpoint("tcp/0.0.0.0:x"));
+        assert!(is_loopback("tcp/127.0.0.1:7447") && !is_loopback("tcp/10.0.0.1:7447"));
+    }
 }

@@ -156,7 +156,7 @@ impl Link {
         let Some((_, p)) = self.out.iter().find(|(h, _)| *h == k) else {
             return Err(RunError::Setup(format!("bridge of host {}: no link to host {k}", self.host)));
         };
-        p.put(frame.to_vec()).wait().map_err(zerr(self.host, &format!("sending to host {k}")))
+        p.put(frame.to_vec()).wait().map_err(|e| RunError::Setup(format!("bridge of host {}: sending to host {k}: {e}", self.host)))
     }
 
     /// Host k: probes the hub until it answers with the route's session (its JSON), so

@@ -130,8 +130,7 @@ pub fn load_hosts(path: &Path) -> Result<Hosts, ConfigError> {
     if f.hosts.first() != Some(&HostKind::Local) {
         return Err(doc.error("hosts", "host 0 is this machine, where `laco run` runs the orchestrator and the simulator: it must be \"local\""));
     }
-    let port = f.hub.strip_prefix("tcp/").and_then(|a| a.rsplit_once(':')).map(|(_, p)| p.parse::<u16>());
-    if !matches!(port, Some(Ok(p)) if p > 0) {
+    if !laco_bus::net::is_tcp_endpoint(&f.hub) {
         return Err(doc.error("hub", format!("{:?} is not a Zenoh TCP endpoint (tcp/HOST:PORT, e.g. tcp/0.0.0.0:7447)", f.hub)));
     }
     Ok(Hosts { hosts: f.hosts, hub: Some(f.hub) })
